@@ -1,0 +1,138 @@
+"""``PinBallEnv``: the batched PinBall domain as a TorchRL ``EnvBase``.
+
+Keys (shapes for ``batch_size = bs``):
+- ``"observation"`` ``(*bs, 4)`` in ``dtype`` (float32 by default): ``(x, y, xdot, ydot)``.
+- ``"state"`` ``(*bs, 4)`` float64: the exact simulator state (the observation is its cast).
+- ``"step_count"`` ``(*bs, 1)`` int64: actions taken since the last reset.
+- ``"action"`` ``(*bs,)`` int64 in 0..4 (ACC_X, ACC_Y, DEC_X, DEC_Y, NONE).
+- ``("next", "reward")`` ``(*bs, 1)`` in ``dtype``: -1 (NONE), -5 (thrust), +10000 at the goal.
+- ``"done"``, ``"terminated"`` (goal reached), ``"truncated"`` (``max_steps`` reached): ``(*bs, 1)`` bool.
+
+A ball whose input ``"terminated"`` is true does not move and gets reward 0.
+Reset to a given state: ``env.reset(TensorDict(state=s, batch_size=bs), set_state=True)``
+(with an optional ``"_reset"`` mask) or ``env.reset_to(s)``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .layout import Layout, load_layout
+from .physics import Geometry, pinball_step
+
+#: The abstractions this domain publishes for CST: observation columns and their nominal bounds.
+PINBALL_ABSTRACTIONS = [dict(name="full", columns=[0, 1, 2, 3], low=[0.0, 0.0, -1.0, -1.0], high=[1.0, 1.0, 1.0, 1.0])]
+#: A reflection can rotate a clipped velocity (|v| <= sqrt 2), so a component can reach sqrt 2.
+VMAX = 1.4142136
+
+
+class PinBallEnv(EnvBase):
+    """B independent PinBall balls stepped in one tensor op.
+
+    Args:
+        layout: a shipped layout name (``"pinball_hard_multi"``), a ``.cfg`` path, or a ``Layout``.
+        batch_size: ``()`` for one ball, ``(B,)`` (or any shape) for many.
+        max_steps: truncate after this many actions (``None``: never).
+        dtype: dtype of ``"observation"`` and the reward (the simulation is float64 regardless).
+        device: torch device.
+        seed: optional seed for the env's ``torch.Generator`` (start choice).
+    """
+
+    _supports_set_state = True
+
+    def __init__(
+        self,
+        layout: str | Path | Layout = "pinball_hard_multi",
+        batch_size=(),
+        max_steps: int | None = None,
+        dtype: torch.dtype = torch.float32,
+        device="cpu",
+        seed: int | None = None,
+    ):
+        super().__init__(device=device, batch_size=torch.Size(batch_size))
+        self.layout = load_layout(layout)
+        self.geometry = Geometry(self.layout, self.device)
+        self.max_steps = max_steps
+        self.dtype = dtype
+        self._starts = torch.tensor(self.layout.starts, dtype=torch.float64, device=self.device)
+        self._generator = torch.Generator()
+        self._generator.seed() if seed is None else self._generator.manual_seed(seed)
+        self._make_specs()
+
+    @property
+    def abstractions(self) -> list[dict]:
+        """The published abstractions (plain data, see ``PINBALL_ABSTRACTIONS``)."""
+        return [dict(a) for a in PINBALL_ABSTRACTIONS]
+
+    def _make_specs(self):
+        bs = self.batch_size
+        low = torch.tensor([0.0, 0.0, -VMAX, -VMAX]).expand(*bs, 4)
+        high = torch.tensor([1.0, 1.0, VMAX, VMAX]).expand(*bs, 4)
+        self.observation_spec = Composite(
+            observation=Bounded(low, high, shape=(*bs, 4), dtype=self.dtype),
+            state=Bounded(low, high, shape=(*bs, 4), dtype=torch.float64),
+            step_count=Unbounded((*bs, 1), dtype=torch.int64),
+            shape=bs,
+        )
+        self.action_spec = Categorical(5, shape=bs)
+        self.reward_spec = Unbounded((*bs, 1), dtype=self.dtype)
+        self.full_done_spec = Composite(
+            done=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
+            terminated=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
+            truncated=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
+            shape=bs,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            self._generator.seed()
+        else:
+            self._generator.manual_seed(seed)
+
+    def _out(self, state, step_count, terminated, truncated, reward=None) -> TensorDict:
+        bs = self.batch_size
+        out = TensorDict(
+            observation=state.to(self.dtype).reshape(*bs, 4),
+            state=state.reshape(*bs, 4),
+            step_count=step_count.reshape(*bs, 1),
+            terminated=terminated.reshape(*bs, 1),
+            truncated=truncated.reshape(*bs, 1),
+            done=(terminated | truncated).reshape(*bs, 1),
+            batch_size=bs,
+            device=self.device,
+        )
+        if reward is not None:
+            out.set("reward", reward.to(self.dtype).reshape(*bs, 1))
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDict:
+        n = math.prod(self.batch_size)
+        pick = torch.randint(len(self.layout.starts), (n,), generator=self._generator).to(self.device)
+        state = torch.cat([self._starts[pick], self._starts.new_zeros(n, 2)], -1)
+        if kwargs.get("set_state") and tensordict is not None and "state" in tensordict.keys():
+            state = tensordict.get("state").to(device=self.device, dtype=torch.float64).reshape(n, 4).clone()
+        false = torch.zeros(n, dtype=torch.bool, device=self.device)
+        return self._out(state, torch.zeros(n, dtype=torch.int64, device=self.device), false, false)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        n = math.prod(self.batch_size)
+        state = tensordict.get("state").reshape(n, 4)
+        action = tensordict.get("action").reshape(n).long()
+        was_done = tensordict.get("terminated", None)
+        active = ~was_done.reshape(n) if was_done is not None else torch.ones(n, dtype=torch.bool, device=self.device)
+        state, goal, reward = pinball_step(self.geometry, state, action, active)
+        step_count = tensordict.get("step_count").reshape(n) + active.long()
+        terminated = goal | ~active
+        truncated = ~terminated & (step_count >= self.max_steps) if self.max_steps is not None else torch.zeros_like(goal)
+        return self._out(state, step_count, terminated, truncated, reward)
+
+    def reset_to(self, state: torch.Tensor) -> TensorDictBase:
+        """Reset every ball to ``state`` ``(*batch_size, 4)`` (velocity included)."""
+        td = TensorDict(state=torch.as_tensor(state, dtype=torch.float64), batch_size=self.batch_size, device=self.device)
+        return self.reset(td, set_state=True)

@@ -1,0 +1,160 @@
+"""Batched PinBall dynamics (the Java semantics of DYNAMICS.md), in float64 torch ops.
+
+State ``[N, 4]`` = ``(x, y, xdot, ydot)``; one action is 20 sub-steps. All balls and all polygon
+edges are handled in one set of tensor ops per sub-step; the only Python loop is the sub-step loop.
+
+Broad phase (exact, a speed-up only): within one action the speed ``s = |v|`` is fixed (reflections
+and ``-v`` keep it), so the ball centre stays within ``r * s`` of where the action began. Only the
+(ball, polygon) pairs whose bounding boxes can meet within that reach are tested in the sub-steps;
+every other pair fails the per-sub-step bounding-box test anyway.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .layout import Layout
+
+SUBSTEPS = 20
+DRAG = 0.995
+#: ``cos(pi / 1.99) ** 2``: the moving-toward test ``angle(q - c, v) <= pi / 1.99`` is
+#: ``u.v >= 0`` or ``(u.v)^2 <= KAPPA2 |u|^2 |v|^2`` (cosine is decreasing on [0, pi]).
+KAPPA2 = math.cos(math.pi / 1.99) ** 2
+GOAL_REWARD = 10000.0
+#: Impulse ``(xc, yc)`` of actions 0..4 = ACC_X, ACC_Y, DEC_X, DEC_Y, NONE.
+IMPULSES = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (0.0, 0.0))
+NONE_ACTION = 4
+
+
+def edge_table(layout: Layout) -> list[list[tuple[float, ...]]]:
+    """Per polygon, per edge ``p1 -> p2``: ``(p1x, p1y, dx, dy, d.d, ex, ey)`` in Python floats."""
+    table = []
+    for poly in layout.polygons:
+        rows = []
+        for k, (p1x, p1y) in enumerate(poly):
+            p2x, p2y = poly[(k + 1) % len(poly)]
+            dx, dy = p2x - p1x, p2y - p1y
+            dd = dx * dx + dy * dy
+            norm = math.sqrt(dd)
+            rows.append((p1x, p1y, dx, dy, dd, dx / norm, dy / norm))
+        table.append(rows)
+    return table
+
+
+class Geometry:
+    """A layout as tensors on ``device``.
+
+    ``edges`` ``[7, P, Emax]`` (p1x, p1y, dx, dy, d.d, ex, ey; padded edges repeat a real one),
+    ``edge_mask`` ``[P, Emax]`` bool, ``box`` ``[4, P]`` (minx, maxx, miny, maxy),
+    ``impulse`` ``[2, 5]`` (``xc / 5``, ``yc / 5`` per action); scalars ``r``, ``target``,
+    ``target_r2`` (squared target radius).
+    """
+
+    def __init__(self, layout: Layout, device: torch.device | str = "cpu"):
+        table = edge_table(layout)
+        emax = max(len(rows) for rows in table)
+        padded = [rows + [rows[0]] * (emax - len(rows)) for rows in table]
+        f64 = dict(dtype=torch.float64, device=device)
+        self.layout = layout
+        self.edges = torch.tensor(padded, **f64).permute(2, 0, 1).contiguous()
+        self.edge_mask = torch.tensor(
+            [[k < len(rows) for k in range(emax)] for rows in table], dtype=torch.bool, device=device
+        )
+        self.box = torch.tensor(
+            [
+                [min(p[0] for p in poly) for poly in layout.polygons],
+                [max(p[0] for p in poly) for poly in layout.polygons],
+                [min(p[1] for p in poly) for poly in layout.polygons],
+                [max(p[1] for p in poly) for poly in layout.polygons],
+            ],
+            **f64,
+        )
+        self.impulse = torch.tensor([[xc / 5 for xc, _ in IMPULSES], [yc / 5 for _, yc in IMPULSES]], **f64)
+        self.r = layout.ball_radius
+        self.target = layout.target
+        self.target_r2 = layout.target_radius * layout.target_radius
+
+
+def pinball_step(
+    geom: Geometry, state: torch.Tensor, action: torch.Tensor, active: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One action for ``N`` balls.
+
+    Args:
+        state: ``[N, 4]`` float64 ``(x, y, xdot, ydot)``.
+        action: ``[N]`` int64 in 0..4.
+        active: ``[N]`` bool; inactive balls (e.g. already at the goal) do not move and get reward 0.
+
+    Returns:
+        ``(next_state [N, 4] float64, goal [N] bool, reward [N] float64)``.
+    """
+    n = state.shape[0]
+    r = geom.r
+    if active is None:
+        active = torch.ones(n, dtype=torch.bool, device=state.device)
+    x, y, vx, vy = state.unbind(-1)
+    vx = torch.where(active, (vx + geom.impulse[0][action]).clamp(-1.0, 1.0), vx)
+    vy = torch.where(active, (vy + geom.impulse[1][action]).clamp(-1.0, 1.0), vy)
+
+    minx, maxx, miny, maxy = geom.box
+    reach = (r * (1.0 + torch.sqrt(vx * vx + vy * vy)) + 1e-9).unsqueeze(-1)
+    xc, yc = x.unsqueeze(-1), y.unsqueeze(-1)
+    near = (xc - reach <= maxx) & (xc + reach >= minx) & (yc - reach <= maxy) & (yc + reach >= miny)
+    bi, pi = (near & active.unsqueeze(-1)).nonzero(as_tuple=True)
+    p1x, p1y, dx, dy, dd, ex, ey = geom.edges[:, pi]
+    emask = geom.edge_mask[pi]
+    bminx, bmaxx, bminy, bmaxy = geom.box[:, pi]
+
+    moving = active.clone()
+    goal = torch.zeros_like(active)
+    tx, ty = geom.target
+    for j in range(SUBSTEPS):
+        x = torch.where(moving, x + vx * r / 20, x)
+        y = torch.where(moving, y + vy * r / 20, y)
+        if bi.numel():
+            cx, cy, cvx, cvy = x[bi], y[bi], vx[bi], vy[bi]
+            inbox = (cx - r <= bmaxx) & (cx + r >= bminx) & (cy - r <= bmaxy) & (cy + r >= bminy) & moving[bi]
+            cxe, cye = cx.unsqueeze(-1), cy.unsqueeze(-1)
+            t = (((cxe - p1x) * dx + (cye - p1y) * dy) / dd).clamp(0.0, 1.0)
+            ux = p1x + t * dx - cxe
+            uy = p1y + t * dy - cye
+            uu = ux * ux + uy * uy
+            cvxe, cvye = cvx.unsqueeze(-1), cvy.unsqueeze(-1)
+            dot = ux * cvxe + uy * cvye
+            vv = (cvx * cvx + cvy * cvy).unsqueeze(-1)
+            toward = (dot >= 0) | (dot * dot <= KAPPA2 * uu * vv)
+            hit = (uu <= r * r) & toward & emask & inbox.unsqueeze(-1)
+            n_edges = hit.sum(-1)
+            poly_hit = n_edges > 0
+            # one edge: mirror reflection on its unit direction e; two or more (a corner): -v
+            sex = torch.where(hit, ex, 0.0).sum(-1)
+            sey = torch.where(hit, ey, 0.0).sum(-1)
+            ve2 = 2 * (cvx * sex + cvy * sey)
+            corner = n_edges >= 2
+            effx = torch.where(poly_hit, torch.where(corner, -cvx, ve2 * sex - cvx), 0.0)
+            effy = torch.where(poly_hit, torch.where(corner, -cvy, ve2 * sey - cvy), 0.0)
+            n_poly = torch.zeros(n, dtype=torch.int64, device=x.device).index_add_(0, bi, poly_hit.long())
+            single, multi = n_poly == 1, n_poly > 1
+            vx = torch.where(single, x.new_zeros(n).index_add_(0, bi, effx), torch.where(multi, -vx, vx))
+            vy = torch.where(single, y.new_zeros(n).index_add_(0, bi, effy), torch.where(multi, -vy, vy))
+            if j == SUBSTEPS - 1:
+                x = torch.where(single, x + vx * r / 20, x)
+                y = torch.where(single, y + vy * r / 20, y)
+        gx, gy = x - tx, y - ty
+        reached = moving & (gx * gx + gy * gy < geom.target_r2)
+        goal = goal | reached
+        moving = moving & ~reached
+
+    vx = torch.where(moving, vx * DRAG, vx)
+    vy = torch.where(moving, vy * DRAG, vy)
+    out_x, out_y = moving & ((x > 1) | (x < 0)), moving & ((y > 1) | (y < 0))
+    x = torch.where(out_x, torch.where(x > 1, 0.95, 0.05), x)
+    y = torch.where(out_y, torch.where(y > 1, 0.95, 0.05), y)
+    stop = out_x | out_y
+    vx = torch.where(stop, 0.0, vx)
+    vy = torch.where(stop, 0.0, vy)
+    step_cost = torch.where(action == NONE_ACTION, -1.0, -5.0).to(torch.float64)
+    reward = torch.where(goal, GOAL_REWARD, torch.where(active, step_cost, 0.0))
+    return torch.stack((x, y, vx, vy), -1), goal, reward
