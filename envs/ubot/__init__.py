@@ -1,0 +1,9 @@
+"""Simulated uBot door-and-panel domain (Konidaris et al. 2010, section 5): world, robot,
+perception, batched TorchRL env, abstractions, demonstrator and rendering."""
+from .abstractions import ABSTRACTIONS, MARKERS, MOTOR_COL, OBS_DIM, VISIBLE_COLS, abstraction
+from .env import UBotEnv
+from .perception import PerceptionParams
+from .robot import RobotParams
+from .world import World
+
+__all__ = ["ABSTRACTIONS", "MARKERS", "MOTOR_COL", "OBS_DIM", "VISIBLE_COLS", "abstraction", "UBotEnv", "PerceptionParams", "RobotParams", "World"]
