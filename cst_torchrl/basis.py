@@ -1,0 +1,195 @@
+"""Feature bases and abstractions.
+
+An :class:`Abstraction` is a named view of an observation: a subset of its columns and their
+bounds, scaled to ``[0, 1]^d``. A basis maps that unit cube to ``m`` features. A :class:`Model` is
+what the changepoint detector compares: an abstraction, a basis over it, and a prior weight.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = ["Abstraction", "FourierBasis", "PolynomialBasis", "Model", "make_basis"]
+
+
+@dataclass(frozen=True)
+class Abstraction:
+    """A named view of an observation.
+
+    Args:
+        name: e.g. ``"torso-purple"``.
+        columns: indices of the observation's last dimension that make up this view.
+        low, high: bounds of those columns (same length as ``columns``); values are scaled to
+            ``[0, 1]`` by ``(x - low) / (high - low)`` and clipped.
+        motor: the motor abstraction this view belongs to (``None``: any).
+    """
+
+    name: str
+    columns: tuple[int, ...]
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    motor: int | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "columns", tuple(int(c) for c in self.columns))
+        object.__setattr__(self, "low", tuple(float(v) for v in self.low))
+        object.__setattr__(self, "high", tuple(float(v) for v in self.high))
+        if not self.columns:
+            raise ValueError(f"abstraction {self.name!r}: no columns")
+        if not (len(self.columns) == len(self.low) == len(self.high)):
+            raise ValueError(
+                f"abstraction {self.name!r}: columns, low and high differ in length "
+                f"({len(self.columns)}, {len(self.low)}, {len(self.high)})"
+            )
+        if any(h <= l for l, h in zip(self.low, self.high)):
+            raise ValueError(f"abstraction {self.name!r}: every high must exceed its low")
+        if any(c < 0 for c in self.columns):
+            raise ValueError(f"abstraction {self.name!r}: negative column index")
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "Abstraction":
+        """Build from plain data (as the domains in ``envs`` publish them)."""
+        return cls(d["name"], tuple(d["columns"]), tuple(d["low"]), tuple(d["high"]), d.get("motor"))
+
+    @property
+    def dim(self) -> int:
+        return len(self.columns)
+
+    def __call__(self, observation: Tensor) -> Tensor:
+        """``[..., D]`` observation -> ``[..., d]`` in ``[0, 1]``."""
+        if observation.shape[-1] <= max(self.columns):
+            raise ValueError(
+                f"abstraction {self.name!r} reads column {max(self.columns)} but the observation "
+                f"has {observation.shape[-1]} columns"
+            )
+        x = observation[..., list(self.columns)]
+        low = torch.tensor(self.low, dtype=x.dtype, device=x.device)
+        high = torch.tensor(self.high, dtype=x.dtype, device=x.device)
+        return ((x - low) / (high - low)).clamp(0.0, 1.0)
+
+
+class _Basis:
+    """Features ``phi(x)`` of points ``x`` in ``[0, 1]^d``: ``[..., d] -> [..., m]``."""
+
+    kind: str
+    dim: int
+    order: int
+    coefficients: Tensor  # [m, d] integer exponents / frequencies
+
+    @property
+    def num_features(self) -> int:
+        return self.coefficients.shape[0]
+
+    def spec(self) -> dict:
+        return {"kind": self.kind, "dim": self.dim, "order": self.order}
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(dim={self.dim}, order={self.order}, m={self.num_features})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Basis) and self.spec() == other.spec()
+
+    def __hash__(self) -> int:
+        return hash(tuple(self.spec().items()))
+
+
+class FourierBasis(_Basis):
+    """Full Fourier cosine basis of order ``n`` (Konidaris, Osentoski, Thomas 2011).
+
+    Features ``cos(pi c . x)`` for every integer vector ``c`` in ``{0..n}^d``: ``(n+1)^d`` of them
+    (order 1 in 4-D: 16; order 3: 256; order 5: 1296).
+    """
+
+    kind = "fourier"
+
+    def __init__(self, dim: int, order: int):
+        if dim < 1 or order < 0:
+            raise ValueError(f"FourierBasis needs dim >= 1 and order >= 0, got {dim}, {order}")
+        self.dim, self.order = int(dim), int(order)
+        self.coefficients = torch.tensor(
+            list(itertools.product(range(order + 1), repeat=dim)), dtype=torch.float64
+        )
+
+    def __call__(self, x: Tensor) -> Tensor:
+        c = self.coefficients.to(dtype=x.dtype, device=x.device)
+        return torch.cos(torch.pi * (x @ c.T))
+
+    def step_scales(self) -> Tensor:
+        """Per-feature learning-rate scale ``1 / ||c||_2`` (1 for ``c = 0``), shape ``[m]``."""
+        norm = self.coefficients.norm(dim=-1)
+        return torch.where(norm > 0, 1.0 / norm.clamp_min(1e-12), torch.ones_like(norm))
+
+
+class PolynomialBasis(_Basis):
+    """All monomials ``prod_i x_i^{k_i}`` of total degree at most ``order`` (constant included)."""
+
+    kind = "polynomial"
+
+    def __init__(self, dim: int, order: int):
+        if dim < 1 or order < 0:
+            raise ValueError(f"PolynomialBasis needs dim >= 1 and order >= 0, got {dim}, {order}")
+        self.dim, self.order = int(dim), int(order)
+        exps = [e for e in itertools.product(range(order + 1), repeat=dim) if sum(e) <= order]
+        exps.sort(key=lambda e: (sum(e), tuple(-v for v in e)))
+        self.coefficients = torch.tensor(exps, dtype=torch.float64)
+
+    def __call__(self, x: Tensor) -> Tensor:
+        c = self.coefficients.to(dtype=x.dtype, device=x.device)
+        return torch.prod(x.unsqueeze(-2) ** c, dim=-1)
+
+    def step_scales(self) -> Tensor:
+        return torch.ones(self.num_features, dtype=torch.float64)
+
+
+_BASES = {"fourier": FourierBasis, "polynomial": PolynomialBasis}
+
+
+def make_basis(kind: str, dim: int, order: int) -> _Basis:
+    """``make_basis("fourier", 4, 3)``; ``kind`` is ``"fourier"`` or ``"polynomial"``."""
+    if kind not in _BASES:
+        raise ValueError(f"unknown basis {kind!r}; choose one of {sorted(_BASES)}")
+    return _BASES[kind](dim, order)
+
+
+@dataclass(frozen=True)
+class Model:
+    """A candidate model for a segment: an abstraction, a basis over it, a prior weight.
+
+    ``features(observation)`` maps ``[..., D]`` to ``[..., m]``.
+    """
+
+    abstraction: Abstraction
+    basis: _Basis = field(compare=False)
+    prior: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.basis.dim != self.abstraction.dim:
+            raise ValueError(
+                f"model {self.name!r}: basis is {self.basis.dim}-D, abstraction {self.abstraction.dim}-D"
+            )
+        if not self.prior > 0:
+            raise ValueError(f"model {self.name!r}: prior must be positive")
+
+    @property
+    def name(self) -> str:
+        return self.abstraction.name
+
+    @property
+    def num_features(self) -> int:
+        return self.basis.num_features
+
+    def features(self, observation: Tensor) -> Tensor:
+        return self.basis(self.abstraction(observation))
+
+    def with_basis(self, basis: _Basis) -> "Model":
+        """The same abstraction and prior with another basis (e.g. the learner's, for merging)."""
+        return Model(self.abstraction, basis, self.prior)
+
+    @classmethod
+    def fourier(cls, abstraction: Abstraction, order: int, prior: float = 1.0) -> "Model":
+        return cls(abstraction, FourierBasis(abstraction.dim, order), prior)
