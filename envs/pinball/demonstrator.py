@@ -18,7 +18,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from .env import PinBallEnv
-from .io import DemonstrationSet
+from .io import DemonstrationSet, as_trajectory
 from .layout import Layout, load_layout
 from .physics import Geometry, pinball_step
 
@@ -185,9 +185,7 @@ def replay(layout: str | Layout, start_state, actions, dtype: torch.dtype = torc
         td = env.step(td.set("action", torch.tensor(int(a))))
         steps.append(td)
         td = step_mdp(td)
-    traj = torch.stack(steps)
-    traj.set("reward", traj.get(("next", "reward")).clone())
-    return traj
+    return as_trajectory(steps)
 
 
 def demonstrate(

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from tensordict import TensorDict
 
 
@@ -58,6 +59,14 @@ class DemonstrationSet:
             episode_start=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
         )
         return Path(path)
+
+
+def as_trajectory(steps: list[TensorDict]) -> TensorDict:
+    """Stack the outputs of ``env.step`` into a trajectory ``[T]``, adding a root ``"reward"``
+    (a copy of ``("next", "reward")``)."""
+    traj = torch.stack(steps)
+    traj.set("reward", traj.get(("next", "reward")).clone())
+    return traj
 
 
 def _arrays(td: TensorDict) -> dict[str, np.ndarray]:

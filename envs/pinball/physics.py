@@ -54,14 +54,14 @@ class Geometry:
 
     def __init__(self, layout: Layout, device: torch.device | str = "cpu"):
         table = edge_table(layout)
-        emax = max(len(rows) for rows in table)
+        emax = max((len(rows) for rows in table), default=1)
         padded = [rows + [rows[0]] * (emax - len(rows)) for rows in table]
         f64 = dict(dtype=torch.float64, device=device)
         self.layout = layout
-        self.edges = torch.tensor(padded, **f64).permute(2, 0, 1).contiguous()
+        self.edges = torch.tensor(padded, **f64).reshape(len(table), emax, 7).permute(2, 0, 1).contiguous()
         self.edge_mask = torch.tensor(
             [[k < len(rows) for k in range(emax)] for rows in table], dtype=torch.bool, device=device
-        )
+        ).reshape(len(table), emax)
         self.box = torch.tensor(
             [
                 [min(p[0] for p in poly) for poly in layout.polygons],
@@ -149,12 +149,11 @@ def pinball_step(
 
     vx = torch.where(moving, vx * DRAG, vx)
     vy = torch.where(moving, vy * DRAG, vy)
-    out_x, out_y = moving & ((x > 1) | (x < 0)), moving & ((y > 1) | (y < 0))
-    x = torch.where(out_x, torch.where(x > 1, 0.95, 0.05), x)
-    y = torch.where(out_y, torch.where(y > 1, 0.95, 0.05), y)
-    stop = out_x | out_y
+    stop = moving & ((x > 1) | (x < 0) | (y > 1) | (y < 0))
+    x = torch.where(moving & (x > 1), 0.95, torch.where(moving & (x < 0), 0.05, x))
+    y = torch.where(moving & (y > 1), 0.95, torch.where(moving & (y < 0), 0.05, y))
     vx = torch.where(stop, 0.0, vx)
     vy = torch.where(stop, 0.0, vy)
-    step_cost = torch.where(action == NONE_ACTION, -1.0, -5.0).to(torch.float64)
+    step_cost = torch.where(action == NONE_ACTION, -1.0, -5.0).to(state.dtype)
     reward = torch.where(goal, GOAL_REWARD, torch.where(active, step_cost, 0.0))
     return torch.stack((x, y, vx, vy), -1), goal, reward
