@@ -44,6 +44,8 @@ def stratified_optimal_resample(
             keep every particle.
     """
     alive = torch.isfinite(log_w)
+    if log_w.shape[1] <= M:
+        return alive
     resample = alive.sum(-1) > M
     if rows is not None:
         resample &= rows

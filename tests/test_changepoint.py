@@ -1,0 +1,209 @@
+"""The online MAP detector against the exact DP oracle, SOR's guarantees, and paper-style data."""
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from cst_torchrl.basis import Abstraction, Model, PolynomialBasis
+from cst_torchrl.changepoint import (
+    AlignmentBias, ChangepointDetector, exact_map_segmentation, sor_threshold, stratified_optimal_resample,
+)
+from cst_torchrl.regression import EvidencePrior
+
+torch.set_default_dtype(torch.float64)
+
+TIME = Abstraction("t", (0,), (0.0,), (1.0,))
+LINEAR, QUADRATIC = Model(TIME, PolynomialBasis(1, 1)), Model(TIME, PolynomialBasis(1, 2))
+COL = [Abstraction(f"x{i}", (i,), (0.0,), (1.0,)) for i in range(2)]
+PER_COLUMN = [Model(a, PolynomialBasis(1, 1)) for a in COL]
+
+
+def figure2(seed, n=(40, 40, 40), noise=0.1):
+    """The paper's Figure 2: linear, quadratic, linear in x, plus Gaussian noise."""
+    g = torch.Generator().manual_seed(seed)
+    T = sum(n)
+    x = torch.linspace(0, 1, T)
+    i = torch.arange(T)
+    y = torch.where(i < n[0], 0.5 + 3 * x, torch.where(i < n[0] + n[1], 3.5 - 40 * (x - 0.5) ** 2, 4.0 - 3 * x))
+    return x[:, None], y + noise * torch.randn(T, generator=g)
+
+
+def per_column(seed, n=(30, 30, 30), noise=0.05):
+    """Each segment linear in a different column of a 2-D observation (the other column is noise)."""
+    g = torch.Generator().manual_seed(seed)
+    T = sum(n)
+    x = torch.rand(T, 2, generator=g)
+    col = torch.repeat_interleave(torch.tensor([0, 1, 0]), torch.tensor(n))
+    slope = torch.repeat_interleave(torch.tensor([2.0, -3.0, 1.5]), torch.tensor(n))
+    y = slope * x[torch.arange(T), col] + noise * torch.randn(T, generator=g)
+    return x, y, col
+
+
+def starts_models(chain):
+    return [(s.start, s.model) for s in chain]
+
+
+def test_figure2_three_segments_with_the_right_models():
+    for seed in range(3):
+        x, y = figure2(seed)
+        det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40, num_kept=30, max_particles=50)
+        chain = det.segment(x, target=y, generator=torch.Generator().manual_seed(seed))
+        assert chain.model_names == ["t", "t", "t"] and [s.model for s in chain] == [0, 1, 0]
+        assert all(abs(c - e) <= 2 for c, e in zip(chain.changepoints, [39, 79]))
+
+
+def test_per_column_data_gets_the_right_abstraction_per_segment():
+    for seed in range(3):
+        x, y, col = per_column(seed)
+        det = ChangepointDetector(PER_COLUMN, expected_length=30, num_kept=30, max_particles=50)
+        chain = det.segment(x, target=y, generator=torch.Generator().manual_seed(seed))
+        assert chain.model_names == ["x0", "x1", "x0"]
+        assert (chain.model_ids() == col).double().mean() > 0.95
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), lengths=st.lists(st.integers(6, 20), min_size=1, max_size=3),
+       gamma=st.sampled_from([0.0, 1.0, 0.9]))
+def test_online_without_resampling_is_the_exact_map(seed, lengths, gamma):
+    """Property: N above the particle count makes the online detector the exact MAP (the DP)."""
+    g = torch.Generator().manual_seed(seed)
+    T = sum(lengths)
+    x = torch.rand(T, 2, generator=g)
+    col = torch.repeat_interleave(torch.randint(0, 2, (len(lengths),), generator=g), torch.tensor(lengths))
+    w = torch.repeat_interleave(torch.randn(len(lengths), generator=g) * 3, torch.tensor(lengths))
+    y = w * x[torch.arange(T), col] + 0.1 * torch.randn(T, generator=g)
+    prior = EvidencePrior(1e2, 0.1, 1.0)
+    path, log_prob = exact_map_segmentation(PER_COLUMN, x, y, gamma=gamma, expected_length=10, prior=prior)
+    det = ChangepointDetector(PER_COLUMN, expected_length=10, num_kept=2 * T + 1, max_particles=2 * T + 3,
+                              gamma=gamma, prior=prior)
+    chain = det.segment(x, y, generator=g) if gamma else det.segment(x, target=y, generator=g)
+    assert starts_models(chain) == path
+    assert chain.log_prob == pytest.approx(log_prob, abs=1e-6)
+
+
+def test_segment_scores_add_up_to_the_chain_log_prob():
+    x, y = figure2(0)
+    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40)
+    chain = det.segment(x, target=y, generator=torch.Generator().manual_seed(0))
+    p = 1 / 40
+    total = sum(s.log_evidence + math.log(0.5) + (s.length - 1) * math.log1p(-p) for s in chain)
+    total += (len(chain) - 1) * math.log(p)
+    assert chain.log_prob == pytest.approx(total, abs=1e-6)
+
+
+def test_batched_equals_one_at_a_time_with_different_lengths():
+    xs, ys = zip(*(figure2(s, n=(20 + 5 * s, 30, 25)) for s in range(3)))
+    T = max(x.shape[0] for x in xs)
+    X = torch.stack([torch.nn.functional.pad(x, (0, 0, 0, T - x.shape[0]), value=0.5) for x in xs])
+    Y = torch.stack([torch.nn.functional.pad(y, (0, T - y.shape[0])) for y in ys])
+    lengths = torch.tensor([x.shape[0] for x in xs])
+    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=30, num_kept=200, max_particles=400)
+    batched = det.segment(X, target=Y, lengths=lengths)
+    for b in range(3):
+        single = det.segment(xs[b], target=ys[b])
+        assert starts_models(batched[b]) == starts_models(single)
+        assert batched[b].log_prob == pytest.approx(single.log_prob)
+        assert batched[b].length == lengths[b]
+
+
+def test_same_seed_same_result_and_resampling_happens():
+    x, y = figure2(3, n=(60, 60, 60), noise=0.3)
+    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=50, num_kept=4, max_particles=6)
+    a = det.segment(x, target=y, generator=torch.Generator().manual_seed(5))
+    b = det.segment(x, target=y, generator=torch.Generator().manual_seed(5))
+    assert starts_models(a) == starts_models(b) and a.log_prob == b.log_prob
+    exact_path, exact_lp = exact_map_segmentation([LINEAR, QUADRATIC], x, y, gamma=0.0, expected_length=50)
+    assert a.log_prob <= exact_lp + 1e-9  # a particle filter never beats the exact MAP
+
+
+def test_sor_keeps_exactly_m_and_every_heavy_particle():
+    g = torch.Generator().manual_seed(0)
+    log_w = torch.log(torch.rand(8, 50, generator=g) ** 6)
+    log_w[0, 40:] = -math.inf  # fewer live particles in one row
+    w = torch.softmax(log_w, -1)
+    alpha, L = sor_threshold(w, 30)
+    torch.testing.assert_close(torch.minimum(torch.ones(()), w / alpha[:, None]).sum(-1), torch.full((8,), 30.0))
+    for _ in range(200):
+        keep = stratified_optimal_resample(log_w, 30, g)
+        assert (keep.sum(-1) == 30).all()
+        assert keep[w >= alpha[:, None]].all()
+        assert not keep[0, 40:].any()
+
+
+def test_sor_inclusion_probability_is_w_over_alpha():
+    g = torch.Generator().manual_seed(1)
+    log_w = torch.log(torch.rand(1, 40, generator=g) ** 3)
+    w = torch.softmax(log_w, -1)
+    alpha, _ = sor_threshold(w, 20)
+    p = torch.minimum(torch.ones(()), w / alpha[:, None])[0]
+    R = 4000
+    counts = sum(stratified_optimal_resample(log_w, 20, g)[0].double() for _ in range(R))
+    sd = (p * (1 - p) / R).sqrt()
+    assert ((counts / R - p).abs() <= 5 * sd + 2 / R).all()
+
+
+def test_sor_leaves_rows_under_m_or_not_asked_alone():
+    log_w = torch.log(torch.rand(2, 10, generator=torch.Generator().manual_seed(2)))
+    keep = stratified_optimal_resample(log_w, 5, rows=torch.tensor([False, True]))
+    assert keep[0].all() and keep[1].sum() == 5
+    assert stratified_optimal_resample(log_w, 12).all()
+
+
+def test_alignment_bias_moves_a_changepoint_toward_the_biased_state():
+    """Ambiguous data (one slope change blurred by noise): the bias pulls the changepoint to it."""
+    g = torch.Generator().manual_seed(4)
+    T = 80
+    x = torch.linspace(0, 1, T)[:, None]
+    y = torch.where(x[:, 0] < 0.5, 2 * x[:, 0], 1 + 0.5 * (x[:, 0] - 0.5)) + 0.02 * torch.randn(T, generator=g)
+    det = ChangepointDetector([LINEAR], expected_length=40, num_kept=200, max_particles=300,
+                              prior=EvidencePrior(1e4, 1e-3, 1.0))
+    plain = det.segment(x, target=y).changepoints
+    assert len(plain) == 1
+    target_cp = plain[0] + 8
+    bias = AlignmentBias.from_changepoints(x, [target_cp], TIME, variance=0.05**2)
+    biased = det.segment(x, target=y, alignment=bias).changepoints
+    assert len(biased) == 1 and abs(biased[0] - target_cp) < abs(plain[0] - target_cp)
+
+
+def test_motor_switch_forces_a_changepoint_and_restricts_models():
+    x, y, col = per_column(7, n=(30, 30, 30))
+    motor = col.clone()  # model x0 belongs to motor 0, x1 to motor 1
+    models = [Model(Abstraction(f"x{i}", (i,), (0.0,), (1.0,), motor=i), PolynomialBasis(1, 1)) for i in range(2)]
+    det = ChangepointDetector(models, expected_length=1000, num_kept=30, max_particles=50)
+    chain = det.segment(x, target=y, motor=motor, generator=torch.Generator().manual_seed(0))
+    assert chain.changepoints == [29, 59]  # forced, even with a prior that dislikes changepoints
+    assert torch.equal(chain.model_ids(), col)
+
+
+def test_merge_statistics_are_kept_per_segment():
+    x, y = figure2(0)
+    det = ChangepointDetector([LINEAR], expected_length=40, merge_order=3)
+    chain = det.segment(x, target=y)
+    for s in chain:
+        assert s.merge_stats.A.shape == (4, 4) and int(s.merge_stats.n) == s.length
+        assert int(s.stats.n) == s.length
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(observation=torch.zeros(0, 1), target=torch.zeros(0)), "empty trajectory"),
+        (dict(observation=torch.full((5, 1), math.nan), target=torch.zeros(5)), "observation has a NaN"),
+        (dict(observation=torch.zeros(5, 1), target=torch.tensor([0, 0, math.inf, 0, 0.0])), "reward has a NaN"),
+        (dict(observation=torch.zeros(5, 1), target=torch.zeros(4)), "must be \\[B, T\\]"),
+        (dict(observation=torch.zeros(5, 1)), "exactly one of"),
+    ],
+)
+def test_bad_input_is_refused_clearly(kwargs, match):
+    det = ChangepointDetector([LINEAR])
+    with pytest.raises(ValueError, match=match):
+        det.segment(**kwargs)
+
+
+def test_parameter_validation():
+    with pytest.raises(ValueError, match="M < N"):
+        ChangepointDetector([LINEAR], num_kept=50, max_particles=30)
+    with pytest.raises(ValueError, match="at least one model"):
+        ChangepointDetector([])
