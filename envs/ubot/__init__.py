@@ -5,5 +5,10 @@ from .env import UBotEnv
 from .perception import PerceptionParams
 from .robot import RobotParams
 from .world import World
+from .demonstrator import SKILLS, SKILL_ABSTRACTIONS, SKILL_MOTORS, DemoParams, demonstration_set, generate_demonstrations
 
-__all__ = ["ABSTRACTIONS", "MARKERS", "MOTOR_COL", "OBS_DIM", "VISIBLE_COLS", "abstraction", "UBotEnv", "PerceptionParams", "RobotParams", "World"]
+__all__ = [
+    "ABSTRACTIONS", "MARKERS", "MOTOR_COL", "OBS_DIM", "VISIBLE_COLS", "abstraction",
+    "UBotEnv", "PerceptionParams", "RobotParams", "World",
+    "SKILLS", "SKILL_ABSTRACTIONS", "SKILL_MOTORS", "DemoParams", "demonstration_set", "generate_demonstrations",
+]

@@ -11,9 +11,13 @@ Layout of the 19 columns of ``observation`` (float32)::
    15      motor abstraction engaged by the last action (0 = base drive, 1 = hand end-point)
    16 17 18   purple / orange / yellow measured at the last 8 Hz tick (1.0 or 0.0)
 
-"purple" is the door marker until the door unlatches, then the panel marker.
-Bounds scale a column to [0, 1]: distances within the camera range, angles within the field of
-view (a feature only updates while the marker is in view), differences within reach of both.
+"purple" is the door marker until the door has swung wide open, then the panel marker.
+Bounds scale a column to [0, 1]. They are set so that the range an abstraction covers while its
+motor abstraction is engaged sits in the middle of [0, 1], where an order-1 Fourier feature
+cos(pi x) is nearly linear: torso distances span [-1, 5] m (the task sees markers at 0.5-3.6 m;
+an unseen marker reads 4 m), angles the field of view (a feature only updates while its marker is
+in view), hand-to-marker differences the hand's workspace. Endpoint columns leave their bounds
+while the base drives (the marker is metres away); clip when scaling.
 """
 from __future__ import annotations
 
@@ -28,10 +32,9 @@ MOTOR_COL = 15
 VISIBLE_COLS = (16, 17, 18)
 OBS_DIM = 19
 
-_MAX_RANGE = 7.0
 _HALF_FOV = math.radians(40.0)
-_TORSO_LOW, _TORSO_HIGH = [0.0, -_HALF_FOV], [_MAX_RANGE, _HALF_FOV]
-_END_LOW, _END_HIGH = [-1.0, -5.0, -1.5], [_MAX_RANGE, 5.0, 1.5]
+_TORSO_LOW, _TORSO_HIGH = [-1.0, -_HALF_FOV], [5.0, _HALF_FOV]
+_END_LOW, _END_HIGH = [-0.5, -0.75, -0.75], [1.0, 0.75, 0.75]
 
 ABSTRACTIONS: list[dict] = [
     *(

@@ -31,7 +31,8 @@ class UBotEnv(EnvBase):
       - "true_observation": float [*B, 15], the 15 feature columns without noise, filtering, holding
         or occlusion (for measuring perception error; a policy must not read it).
       - "pose": [*B, 3] base (x m, y m, heading rad); "hand": [*B, 3] hand in the torso frame (m);
-        "door_angle": [*B, 1] rad (the door has unlatched once it is >= world.door_unlatch_angle).
+        "door_angle": [*B, 1] rad (the door has unlatched once it is >= world.door_unlatch_angle;
+        it is wide open at world.door_open_angle, and from then on "purple" is the panel marker).
     Reset input (optional): "start_pose" [*B, 3]; otherwise the start pose is ``start_pose`` plus a
     uniform jitter of +-``start_jitter`` per coordinate.
 
@@ -132,13 +133,17 @@ class UBotEnv(EnvBase):
         walls = self._walls.expand(self.n, -1, -1, -1)
         return torch.cat((walls, self.world.door_segment(self._door).unsqueeze(1)), 1)
 
+    def _door_open(self) -> torch.Tensor:
+        """Whether each robot's door has swung wide open, [N] bool."""
+        return self._door >= self.world.door_open_angle - 1e-4
+
     def _markers(self) -> tuple[torch.Tensor, torch.Tensor]:
         """World positions [N, 3, 3] and face normals [N, 3, 2] of the purple, orange, yellow markers
-        each robot attends to (purple: the door marker until the door unlatches, then the panel)."""
+        each robot attends to (purple: the door marker until the door is wide open, then the panel)."""
         door_xyz, door_n = self.world.door_marker(self._door)
         pos = self._fixed_markers.expand(self.n, -1, -1).clone()
         nrm = self._fixed_normals.expand(self.n, -1, -1).clone()
-        u = self._unlatched.unsqueeze(-1)
+        u = self._door_open().unsqueeze(-1)
         pos[:, 0] = torch.where(u, pos[:, 0], door_xyz)
         nrm[:, 0] = torch.where(u, nrm[:, 0], door_n)
         return pos, nrm
@@ -227,9 +232,9 @@ class UBotEnv(EnvBase):
         self._motor = motor
 
         hand_w = hand_to_world(self._pose, self._hand)
-        was_unlatched = self._unlatched
+        was_open = self._door_open()
         self._door, self._unlatched, self._door_depth = self.world.step_door(self._door, self._unlatched, self._door_depth, hand_w, dt)
-        switched = (self._unlatched & ~was_unlatched).unsqueeze(-1)  # purple now means the panel marker
+        switched = (self._door_open() & ~was_open).unsqueeze(-1)  # purple now means the panel marker
         self._tracked[:, 0] &= ~switched[:, 0]
         torso0, end0 = unseen_features(n, self.perception, rp.hand_home, self.device)
         self._torso_f[:, 0] = torch.where(switched, torso0[:, 0], self._torso_f[:, 0])

@@ -5,7 +5,8 @@ perceived quantity is the marker's 3-D position in the torso frame (x forward, y
 metres). Noise is stereo-like: along the line of sight the standard deviation is
 ``sigma_range0 + sigma_range_k * d**2`` (d = camera-to-marker distance), across it
 ``sigma_bearing * d``; both are multiplied by a per-robot ``noise_scale``. A marker is measured only
-when it is within ``half_fov`` of the torso's heading, within ``max_range``, seen from the front of
+when it is within ``half_fov`` of the torso's heading, within its kind's ``max_range`` (the yellow
+marker is a small disc that the blob detector finds only within 1.5 m), seen from the front of
 the surface it is painted on, and no wall or the door leaf is in the way; a visible marker may still
 be missed with probability ``dropout`` (per robot; 0 by default).
 
@@ -13,7 +14,7 @@ Measurements are smoothed by an exponential filter (gain ``alpha`` per 8 Hz tick
 when a marker is re-acquired after a miss). The features derived from the estimate (torso distance
 and angle, hand-to-marker difference) are refreshed only when the 8 Hz clock ticks and the marker is
 measured; otherwise they hold their last value. Before a marker is first seen its features read
-``unseen_features``: far ahead, at distance ``max_range``.
+``unseen_features``: straight ahead at ``unseen_distance``.
 """
 from __future__ import annotations
 
@@ -35,7 +36,8 @@ class PerceptionParams:
 
     rate_hz: float = 8.0
     half_fov: float = math.radians(40.0)
-    max_range: float = 7.0
+    max_range: tuple[float, float, float] = (7.0, 7.0, 1.5)  # per kind; the yellow disc is small
+    unseen_distance: float = 4.0  # a never-seen marker reads as this far straight ahead
     sigma_range0: float = 0.005  # m
     sigma_range_k: float = 0.004  # 1/m: range std grows with distance squared
     sigma_bearing: float = 0.004  # rad
@@ -66,7 +68,7 @@ def visible(
     cam = pose[:, None, None, :2].expand(-1, markers.shape[1], occluders.shape[1], -1)
     tgt = markers[:, :, None, :2].expand_as(cam)
     blocked = segments_block(cam, tgt, occluders[:, None]).any(-1)
-    return (bearing.abs() <= p.half_fov) & (dist <= p.max_range) & facing & ~blocked
+    return (bearing.abs() <= p.half_fov) & (dist <= dist.new_tensor(p.max_range)) & facing & ~blocked
 
 
 def measure(rel: torch.Tensor, eps: torch.Tensor, noise_scale: torch.Tensor, p: PerceptionParams, camera_height: float) -> torch.Tensor:
@@ -95,8 +97,8 @@ def features(est: torch.Tensor, hand: torch.Tensor) -> tuple[torch.Tensor, torch
 
 
 def unseen_features(batch: int, p: PerceptionParams, hand_home: tuple[float, float, float], device=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Features of a never-seen marker: straight ahead at max_range, at the home hand's height."""
-    est = torch.tensor([p.max_range, 0.0, hand_home[2]], device=device).expand(batch, K, 3)
+    """Features of a never-seen marker: straight ahead at unseen_distance, at the home hand's height."""
+    est = torch.tensor([p.unseen_distance, 0.0, hand_home[2]], device=device).expand(batch, K, 3)
     return features(est, torch.tensor(hand_home, device=device).expand(batch, 3))
 
 

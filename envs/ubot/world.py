@@ -5,7 +5,7 @@ Layout (x east, y north, z up; the robot starts at the west end facing east)::
         y=0.8 +-------------------------+door hinge (4, 0.8)---+ junction top wall
               | corridor 1              |                      |  back wall x = 6:
   start wall  |  robot ->               |door (closed: x = 4)  |  orange (6, 0.5)
-              |                         |                      |  yellow (6, -0.68)
+              |                         |                      |  yellow (6, -1.12)
        y=-0.8 +-------------------------+ (4, -0.8)            |
                                         |   new corridor       |
                                         |   x in [4, 6]        |
@@ -18,7 +18,7 @@ top wall). The panel is a button on the end wall of the new corridor, facing +y.
 Markers (3-D points, each with the unit normal of the face it is painted on): purple on the door
 (the leaf's centroid, moving with it) and on the panel; orange at the beginning of the back wall;
 yellow in the middle of the back wall (the stretch of the x = 6 wall that faces the doorway,
-y in [-2.2, 0.8]).
+y in [-3.0, 0.8]).
 """
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ class World:
     press_max_depth: float = 0.2  # deeper than this the hand is not on the button's face
     marker_z: float = 1.0
     orange_xy: tuple[float, float] = (6.0, 0.5)
-    yellow_xy: tuple[float, float] = (6.0, -0.68)
+    yellow_xy: tuple[float, float] = (6.0, -1.12)
 
     @property
     def hinge(self) -> tuple[float, float]:
