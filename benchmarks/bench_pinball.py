@@ -92,3 +92,164 @@ class ScalarPinBall:
         if out:
             vx = vy = 0.0
         return (x, y, vx, vy), (-1.0 if action == 4 else -5.0), False
+
+
+def _median_time(fn, repeats: int) -> float:
+    import statistics
+    import time
+
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_batched(sizes, steps: int, repeats: int) -> list[tuple[int, float, float]]:
+    """``(B, env ball-actions/s, raw physics ball-actions/s)`` on pinball_hard_multi, random actions."""
+    import torch
+    from torchrl.envs.utils import step_mdp
+
+    from envs.pinball import PinBallEnv, pinball_step
+
+    rows = []
+    for b in sizes:
+        env = PinBallEnv("pinball_hard_multi", batch_size=(b,), seed=0)
+        gen = torch.Generator().manual_seed(0)
+        td = env.reset()
+        for _ in range(20):  # spread the balls out from the two starts
+            td = step_mdp(env.step(td.set("action", torch.randint(5, (b,), generator=gen))))
+        state = {"td": td}
+
+        def run_env():
+            td = state["td"]
+            for _ in range(steps):
+                td = step_mdp(env.step(td.set("action", torch.randint(5, (b,), generator=gen))))
+            state["td"] = td
+
+        def run_raw():
+            s = td["state"]
+            for _ in range(steps):
+                s, _, _ = pinball_step(env.geometry, s, torch.randint(5, (b,), generator=gen))
+
+        rows.append((b, b * steps / _median_time(run_env, repeats), b * steps / _median_time(run_raw, repeats)))
+    return rows
+
+
+def bench_scalar(steps: int, repeats: int) -> float:
+    """Actions per second of ``ScalarPinBall`` on pinball_hard_multi, random actions."""
+    import random
+
+    ref = ScalarPinBall("pinball_hard_multi")
+    rng = random.Random(0)
+
+    def run():
+        s = (*ref.layout.starts[0], 0.0, 0.0)
+        for _ in range(steps):
+            s, _, goal = ref.step(s, rng.randrange(5))
+
+    return steps / _median_time(run, repeats)
+
+
+def bench_unbatched_overhead(steps: int, repeats: int) -> tuple[float, float]:
+    """Seconds per action of unbatched ``env.step`` (+ step_mdp) and of the raw physics on the same actions."""
+    import torch
+    from torchrl.envs.utils import step_mdp
+
+    from envs.pinball import PinBallEnv, pinball_step
+
+    env = PinBallEnv("pinball_hard_multi", dtype=torch.float64, seed=0)
+    actions = torch.randint(5, (steps,), generator=torch.Generator().manual_seed(0))
+    start = env.reset()
+
+    def run_env():
+        td = start.clone()
+        for a in actions:
+            td = step_mdp(env.step(td.set("action", a)))
+
+    def run_raw():
+        s = start["state"].reshape(1, 4)
+        for a in actions:
+            s, _, _ = pinball_step(env.geometry, s, a.reshape(1))
+
+    return _median_time(run_env, repeats) / steps, _median_time(run_raw, repeats) / steps
+
+
+def bench_demonstrator(seeds) -> tuple[float, list[int]]:
+    """Median seconds per solution of ``demonstrate("pinball_hard_multi")`` (both starts), and lengths."""
+    import statistics
+    import time
+
+    from envs.pinball.demonstrator import demonstrate
+
+    per_solution, lengths = [], []
+    for seed in seeds:
+        t0 = time.perf_counter()
+        demos = demonstrate("pinball_hard_multi", n_per_start=1, seed=seed)
+        per_solution.append((time.perf_counter() - t0) / len(demos))
+        lengths += [len(t) for t in demos.trajectories]
+    return statistics.median(per_solution), lengths
+
+
+def _write_results(text: str) -> None:
+    """Replace this benchmark's own "## PinBall" section of RESULTS.md, or append it."""
+    path = Path(__file__).with_name("RESULTS.md")
+    old = path.read_text() if path.exists() else "# Benchmark results\n"
+    start = old.find("\n## PinBall\n")
+    if start >= 0:
+        nxt = old.find("\n## ", start + 1)
+        old = old[:start] + (old[nxt:] if nxt >= 0 else "\n")
+    path.write_text(old.rstrip("\n") + "\n\n" + text)
+
+
+def main(argv=None) -> None:
+    import argparse
+    import datetime
+    import os
+    import platform
+    import subprocess
+
+    import torch
+
+    parser = argparse.ArgumentParser(description="PinBall speed benchmark")
+    parser.add_argument("--quick", action="store_true", help="smaller sizes, fewer repeats, one demonstrator seed")
+    parser.add_argument("--no-write", action="store_true", help="do not update RESULTS.md")
+    args = parser.parse_args(argv)
+    repeats = 3
+    sizes = [1, 16, 256, 4096] if args.quick else [1, 4, 16, 64, 256, 1024, 4096]
+    rows = bench_batched(sizes, steps=10 if args.quick else 20, repeats=repeats)
+    scalar = bench_scalar(100 if args.quick else 300, repeats)
+    env_s, raw_s = bench_unbatched_overhead(100 if args.quick else 300, repeats)
+    demo_s, lengths = bench_demonstrator([0] if args.quick else [0, 1, 2])
+
+    best = max(rows, key=lambda r: r[1])
+    lines = [
+        "## PinBall",
+        "",
+        f"`OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_pinball.py{' --quick' if args.quick else ''}`, "
+        f"{datetime.date.today().isoformat()}; `{platform.uname().system} {platform.uname().release} "
+        f"{platform.uname().machine}`, nproc {os.cpu_count()}, torch {torch.__version__}, "
+        f"torch threads {torch.get_num_threads()}. Medians of {repeats} repeats; layout pinball_hard_multi, random actions.",
+        "",
+        "| B | env.step ball-actions/s | raw physics ball-actions/s |",
+        "|---:|---:|---:|",
+        *[f"| {b} | {e:,.0f} | {r:,.0f} |" for b, e, r in rows],
+        "",
+        f"- scalar reference (`ScalarPinBall`, one ball, Python floats): {scalar:,.0f} actions/s; "
+        f"best batched env ({best[0]} balls) / scalar = {best[1] / scalar:,.0f}x",
+        f"- unbatched TorchRL step: env.step + step_mdp {env_s * 1e6:,.0f} us/action, raw physics {raw_s * 1e6:,.0f} us/action "
+        f"(overhead {(env_s - raw_s) * 1e6:,.0f} us)",
+        f"- demonstrator (CEM MPC, both starts planned in one batch): {demo_s:.1f} s per solution (median over seeds), "
+        f"lengths {lengths} actions",
+        "",
+    ]
+    text = "\n".join(lines)
+    uname = subprocess.run(["uname", "-a"], capture_output=True, text=True).stdout.strip()
+    print(text + f"\nuname -a: {uname}")
+    if not args.no_write:
+        _write_results(text.replace("\n\n| B", f"\n\n`uname -a`: `{uname}`\n\n| B", 1))
+
+
+if __name__ == "__main__":
+    main()

@@ -4,9 +4,10 @@ State ``[N, 4]`` = ``(x, y, xdot, ydot)``; one action is 20 sub-steps. All balls
 edges are handled in one set of tensor ops per sub-step; the only Python loop is the sub-step loop.
 
 Broad phase (exact, a speed-up only): within one action the speed ``s = |v|`` is fixed (reflections
-and ``-v`` keep it), so the ball centre stays within ``r * s`` of where the action began. Only the
-(ball, polygon) pairs whose bounding boxes can meet within that reach are tested in the sub-steps;
-every other pair fails the per-sub-step bounding-box test anyway.
+and ``-v`` keep it), so the ball centre stays within ``r * s`` of where the action began. Once per
+action, the padded ``[P, Emax]`` edge table is cut down to the (ball, edge) pairs that can come
+within ``r`` in that reach; the sub-steps test only those (and still apply every test of the
+reference, bounding box included).
 """
 
 from __future__ import annotations
@@ -77,6 +78,32 @@ class Geometry:
         self.target_r2 = layout.target_radius * layout.target_radius
 
 
+def _candidates(geom: Geometry, x, y, vx, vy, active):
+    """Broad phase for one action: the edges a ball may touch during its 20 sub-steps.
+
+    A ball whose start centre is farther than ``r * (1 + |v|)`` from an edge cannot come within
+    ``r`` of it in this action. Returns, for ``C`` candidate edges grouped into ``G`` (ball,
+    polygon) pairs: ``ball [G]``, ``group [C]`` (its pair), ``edges [7, C]``, ``box [4, C]``.
+    """
+    r = geom.r
+    minx, maxx, miny, maxy = geom.box
+    reach = r * (1.0 + torch.sqrt(vx * vx + vy * vy)) + 1e-9
+    xc, yc, rc = x.unsqueeze(-1), y.unsqueeze(-1), reach.unsqueeze(-1)
+    near = (xc - rc <= maxx) & (xc + rc >= minx) & (yc - rc <= maxy) & (yc + rc >= miny)
+    bi, pi = (near & active.unsqueeze(-1)).nonzero(as_tuple=True)
+    edges = geom.edges.index_select(1, pi)
+    p1x, p1y, dx, dy, dd = edges[:5]
+    cx, cy = x.index_select(0, bi).unsqueeze(-1), y.index_select(0, bi).unsqueeze(-1)
+    t = (((cx - p1x) * dx + (cy - p1y) * dy) / dd).clamp(0.0, 1.0)
+    ux, uy = p1x + t * dx - cx, p1y + t * dy - cy
+    rk = reach.index_select(0, bi).unsqueeze(-1)
+    close = (ux * ux + uy * uy <= rk * rk) & geom.edge_mask.index_select(0, pi)
+    pair, slot = close.nonzero(as_tuple=True)
+    used, group = torch.unique_consecutive(pair, return_inverse=True)
+    flat = edges.reshape(7, -1).index_select(1, pair * close.shape[1] + slot)
+    return bi.index_select(0, used), group, flat, geom.box.index_select(1, pi.index_select(0, pair))
+
+
 def pinball_step(
     geom: Geometry, state: torch.Tensor, action: torch.Tensor, active: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -95,50 +122,43 @@ def pinball_step(
     if active is None:
         active = torch.ones(n, dtype=torch.bool, device=state.device)
     x, y, vx, vy = state.unbind(-1)
-    vx = torch.where(active, (vx + geom.impulse[0][action]).clamp(-1.0, 1.0), vx)
-    vy = torch.where(active, (vy + geom.impulse[1][action]).clamp(-1.0, 1.0), vy)
+    ix, iy = geom.impulse.index_select(1, action)
+    vx = torch.where(active, (vx + ix).clamp(-1.0, 1.0), vx)
+    vy = torch.where(active, (vy + iy).clamp(-1.0, 1.0), vy)
 
-    minx, maxx, miny, maxy = geom.box
-    reach = (r * (1.0 + torch.sqrt(vx * vx + vy * vy)) + 1e-9).unsqueeze(-1)
-    xc, yc = x.unsqueeze(-1), y.unsqueeze(-1)
-    near = (xc - reach <= maxx) & (xc + reach >= minx) & (yc - reach <= maxy) & (yc + reach >= miny)
-    bi, pi = (near & active.unsqueeze(-1)).nonzero(as_tuple=True)
-    p1x, p1y, dx, dy, dd, ex, ey = geom.edges[:, pi]
-    emask = geom.edge_mask[pi]
-    bminx, bmaxx, bminy, bmaxy = geom.box[:, pi]
-
+    gball, group, (p1x, p1y, dx, dy, dd, ex, ey), (bminx, bmaxx, bminy, bmaxy) = _candidates(geom, x, y, vx, vy, active)
+    n_groups, eball = gball.numel(), gball.index_select(0, group)
     moving = active.clone()
     goal = torch.zeros_like(active)
     tx, ty = geom.target
     for j in range(SUBSTEPS):
         x = torch.where(moving, x + vx * r / 20, x)
         y = torch.where(moving, y + vy * r / 20, y)
-        if bi.numel():
-            cx, cy, cvx, cvy = x[bi], y[bi], vx[bi], vy[bi]
-            inbox = (cx - r <= bmaxx) & (cx + r >= bminx) & (cy - r <= bmaxy) & (cy + r >= bminy) & moving[bi]
-            cxe, cye = cx.unsqueeze(-1), cy.unsqueeze(-1)
-            t = (((cxe - p1x) * dx + (cye - p1y) * dy) / dd).clamp(0.0, 1.0)
-            ux = p1x + t * dx - cxe
-            uy = p1y + t * dy - cye
+        if n_groups:
+            # narrow phase on candidate edges: bounding box, closest point, contact, moving toward
+            cx, cy, cvx, cvy = (v.index_select(0, eball) for v in (x, y, vx, vy))
+            inbox = (cx - r <= bmaxx) & (cx + r >= bminx) & (cy - r <= bmaxy) & (cy + r >= bminy) & moving.index_select(0, eball)
+            t = (((cx - p1x) * dx + (cy - p1y) * dy) / dd).clamp(0.0, 1.0)
+            ux = p1x + t * dx - cx
+            uy = p1y + t * dy - cy
             uu = ux * ux + uy * uy
-            cvxe, cvye = cvx.unsqueeze(-1), cvy.unsqueeze(-1)
-            dot = ux * cvxe + uy * cvye
-            vv = (cvx * cvx + cvy * cvy).unsqueeze(-1)
-            toward = (dot >= 0) | (dot * dot <= KAPPA2 * uu * vv)
-            hit = (uu <= r * r) & toward & emask & inbox.unsqueeze(-1)
-            n_edges = hit.sum(-1)
-            poly_hit = n_edges > 0
-            # one edge: mirror reflection on its unit direction e; two or more (a corner): -v
-            sex = torch.where(hit, ex, 0.0).sum(-1)
-            sey = torch.where(hit, ey, 0.0).sum(-1)
-            ve2 = 2 * (cvx * sex + cvy * sey)
-            corner = n_edges >= 2
-            effx = torch.where(poly_hit, torch.where(corner, -cvx, ve2 * sex - cvx), 0.0)
-            effy = torch.where(poly_hit, torch.where(corner, -cvy, ve2 * sey - cvy), 0.0)
-            n_poly = torch.zeros(n, dtype=torch.int64, device=x.device).index_add_(0, bi, poly_hit.long())
+            dot = ux * cvx + uy * cvy
+            toward = (dot >= 0) | (dot * dot <= KAPPA2 * uu * (cvx * cvx + cvy * cvy))
+            hit = (uu <= r * r) & toward & inbox
+            # per (ball, polygon): one edge -> mirror reflection on its unit direction e; a corner -> -v
+            n_edges = torch.zeros(n_groups, dtype=torch.int64, device=x.device).index_add_(0, group, hit.long())
+            sex = x.new_zeros(n_groups).index_add_(0, group, torch.where(hit, ex, 0.0))
+            sey = x.new_zeros(n_groups).index_add_(0, group, torch.where(hit, ey, 0.0))
+            gvx, gvy = vx.index_select(0, gball), vy.index_select(0, gball)
+            ve2 = 2 * (gvx * sex + gvy * sey)
+            poly_hit, corner = n_edges > 0, n_edges >= 2
+            effx = torch.where(poly_hit, torch.where(corner, -gvx, ve2 * sex - gvx), 0.0)
+            effy = torch.where(poly_hit, torch.where(corner, -gvy, ve2 * sey - gvy), 0.0)
+            # per ball: one polygon -> its effect; more than one -> -v
+            n_poly = torch.zeros(n, dtype=torch.int64, device=x.device).index_add_(0, gball, poly_hit.long())
             single, multi = n_poly == 1, n_poly > 1
-            vx = torch.where(single, x.new_zeros(n).index_add_(0, bi, effx), torch.where(multi, -vx, vx))
-            vy = torch.where(single, y.new_zeros(n).index_add_(0, bi, effy), torch.where(multi, -vy, vy))
+            vx = torch.where(single, x.new_zeros(n).index_add_(0, gball, effx), torch.where(multi, -vx, vx))
+            vy = torch.where(single, y.new_zeros(n).index_add_(0, gball, effy), torch.where(multi, -vy, vy))
             if j == SUBSTEPS - 1:
                 x = torch.where(single, x + vx * r / 20, x)
                 y = torch.where(single, y + vy * r / 20, y)
