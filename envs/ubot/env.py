@@ -202,7 +202,8 @@ class UBotEnv(EnvBase):
         self._hand = torch.where(m1, home, self._hand)
         self._door = torch.where(mask, torch.zeros_like(self._door), self._door)
         self._unlatched &= ~mask
-        self._door_depth = torch.where(mask, torch.full_like(self._door_depth, -1.0), self._door_depth)
+        depth, _, _ = self.world.door_contact(self._door, hand_to_world(self._pose, self._hand))
+        self._door_depth = torch.where(mask, depth, self._door_depth)
         self._pressed &= ~mask
         self._step_count = torch.where(mask, zero_t, self._step_count)
         self._motor = torch.where(mask, zero_t, self._motor)
