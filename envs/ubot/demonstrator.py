@@ -10,7 +10,7 @@ Skills (label, abstraction, motor)::
     5 f endpoint-purple  hand  press the panel (hand to 6 cm past the panel marker)
 
 Each controller computes its action from its own abstraction's columns of "observation" only
-(plus that marker's visibility flag, which gates steering). Switches happen when the current
+(a marker out of view is steered by where it was last seen: the held features). Switches happen when the current
 skill's stopping condition holds: a: door within reach; b: the door has swung wide open (the
 operator sees it; read from "door_angle") and the orange marker is in view; c: close enough to the orange marker; d: the panel
 comes into view; e: panel within reach; f: the episode ends at the press.
@@ -105,15 +105,14 @@ class Operator:
 
     def _controllers(self, obs: torch.Tensor) -> torch.Tensor:
         """Actions of all six controllers for every robot, [N, 6, 5]; each reads only its own columns."""
-        d_p, th_p, th_o, th_y = obs[:, 0], obs[:, 1], obs[:, 3], obs[:, 5]
-        vis_p, vis_o = obs[:, 16] > 0.5, obs[:, 17] > 0.5
-        zero = torch.zeros_like(d_p)
-        steer_p = torch.where(vis_p, self.steer * th_p, zero)
+        th_p, th_o = obs[:, 1], obs[:, 3]
+        zero = torch.zeros_like(th_p)
+        steer_p = self.steer * th_p
         return torch.stack(
             (
                 self._base(self.speed["a"], steer_p),
                 self._reach(obs[:, 6:9], self.p.push_b, self.hand_speed["b"]),
-                self._base(self.speed["c"], torch.where(vis_o, self.steer * (th_o - self.bearing_c), zero)),
+                self._base(self.speed["c"], self.steer * (th_o - self.bearing_c)),
                 self._base(zero, -self.speed["d"]),
                 self._base(self.speed["e"], steer_p),
                 self._reach(obs[:, 6:9], self.p.push_f, self.hand_speed["f"]),
