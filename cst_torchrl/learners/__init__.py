@@ -1,0 +1,5 @@
+"""Learners: batched linear Q-learning/Sarsa, initiation classifiers, ridge regression."""
+
+from .linear_q import LinearQ, discounted_sum, epsilon_greedy
+
+__all__ = ["LinearQ", "discounted_sum", "epsilon_greedy"]

@@ -1,0 +1,360 @@
+"""Batched linear action-value functions: Sarsa, Q-learning and their SMDP forms.
+
+One :class:`LinearQ` holds the weights of ``R`` independent learning runs (seeds) times ``O``
+options (``O = 1`` for a single flat learner) times ``A`` actions over ``m`` features, in ONE
+tensor ``weight [R, O, A, m]``::
+
+    Q_{r,o}(s, a) = weight[r, o, a] . phi(s)
+
+Evaluation never gathers a per-transition ``[B, A, m]`` weight matrix in the common layouts: it
+multiplies the features by all options' weights at once and gathers the wanted option's ``A``
+values afterwards (TORCHRL.md: about 12 times faster at B = 1024, m = 256).
+
+TD updates (all batched over ``B`` transitions, each with its own run and option)::
+
+    target = G + gamma^k * (1 - terminal) * bootstrap
+    delta  = target - Q_{r,o}(s, a)
+    weight[r, o, a] += alpha * step_scales * delta * phi(s)
+
+with ``k`` the duration of the (possibly temporally extended) action, ``G`` its accumulated
+discounted reward ``sum_{i<k} gamma^i r_i`` (see :func:`discounted_sum`), and ``bootstrap`` either
+``Q(s', a')`` (Sarsa, on-policy) or ``max_{a'} Q(s', a')`` (Q-learning), both under the same run
+and, by default, the same option. ``k = 1`` gives the one-step rules.
+
+Semantics of a batch (documented choice, tested): every ``delta`` of a batch is computed from the
+weights *before* the batch (targets and predictions alike), and the increments are summed with
+``index_add_`` -- a minibatch step with the sum of the per-transition semi-gradients at step size
+``alpha`` each. Transitions whose update rows ``(r, o, a)`` differ and whose bootstraps read no row
+that the batch writes therefore give exactly what a sequential loop of single updates gives; two
+transitions on the same row add both of their increments (each computed from the old weights).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["LinearQ", "epsilon_greedy", "discounted_sum"]
+
+
+def _argmax_random_ties(q: Tensor, generator: Optional[torch.Generator], mask: Optional[Tensor] = None) -> Tensor:
+    """Greedy action of ``q [B, A]`` with ties broken uniformly at random: ``[B]`` long.
+
+    ``mask [B, A]`` (bool) restricts the choice to the allowed actions (each row needs one)."""
+    if mask is not None:
+        q = q.masked_fill(~mask, float("-inf"))
+    best = q.max(dim=-1, keepdim=True).values
+    is_best = q == best
+    u = torch.rand(q.shape, generator=generator, dtype=torch.float32, device=q.device)
+    return torch.where(is_best, u, torch.full_like(u, -1.0)).argmax(dim=-1)
+
+
+def epsilon_greedy(
+    q: Tensor,
+    epsilon: float,
+    generator: Optional[torch.Generator] = None,
+    mask: Optional[Tensor] = None,
+) -> Tensor:
+    """Epsilon-greedy choice from action values ``q [B, A]``: ``[B]`` long.
+
+    With probability ``epsilon`` an action uniform over the allowed ones, otherwise a greedy one
+    (ties uniform at random). ``mask [B, A]`` bool marks the allowed actions (e.g. the options whose
+    initiation set holds); every row must allow at least one. All draws use ``generator`` (which
+    must live on ``q``'s device).
+    """
+    B, A = q.shape
+    greedy = _argmax_random_ties(q, generator, mask)
+    u = torch.rand((B, A), generator=generator, dtype=torch.float32, device=q.device)
+    if mask is not None:
+        u = torch.where(mask, u, torch.full_like(u, -1.0))
+    explore_action = u.argmax(dim=-1)  # uniform over allowed actions
+    explore = torch.rand((B,), generator=generator, dtype=torch.float32, device=q.device) < epsilon
+    return torch.where(explore, explore_action, greedy)
+
+
+def discounted_sum(rewards: Tensor, gamma: float, lengths: Optional[Tensor] = None) -> Tensor:
+    """SMDP reward ``sum_{i<k} gamma^i r_i`` of ``rewards [..., K]`` (the first ``lengths [...]``
+    entries of each row; all ``K`` when ``None``): ``[...]``."""
+    K = rewards.shape[-1]
+    disc = gamma ** torch.arange(K, dtype=rewards.dtype, device=rewards.device)
+    if lengths is not None:
+        keep = torch.arange(K, device=rewards.device) < lengths.unsqueeze(-1)
+        rewards = torch.where(keep, rewards, torch.zeros_like(rewards))
+    return (rewards * disc).sum(-1)
+
+
+class LinearQ(nn.Module):
+    """``R`` runs x ``O`` options of linear Q-functions over ``m`` features and ``A`` actions.
+
+    Args:
+        num_runs: ``R``, independent learning runs (seeds) sharing nothing but this tensor.
+        num_options: ``O``; per-option learners of all options of all runs live in one tensor.
+        num_actions: ``A``.
+        num_features: ``m``.
+        alpha: base step size (paper: 0.0005).
+        step_scales: ``[m]`` per-feature scale of ``alpha`` (Fourier: ``1/||c||``, 1 for ``c = 0``;
+            see ``FourierBasis.step_scales``); ``None``: all ones.
+        gamma: discount (paper: 1).
+        epsilon: exploration rate of :meth:`act` (paper: 0.01).
+        dense_limit: flat evaluation (arbitrary ``(run, option)`` per row) multiplies by all
+            ``R * O`` weight blocks and gathers when ``R * O <= dense_limit``; above it, it
+            gathers the ``[B, A, m]`` weights instead (measured on one CPU core at B = 1024, m = 256:
+            dense 0.19 ms vs gather 1.8 ms at R*O = 4, equal near R*O = 64; the structured layout
+            ``[R, E, m]`` is fastest throughout).
+        dtype, device: of the weights (float32 default).
+
+    Buffers: ``weight [R, O, A, m]``, ``step_scales [m]`` (move with ``.to(device)``, saved in
+    ``state_dict``).
+    """
+
+    weight: Tensor
+    step_scales: Tensor
+
+    def __init__(
+        self,
+        num_runs: int,
+        num_actions: int,
+        num_features: int,
+        num_options: int = 1,
+        *,
+        alpha: float = 0.0005,
+        step_scales: Optional[Tensor] = None,
+        gamma: float = 1.0,
+        epsilon: float = 0.01,
+        dense_limit: int = 48,
+        dtype: torch.dtype = torch.float32,
+        device: Optional[torch.device | str] = None,
+    ):
+        super().__init__()
+        if min(num_runs, num_actions, num_features, num_options) < 1:
+            raise ValueError("LinearQ: num_runs, num_actions, num_features, num_options must be >= 1")
+        self.num_runs, self.num_options = int(num_runs), int(num_options)
+        self.num_actions, self.num_features = int(num_actions), int(num_features)
+        self.alpha, self.gamma, self.epsilon = float(alpha), float(gamma), float(epsilon)
+        self.dense_limit = int(dense_limit)
+        self.register_buffer(
+            "weight", torch.zeros(num_runs, num_options, num_actions, num_features, dtype=dtype, device=device)
+        )
+        if step_scales is None:
+            scales = torch.ones(num_features, dtype=dtype, device=device)
+        else:
+            scales = torch.as_tensor(step_scales).to(dtype=dtype, device=device)
+            if scales.shape != (num_features,):
+                raise ValueError(f"step_scales must have shape [{num_features}], got {tuple(scales.shape)}")
+        self.register_buffer("step_scales", scales)
+
+    @classmethod
+    def from_basis(cls, basis, num_runs: int, num_actions: int, num_options: int = 1, **kw) -> "LinearQ":
+        """A learner over ``basis`` features with its per-feature step scales."""
+        return cls(num_runs, num_actions, basis.num_features, num_options, step_scales=basis.step_scales(), **kw)
+
+    # ------------------------------------------------------------------ evaluation
+    def _index(self, phi: Tensor, run_idx: Optional[Tensor], option_idx: Optional[Tensor]):
+        """Normalise the two calling conventions to flat ``[B]`` indices (for updates)."""
+        if run_idx is None:
+            # structured: phi [R, E, m], option_idx [R, E] or None
+            if phi.dim() != 3 or phi.shape[0] != self.num_runs:
+                raise ValueError("without run_idx, phi must be [R, E, m] with R = num_runs")
+            R, E = phi.shape[:2]
+            run_idx = torch.arange(R, device=phi.device).repeat_interleave(E)
+            option_idx = None if option_idx is None else option_idx.reshape(-1)
+            phi = phi.reshape(R * E, -1)
+        if option_idx is None:
+            if self.num_options != 1:
+                raise ValueError("option_idx is required when num_options > 1")
+            option_idx = torch.zeros_like(run_idx)
+        return phi, run_idx.long(), option_idx.long()
+
+    def q_values(self, phi: Tensor, run_idx: Optional[Tensor] = None, option_idx: Optional[Tensor] = None) -> Tensor:
+        """Action values.
+
+        Two layouts:
+          * flat: ``phi [B, m]``, ``run_idx [B]``, ``option_idx [B]`` (``None`` when ``O = 1``)
+            -> ``[B, A]``;
+          * structured: ``phi [R, E, m]`` (``E`` envs per run), ``run_idx=None``,
+            ``option_idx [R, E]`` -> ``[R, E, A]``: one batched matmul over all options of each
+            run, then a gather.
+        """
+        W = self.weight
+        R, O, A, m = W.shape
+        phi = phi.to(W.dtype)
+        if run_idx is None:
+            if phi.dim() != 3 or phi.shape[0] != R:
+                raise ValueError("without run_idx, phi must be [R, E, m] with R = num_runs")
+            E = phi.shape[1]
+            allq = torch.bmm(phi, W.reshape(R, O * A, m).transpose(1, 2)).view(R, E, O, A)
+            if option_idx is None:
+                if O != 1:
+                    raise ValueError("option_idx is required when num_options > 1")
+                return allq[:, :, 0]
+            idx = option_idx.long().view(R, E, 1, 1).expand(R, E, 1, A)
+            return allq.gather(2, idx).squeeze(2)
+        phi, run_idx, option_idx = self._index(phi, run_idx, option_idx)
+        block = run_idx * O + option_idx  # [B]
+        if R * O <= self.dense_limit:
+            allq = (phi @ W.reshape(R * O * A, m).T).view(-1, R * O, A)
+            return allq.gather(1, block.view(-1, 1, 1).expand(-1, 1, A)).squeeze(1)
+        Wg = W.reshape(R * O, A, m)[block]  # [B, A, m]
+        return torch.einsum("bam,bm->ba", Wg, phi)
+
+    def all_q_values(self, phi: Tensor) -> Tensor:
+        """Every option's values for every run: ``phi [R, E, m]`` -> ``[R, E, O, A]``."""
+        R, O, A, m = self.weight.shape
+        E = phi.shape[1]
+        return torch.bmm(phi.to(self.weight.dtype), self.weight.reshape(R, O * A, m).transpose(1, 2)).view(R, E, O, A)
+
+    def forward(self, phi: Tensor, run_idx: Optional[Tensor] = None, option_idx: Optional[Tensor] = None) -> Tensor:
+        return self.q_values(phi, run_idx, option_idx)
+
+    # ------------------------------------------------------------------ acting
+    def act(
+        self,
+        phi: Tensor,
+        run_idx: Optional[Tensor] = None,
+        option_idx: Optional[Tensor] = None,
+        *,
+        generator: Optional[torch.Generator] = None,
+        epsilon: Optional[float] = None,
+        mask: Optional[Tensor] = None,
+    ) -> Tensor:
+        """Epsilon-greedy actions (``epsilon`` default: the learner's): ``[B]`` (flat) or ``[R, E]``
+        (structured); ``mask`` of shape ``[..., A]`` marks allowed actions."""
+        q = self.q_values(phi, run_idx, option_idx)
+        lead = q.shape[:-1]
+        flat_mask = None if mask is None else mask.reshape(-1, self.num_actions)
+        a = epsilon_greedy(q.reshape(-1, self.num_actions), self.epsilon if epsilon is None else epsilon,
+                           generator, flat_mask)
+        return a.view(lead)
+
+    # ------------------------------------------------------------------ learning
+    @torch.no_grad()
+    def td_update(
+        self,
+        phi: Tensor,
+        action: Tensor,
+        target: Tensor,
+        run_idx: Optional[Tensor] = None,
+        option_idx: Optional[Tensor] = None,
+        alpha: Optional[float] = None,
+    ) -> Tensor:
+        """Move ``Q(s, a)`` toward ``target`` for a batch: ``weight[r, o, a] += alpha * scales *
+        (target - Q) * phi``. Increments of one batch are summed (see module docstring).
+
+        Shapes: flat ``phi [B, m]``, ``action, target, run_idx, option_idx [B]``; or structured
+        ``phi [R, E, m]`` with ``action, target, option_idx [R, E]``. Returns ``delta`` (same
+        shape as ``target``), computed from the weights before the update.
+        """
+        shape = target.shape
+        q = self.q_values(phi, run_idx, option_idx)
+        q_sa = q.reshape(-1, self.num_actions).gather(1, action.reshape(-1, 1).long()).squeeze(1)
+        delta = target.reshape(-1).to(q_sa.dtype) - q_sa
+        phi_f, run_f, opt_f = self._index(phi, run_idx, option_idx)
+        R, O, A, m = self.weight.shape
+        rows = (run_f * O + opt_f) * A + action.reshape(-1).long()
+        step = (self.alpha if alpha is None else float(alpha)) * delta
+        inc = step.unsqueeze(1) * phi_f.to(self.weight.dtype) * self.step_scales
+        self.weight.view(R * O * A, m).index_add_(0, rows, inc)
+        return delta.view(shape)
+
+    def _discount(self, like: Tensor, duration: Optional[Tensor], terminal: Optional[Tensor]) -> Tensor:
+        if duration is None:
+            disc = torch.full_like(like, self.gamma)
+        else:
+            disc = self.gamma ** duration.to(like.dtype)
+        if terminal is not None:
+            disc = torch.where(terminal.reshape(like.shape).bool(), torch.zeros_like(disc), disc)
+        return disc
+
+    @torch.no_grad()
+    def sarsa_update(
+        self,
+        phi: Tensor,
+        action: Tensor,
+        reward: Tensor,
+        next_phi: Tensor,
+        next_action: Tensor,
+        terminal: Optional[Tensor] = None,
+        run_idx: Optional[Tensor] = None,
+        option_idx: Optional[Tensor] = None,
+        *,
+        duration: Optional[Tensor] = None,
+        next_option_idx: Optional[Tensor] = None,
+        alpha: Optional[float] = None,
+    ) -> Tensor:
+        """(SMDP) Sarsa: ``target = reward + gamma^k (1 - terminal) Q(s', a')``.
+
+        ``reward`` is the accumulated discounted reward of the ``duration`` (``k``, default 1)
+        steps; ``terminal`` (bool, default all False) drops the bootstrap. ``next_option_idx``
+        defaults to ``option_idx``. Shapes as in :meth:`td_update`; returns ``delta``.
+        """
+        reward = reward.to(self.weight.dtype)
+        nxt_opt = option_idx if next_option_idx is None else next_option_idx
+        q_next = self.q_values(next_phi, run_idx, nxt_opt)
+        boot = q_next.gather(-1, next_action.long().unsqueeze(-1)).squeeze(-1)
+        boot = torch.where(torch.isfinite(boot), boot, torch.zeros_like(boot))
+        target = reward + self._discount(reward, duration, terminal) * boot
+        return self.td_update(phi, action, target, run_idx, option_idx, alpha)
+
+    @torch.no_grad()
+    def q_learning_update(
+        self,
+        phi: Tensor,
+        action: Tensor,
+        reward: Tensor,
+        next_phi: Tensor,
+        terminal: Optional[Tensor] = None,
+        run_idx: Optional[Tensor] = None,
+        option_idx: Optional[Tensor] = None,
+        *,
+        duration: Optional[Tensor] = None,
+        next_option_idx: Optional[Tensor] = None,
+        next_mask: Optional[Tensor] = None,
+        alpha: Optional[float] = None,
+    ) -> Tensor:
+        """(SMDP) Q-learning: ``target = reward + gamma^k (1 - terminal) max_{a' in mask} Q(s', a')``.
+
+        ``next_mask [..., A]`` (bool) restricts the max to the actions available at ``s'``.
+        Other arguments as in :meth:`sarsa_update`; returns ``delta``.
+        """
+        reward = reward.to(self.weight.dtype)
+        nxt_opt = option_idx if next_option_idx is None else next_option_idx
+        q_next = self.q_values(next_phi, run_idx, nxt_opt)
+        if next_mask is not None:
+            q_next = q_next.masked_fill(~next_mask.reshape(q_next.shape).bool(), float("-inf"))
+        boot = q_next.max(dim=-1).values
+        boot = torch.where(torch.isfinite(boot), boot, torch.zeros_like(boot))
+        target = reward + self._discount(reward, duration, terminal) * boot
+        return self.td_update(phi, action, target, run_idx, option_idx, alpha)
+
+    # ------------------------------------------------------------------ initialisation
+    @torch.no_grad()
+    def set_weights(self, weights: Tensor, run_idx: Tensor | int, option_idx: Tensor | int = 0) -> None:
+        """Overwrite the weights of ``(run, option)`` pairs: ``weights [P, A, m]`` (or ``[A, m]``
+        broadcast) for indices ``[P]`` (or ints). E.g. from a least-squares fit."""
+        run = torch.as_tensor(run_idx, device=self.weight.device).long().reshape(-1)
+        opt = torch.as_tensor(option_idx, device=self.weight.device).long().reshape(-1)
+        run, opt = torch.broadcast_tensors(run, opt)
+        w = weights.to(self.weight).expand(run.shape[0], self.num_actions, self.num_features)
+        self.weight[run, opt] = w
+
+    @torch.no_grad()
+    def init_from_value(self, value_weights: Tensor, run_idx: Tensor | int, option_idx: Tensor | int = 0) -> None:
+        """Least-squares initialisation: set ``Q(s, a) = V(s) = value_weights . phi(s)`` for every
+        action (``value_weights [P, m]`` or ``[m]``, e.g. ``SufficientStats.weights`` of the
+        option's segments under this learner's basis)."""
+        v = value_weights.to(self.weight)
+        v = v.reshape(-1, 1, self.num_features).expand(-1, self.num_actions, self.num_features)
+        self.set_weights(v, run_idx, option_idx)
+
+    @torch.no_grad()
+    def reset(self, run_idx: Tensor | int, option_idx: Tensor | int = 0, value: float = 0.0) -> None:
+        """Reset ``(run, option)`` pairs to constant weights (e.g. when a new option takes a slot)."""
+        w = torch.full((1, self.num_actions, self.num_features), float(value), dtype=self.weight.dtype,
+                       device=self.weight.device)
+        self.set_weights(w, run_idx, option_idx)
+
+    def extra_repr(self) -> str:
+        R, O, A, m = self.weight.shape
+        return f"R={R}, O={O}, A={A}, m={m}, alpha={self.alpha}, gamma={self.gamma}, epsilon={self.epsilon}"
