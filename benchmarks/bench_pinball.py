@@ -137,6 +137,28 @@ def bench_batched(sizes, steps: int, repeats: int) -> list[tuple[int, float, flo
     return rows
 
 
+def profile_top_ops(b: int = 4096, steps: int = 5, top: int = 4) -> str:
+    """Where the time of ``pinball_step`` goes at batch ``b``: the top ops by self CPU time."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    from envs.pinball import PinBallEnv, pinball_step
+
+    env = PinBallEnv("pinball_hard_multi", batch_size=(b,), seed=0)
+    gen = torch.Generator().manual_seed(0)
+    s = env.reset()["state"]
+    for _ in range(20):
+        s, _, _ = pinball_step(env.geometry, s, torch.randint(5, (b,), generator=gen))
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(steps):
+            s, _, _ = pinball_step(env.geometry, s, torch.randint(5, (b,), generator=gen))
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events)
+    calls = sum(e.count for e in events) / steps
+    shares = ", ".join(f"{e.key} {100 * e.self_cpu_time_total / total:.0f}%" for e in events[:top])
+    return f"{calls:.0f} profiler op events per action ({calls / 20:.0f} per sub-step), {total / steps / 1e3:.1f} ms per action; {shares}"
+
+
 def bench_scalar(steps: int, repeats: int) -> float:
     """Actions per second of ``ScalarPinBall`` on pinball_hard_multi, random actions."""
     import random
@@ -222,6 +244,7 @@ def main(argv=None) -> None:
     scalar = bench_scalar(100 if args.quick else 300, repeats)
     env_s, raw_s = bench_unbatched_overhead(100 if args.quick else 300, repeats)
     demo_s, lengths = bench_demonstrator([0] if args.quick else [0, 1, 2])
+    prof = profile_top_ops()
 
     best = max(rows, key=lambda r: r[1])
     lines = [
@@ -240,6 +263,7 @@ def main(argv=None) -> None:
         f"best batched env ({best[0]} balls) / scalar = {best[1] / scalar:,.0f}x",
         f"- unbatched TorchRL step: env.step + step_mdp {env_s * 1e6:,.0f} us/action, raw physics {raw_s * 1e6:,.0f} us/action "
         f"(overhead {(env_s - raw_s) * 1e6:,.0f} us)",
+        f"- profile of the raw physics at B=4096 (torch.profiler): {prof}",
         f"- demonstrator (CEM MPC, both starts planned in one batch): {demo_s:.1f} s per solution (median over seeds), "
         f"lengths {lengths} actions",
         "",

@@ -117,3 +117,13 @@ def test_gymnasium_ids():
     env.reset(seed=0)
     assert env.step(4)[3] is False and env.step(4)[3] is True
     assert env.render().shape == (400, 400, 3)
+
+
+def test_step_from_bare_state_and_action():
+    env = PinBallEnv(batch_size=(3,), dtype=F64)
+    state = torch.tensor([[0.3, 0.95, 0.5, 0.1], [0.055, 0.95, 0, 0], [0.5, 0.3, -1, 1]], dtype=F64)
+    action = torch.tensor([0, 3, 4])
+    nxt = env.step(TensorDict(state=state, action=action, batch_size=(3,)))["next"]
+    expected, _, reward = pinball.pinball_step(env.geometry, state, action)
+    assert torch.equal(nxt["state"], expected) and torch.equal(nxt["reward"][:, 0], reward)
+    assert (nxt["step_count"] == 1).all()

@@ -8,7 +8,9 @@ Keys (shapes for ``batch_size = bs``):
 - ``("next", "reward")`` ``(*bs, 1)`` in ``dtype``: -1 (NONE), -5 (thrust), +10000 at the goal.
 - ``"done"``, ``"terminated"`` (goal reached), ``"truncated"`` (``max_steps`` reached): ``(*bs, 1)`` bool.
 
-A ball whose input ``"terminated"`` is true does not move and gets reward 0.
+A ball whose input ``"terminated"`` is true does not move and gets reward 0. ``_step`` needs only
+``"state"`` and ``"action"`` (``"terminated"`` and ``"step_count"`` default to False and 0), so a
+planner can step any batch of states: ``env.step(TensorDict(state=s, action=a, batch_size=bs))``.
 Reset to a given state: ``env.reset(TensorDict(state=s, batch_size=bs), set_state=True)``
 (with an optional ``"_reset"`` mask) or ``env.reset_to(s)``.
 """
@@ -127,7 +129,8 @@ class PinBallEnv(EnvBase):
         was_done = tensordict.get("terminated", None)
         active = ~was_done.reshape(n) if was_done is not None else torch.ones(n, dtype=torch.bool, device=self.device)
         state, goal, reward = pinball_step(self.geometry, state, action, active)
-        step_count = tensordict.get("step_count").reshape(n) + active.long()
+        count = tensordict.get("step_count", None)
+        step_count = (count.reshape(n) if count is not None else torch.zeros_like(action)) + active.long()
         terminated = goal | ~active
         truncated = ~terminated & (step_count >= self.max_steps) if self.max_steps is not None else torch.zeros_like(goal)
         return self._out(state, step_count, terminated, truncated, reward)

@@ -58,7 +58,6 @@ class Geometry:
         emax = max((len(rows) for rows in table), default=1)
         padded = [rows + [rows[0]] * (emax - len(rows)) for rows in table]
         f64 = dict(dtype=torch.float64, device=device)
-        self.layout = layout
         self.edges = torch.tensor(padded, **f64).reshape(len(table), emax, 7).permute(2, 0, 1).contiguous()
         self.edge_mask = torch.tensor(
             [[k < len(rows) for k in range(emax)] for rows in table], dtype=torch.bool, device=device
