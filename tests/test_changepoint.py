@@ -207,3 +207,33 @@ def test_parameter_validation():
         ChangepointDetector([LINEAR], num_kept=50, max_particles=30)
     with pytest.raises(ValueError, match="at least one model"):
         ChangepointDetector([])
+
+
+def _reference():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from reference_detector import reference_segment
+
+    return reference_segment
+
+
+@pytest.mark.parametrize("gamma, motor", [(1.0, False), (0.95, False), (0.0, True)])
+def test_resampling_detector_equals_the_plain_per_particle_reference(gamma, motor):
+    """With frequent resampling (M=6, N=12) the block recursion makes the reference's every draw."""
+    reference_segment = _reference()
+    g = torch.Generator().manual_seed(0)
+    T = 240
+    x = torch.rand(T, 2, generator=g)
+    col = (torch.arange(T) // 40) % 2
+    y = torch.where(col == 0, 3 * x[:, 0], -2 * x[:, 1]) + 0.05 * torch.randn(T, generator=g)
+    models = [Model(Abstraction(f"x{i}", (i,), (0.0,), (1.0,), motor=i if motor else None), PolynomialBasis(1, 1))
+              for i in range(2)]
+    mot = col if motor else None
+    path, lp = reference_segment(models, x, y, gamma=gamma, expected_length=40, num_kept=6, max_particles=12,
+                                 motor=mot, generator=torch.Generator().manual_seed(3))
+    det = ChangepointDetector(models, expected_length=40, num_kept=6, max_particles=12, gamma=gamma)
+    chain = det.segment(x, y, motor=mot, generator=torch.Generator().manual_seed(3))
+    assert starts_models(chain) == path
+    assert chain.log_prob == pytest.approx(lp, abs=1e-6)

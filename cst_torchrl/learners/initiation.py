@@ -1,0 +1,283 @@
+"""Initiation-set classifiers: logistic regression on 2nd-order polynomial features.
+
+The paper (section 4.1): "Initiation sets were learned using logistic regression using 2nd order
+polynomial features with learning rate eta = 0.1 and 100 sweeps per new data point." An option's
+initiation set is first fit on the states of its segments and later refined from the successes
+and failures of its executions (ALGORITHM.md section 6).
+
+One :class:`InitiationClassifier` holds the classifiers of ``R`` runs x ``O`` options over ONE
+abstraction (options with different abstractions use one classifier object per abstraction):
+``weight [R, O, F]`` with ``F`` polynomial features of the abstraction's normalised state, and a
+bounded data store per ``(run, option)``.
+
+Decisions (documented, tested):
+
+* **Features.** ``PolynomialBasis(d, order)`` evaluated at ``2 u - 1`` with ``u`` the abstraction's
+  ``[0, 1]^d`` state: the same function class as polynomials of ``u`` (an affine change of
+  variables), far better conditioned for gradient descent.
+* **A sweep** is one full-batch gradient step on the *summed* log-loss over the stored points of a
+  ``(run, option)`` (what one pass of per-point SGD at rate ``eta`` approximates), with step
+  ``min(eta, 1 / L)``, ``L = lambda_max(sum_i f_i f_i^T) / 4 + l2`` the smoothness constant of
+  that loss: the paper's ``eta`` where it is stable, the largest step with guaranteed descent
+  where it is not (for more than a few dozen points the cap binds). Per-point SGD would be a
+  Python loop over points; full-batch steps batch over all runs and options.
+* **"100 sweeps per new data point"**: every call to :meth:`fit` or :meth:`add` is one new-data
+  event and runs ``sweeps`` (100) sweeps, warm-started, for the ``(run, option)`` pairs it touched
+  only; adding points one at a time gives the paper's schedule exactly.
+* **Bounded data**: each ``(run, option)`` keeps its last ``capacity`` (2,000) points in a ring
+  buffer; older points are forgotten.
+* **First fit with positives only** is degenerate for logistic regression (the optimum is
+  ``p = 1`` everywhere). Default ``background="uniform"``: add pseudo-negatives drawn uniformly
+  (from the passed generator) from the abstraction's bounds box, ``negative_ratio`` (1) per
+  positive. Logistic regression of data against a uniform reference estimates the log density
+  ratio, so ``p(x) > 1/2`` exactly where the segment's state density exceeds ``negative_ratio``
+  times the uniform density of the box; with a quadratic logit that density is a Gaussian envelope
+  fitted to the segment -- the "Gaussian-envelope" reading and the "uniform negatives" reading are
+  the same model, and this one needs no extra machinery. The pseudo-negatives are stored like real
+  data and age out of the ring buffer as real successes and failures arrive.
+* **Unfitted** pairs have zero weights, ``p = 1/2`` everywhere, and :meth:`contains` (``p >=
+  threshold``) holds everywhere: skill chaining's "initially the initiation set covers the whole
+  state space". :attr:`fitted` tells them apart.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+
+from cst_torchrl.basis import Abstraction, PolynomialBasis
+
+__all__ = ["InitiationClassifier", "logistic_loss_grad"]
+
+
+def logistic_loss_grad(w: Tensor, feats: Tensor, labels: Tensor, valid: Tensor, l2: float = 0.0):
+    """Summed cross-entropy of a batch of logistic models and its gradient.
+
+    Args:
+        w: ``[P, F]`` weights; feats: ``[P, C, F]``; labels: ``[P, C]`` in ``{0, 1}``;
+        valid: ``[P, C]`` bool (which points count); l2: penalty ``l2/2 ||w||^2``.
+
+    Returns:
+        ``(loss [P], grad [P, F])``.
+    """
+    z = torch.einsum("pcf,pf->pc", feats, w)
+    y = labels.to(z.dtype)
+    v = valid.to(z.dtype)
+    # -[y log s(z) + (1-y) log(1-s(z))] = softplus(z) - y z
+    loss = ((torch.nn.functional.softplus(z) - y * z) * v).sum(-1) + 0.5 * l2 * (w * w).sum(-1)
+    resid = (torch.sigmoid(z) - y) * v
+    grad = torch.einsum("pc,pcf->pf", resid, feats) + l2 * w
+    return loss, grad
+
+
+class InitiationClassifier(nn.Module):
+    """``R`` runs x ``O`` options of initiation-set classifiers over one abstraction.
+
+    Args:
+        num_runs, num_options: ``R``, ``O``.
+        abstraction: maps observations ``[..., D]`` to ``[..., d]`` in ``[0, 1]``; ``None``: inputs
+            are already normalised, of dimension ``dim``.
+        dim: ``d`` when ``abstraction`` is ``None``.
+        order: polynomial order (paper: 2).
+        lr: the paper's learning rate ``eta`` (0.1), capped at ``1/L`` per sweep (module docstring).
+        sweeps: gradient sweeps per new-data event (100).
+        capacity: stored points per ``(run, option)`` (2,000; a ring buffer of the latest).
+        l2: optional ridge on the weights (0: plain logistic regression as in the paper).
+        negative_ratio: pseudo-negatives per positive for ``background="uniform"``.
+        dtype, device: of the weights and the store (float32 default).
+
+    Buffers: ``weight [R, O, F]``, ``store_x [R, O, C, d]`` (normalised states),
+    ``store_y [R, O, C]`` (bool labels), ``size [R, O]``, ``ptr [R, O]``, ``fitted [R, O]``.
+    """
+
+    def __init__(
+        self,
+        num_runs: int,
+        num_options: int,
+        abstraction: Optional[Abstraction] = None,
+        *,
+        dim: Optional[int] = None,
+        order: int = 2,
+        lr: float = 0.1,
+        sweeps: int = 100,
+        capacity: int = 2000,
+        l2: float = 0.0,
+        negative_ratio: float = 1.0,
+        dtype: torch.dtype = torch.float32,
+        device: Optional[torch.device | str] = None,
+    ):
+        super().__init__()
+        if abstraction is None and dim is None:
+            raise ValueError("InitiationClassifier needs an abstraction or dim")
+        d = abstraction.dim if abstraction is not None else int(dim)
+        if abstraction is not None and dim is not None and int(dim) != d:
+            raise ValueError(f"dim={dim} disagrees with the abstraction's {d}")
+        self.abstraction = abstraction
+        self.basis = PolynomialBasis(d, order)
+        self.num_runs, self.num_options, self.dim = int(num_runs), int(num_options), d
+        self.lr, self.sweeps, self.capacity = float(lr), int(sweeps), int(capacity)
+        self.l2, self.negative_ratio = float(l2), float(negative_ratio)
+        R, O, C, F = self.num_runs, self.num_options, self.capacity, self.basis.num_features
+        kw = dict(device=device)
+        self.register_buffer("weight", torch.zeros(R, O, F, dtype=dtype, **kw))
+        self.register_buffer("store_x", torch.zeros(R, O, C, d, dtype=dtype, **kw))
+        self.register_buffer("store_y", torch.zeros(R, O, C, dtype=torch.bool, **kw))
+        self.register_buffer("size", torch.zeros(R, O, dtype=torch.long, **kw))
+        self.register_buffer("ptr", torch.zeros(R, O, dtype=torch.long, **kw))
+        self.register_buffer("fitted", torch.zeros(R, O, dtype=torch.bool, **kw))
+
+    @property
+    def num_features(self) -> int:
+        return self.basis.num_features
+
+    # ------------------------------------------------------------------ features
+    def normalise(self, x: Tensor) -> Tensor:
+        """Observations ``[..., D]`` -> the abstraction's ``[..., d]`` in ``[0, 1]``."""
+        x = x.to(self.weight.dtype)
+        return self.abstraction(x) if self.abstraction is not None else x.clamp(0.0, 1.0)
+
+    def features_of_unit(self, u: Tensor) -> Tensor:
+        """``[..., d]`` in ``[0, 1]`` -> ``[..., F]`` (polynomial of ``2u - 1``)."""
+        return self.basis(2.0 * u - 1.0)
+
+    def features(self, x: Tensor) -> Tensor:
+        """Observations ``[..., D]`` -> ``[..., F]``."""
+        return self.features_of_unit(self.normalise(x))
+
+    # ------------------------------------------------------------------ evaluation
+    def logits(self, x: Tensor, run_idx: Optional[Tensor] = None, option_idx: Optional[Tensor] = None) -> Tensor:
+        """Layouts: ``x [B, D]`` with ``run_idx, option_idx [B]`` -> ``[B]``; ``x [B, D]`` with
+        ``run_idx [B]`` and ``option_idx=None`` -> ``[B, O]`` (every option); ``x [R, E, D]`` with
+        ``run_idx=None`` -> ``[R, E, O]`` (one batched matmul)."""
+        f = self.features(x)
+        if run_idx is None:
+            if f.dim() != 3 or f.shape[0] != self.num_runs:
+                raise ValueError("without run_idx, x must be [R, E, D] with R = num_runs")
+            z = torch.bmm(f, self.weight.transpose(1, 2))  # [R, E, O]
+            if option_idx is not None:
+                z = z.gather(-1, option_idx.long().unsqueeze(-1)).squeeze(-1)
+            return z
+        run = run_idx.long()
+        if option_idx is None:
+            return torch.einsum("bf,bof->bo", f, self.weight[run])
+        return (f * self.weight[run, option_idx.long()]).sum(-1)
+
+    def prob(self, x: Tensor, run_idx: Optional[Tensor] = None, option_idx: Optional[Tensor] = None) -> Tensor:
+        """Probability that ``x`` lies in the initiation set (layouts as :meth:`logits`)."""
+        return torch.sigmoid(self.logits(x, run_idx, option_idx))
+
+    def contains(self, x: Tensor, run_idx: Optional[Tensor] = None, option_idx: Optional[Tensor] = None,
+                 threshold: float = 0.5) -> Tensor:
+        """``prob >= threshold`` (bool; layouts as :meth:`logits`)."""
+        return self.prob(x, run_idx, option_idx) >= threshold
+
+    # ------------------------------------------------------------------ data
+    def _write(self, u: Tensor, labels: Tensor, run: Tensor, opt: Tensor) -> Tensor:
+        """Append normalised points to the ring buffers; returns the touched mask ``[R, O]``."""
+        R, O, C = self.num_runs, self.num_options, self.capacity
+        key = run * O + opt
+        n = key.shape[0]
+        counts = torch.bincount(key, minlength=R * O)
+        order = torch.argsort(key, stable=True)
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.empty_like(key)
+        rank[order] = torch.arange(n, device=key.device) - starts[key[order]]
+        keep = rank >= counts[key] - C  # only the latest C points of a key survive this call
+        ptr = self.ptr.view(-1)
+        slot = (ptr[key] + rank) % C
+        k, s = key[keep], slot[keep]
+        self.store_x.view(R * O, C, -1)[k, s] = u[keep].to(self.store_x.dtype)
+        self.store_y.view(R * O, C)[k, s] = labels[keep].bool()
+        self.ptr.copy_(((ptr + counts) % C).view(R, O))
+        self.size.copy_(torch.minimum(self.size + counts.view(R, O), torch.tensor(C, device=key.device)))
+        return (counts > 0).view(R, O)
+
+    def _sweep(self, touched: Tensor, sweeps: int) -> None:
+        """``sweeps`` full-batch gradient steps for the touched ``(run, option)`` pairs."""
+        pairs = touched.nonzero(as_tuple=True)
+        if pairs[0].numel() == 0:
+            return
+        C = self.capacity
+        u = self.store_x[pairs]  # [P, C, d]
+        y = self.store_y[pairs]
+        valid = torch.arange(C, device=u.device) < self.size[pairs].unsqueeze(-1)
+        feats = self.features_of_unit(u) * valid.unsqueeze(-1).to(u.dtype)
+        gram = feats.transpose(1, 2) @ feats
+        L = torch.linalg.eigvalsh(gram.double())[..., -1].to(u.dtype) / 4.0 + self.l2
+        step = torch.clamp(1.0 / L.clamp_min(1e-12), max=self.lr).unsqueeze(-1)  # [P, 1]
+        w = self.weight[pairs].clone()
+        for _ in range(int(sweeps)):
+            _, g = logistic_loss_grad(w, feats, y, valid, self.l2)
+            w = w - step * g
+        self.weight[pairs] = w
+        self.fitted[pairs] = True
+
+    def _prepare(self, states, run_idx, option_idx, labels):
+        u = self.normalise(states)
+        n, dev = u.shape[0], u.device
+
+        def idx(v):
+            return torch.as_tensor(v, device=dev).long().reshape(-1).expand(n)
+
+        lab = torch.ones(n, dtype=torch.bool, device=dev) if labels is None \
+            else torch.as_tensor(labels, device=dev).bool().reshape(-1).expand(n)
+        return u, idx(run_idx), idx(option_idx), lab
+
+    @torch.no_grad()
+    def add(self, states: Tensor, labels: Tensor, run_idx: Tensor | int, option_idx: Tensor | int, *,
+            sweeps: Optional[int] = None) -> Tensor:
+        """Refine from later executions: ``states [n, D]`` (observations), ``labels [n]`` (True:
+        success, False: failure), indices ``[n]`` or ints. Appends to the stores, then runs
+        ``sweeps`` sweeps (default ``self.sweeps``) warm-started on the touched pairs. Returns the
+        touched mask ``[R, O]``."""
+        u, run, opt, lab = self._prepare(states, run_idx, option_idx, labels)
+        touched = self._write(u, lab, run, opt)
+        self._sweep(touched, self.sweeps if sweeps is None else sweeps)
+        return touched
+
+    @torch.no_grad()
+    def fit(self, states: Tensor, run_idx: Tensor | int, option_idx: Tensor | int, labels: Optional[Tensor] = None,
+            *, background: str = "uniform", generator: Optional[torch.Generator] = None,
+            sweeps: Optional[int] = None) -> Tensor:
+        """First fit: forget the touched pairs' data and weights, store ``states [n, D]`` with
+        ``labels [n]`` (default: all positive, e.g. a segment's states), add the background
+        pseudo-negatives (``"uniform"``: ``negative_ratio`` per positive of each pair, uniform over
+        the abstraction's bounds box, drawn from ``generator``; ``"none"``: nothing), and sweep.
+        Returns the touched mask ``[R, O]``."""
+        if background not in ("uniform", "none"):
+            raise ValueError(f"background must be 'uniform' or 'none', got {background!r}")
+        u, run, opt, lab = self._prepare(states, run_idx, option_idx, labels)
+        R, O = self.num_runs, self.num_options
+        key = run * O + opt
+        reset = torch.zeros(R * O, dtype=torch.bool, device=u.device)
+        reset[key] = True
+        reset = reset.view(R, O)
+        self.weight[reset] = 0.0
+        self.size[reset] = 0
+        self.ptr[reset] = 0
+        self.fitted[reset] = False
+        if background == "uniform":
+            pos = torch.bincount(key[lab], minlength=R * O)
+            n_neg = torch.ceil(pos.to(torch.float64) * self.negative_ratio).long()
+            neg_key = torch.repeat_interleave(torch.arange(R * O, device=u.device), n_neg)
+            neg_u = torch.rand((neg_key.shape[0], self.dim), generator=generator, dtype=u.dtype, device=u.device)
+            u = torch.cat([u, neg_u])
+            lab = torch.cat([lab, torch.zeros_like(neg_key, dtype=torch.bool)])
+            run = torch.cat([run, neg_key // O])
+            opt = torch.cat([opt, neg_key % O])
+        touched = self._write(u, lab, run, opt)
+        self._sweep(touched, self.sweeps if sweeps is None else sweeps)
+        return touched
+
+    def data(self, run: int, option: int) -> tuple[Tensor, Tensor]:
+        """The stored normalised states ``[k, d]`` and labels ``[k]`` of one pair (oldest first)."""
+        k, C = int(self.size[run, option]), self.capacity
+        start = (int(self.ptr[run, option]) - k) % C
+        idx = (torch.arange(k, device=self.store_x.device) + start) % C
+        return self.store_x[run, option, idx], self.store_y[run, option, idx]
+
+    def extra_repr(self) -> str:
+        return (f"R={self.num_runs}, O={self.num_options}, d={self.dim}, F={self.num_features}, "
+                f"lr={self.lr}, sweeps={self.sweeps}, capacity={self.capacity}")
