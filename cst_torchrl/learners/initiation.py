@@ -21,9 +21,11 @@ Decisions (documented, tested):
   that loss: the paper's ``eta`` where it is stable, the largest step with guaranteed descent
   where it is not (for more than a few dozen points the cap binds). Per-point SGD would be a
   Python loop over points; full-batch steps batch over all runs and options.
-* **"100 sweeps per new data point"**: every call to :meth:`fit` or :meth:`add` is one new-data
-  event and runs ``sweeps`` (100) sweeps, warm-started, for the ``(run, option)`` pairs it touched
-  only; adding points one at a time gives the paper's schedule exactly.
+* **"100 sweeps per new data point"**: a call to :meth:`fit` or :meth:`add` that brings ``k`` new
+  points to a ``(run, option)`` runs ``min(max_sweeps, sweeps_per_point * k)`` sweeps on that pair,
+  warm-started, and none on untouched pairs. Points arriving one at a time get the paper's schedule
+  exactly; the cap (1,000) bounds the cost of bulk first fits (100 sweeps for a whole segment at
+  once was measured too few: 97.6 % training accuracy on separable 2-D data, 300 gave 100 %).
 * **Bounded data**: each ``(run, option)`` keeps its last ``capacity`` (2,000) points in a ring
   buffer; older points are forgotten.
 * **First fit with positives only** is degenerate for logistic regression (the optimum is
@@ -82,7 +84,8 @@ class InitiationClassifier(nn.Module):
         dim: ``d`` when ``abstraction`` is ``None``.
         order: polynomial order (paper: 2).
         lr: the paper's learning rate ``eta`` (0.1), capped at ``1/L`` per sweep (module docstring).
-        sweeps: gradient sweeps per new-data event (100).
+        sweeps_per_point: gradient sweeps per new data point (paper: 100).
+        max_sweeps: cap on the sweeps of one call for one pair (1,000).
         capacity: stored points per ``(run, option)`` (2,000; a ring buffer of the latest).
         l2: optional ridge on the weights (0: plain logistic regression as in the paper).
         negative_ratio: pseudo-negatives per positive for ``background="uniform"``.
@@ -101,7 +104,8 @@ class InitiationClassifier(nn.Module):
         dim: Optional[int] = None,
         order: int = 2,
         lr: float = 0.1,
-        sweeps: int = 100,
+        sweeps_per_point: int = 100,
+        max_sweeps: int = 1000,
         capacity: int = 2000,
         l2: float = 0.0,
         negative_ratio: float = 1.0,
@@ -117,7 +121,8 @@ class InitiationClassifier(nn.Module):
         self.abstraction = abstraction
         self.basis = PolynomialBasis(d, order)
         self.num_runs, self.num_options, self.dim = int(num_runs), int(num_options), d
-        self.lr, self.sweeps, self.capacity = float(lr), int(sweeps), int(capacity)
+        self.lr, self.capacity = float(lr), int(capacity)
+        self.sweeps_per_point, self.max_sweeps = int(sweeps_per_point), int(max_sweeps)
         self.l2, self.negative_ratio = float(l2), float(negative_ratio)
         R, O, C, F = self.num_runs, self.num_options, self.capacity, self.basis.num_features
         kw = dict(device=device)
@@ -175,7 +180,7 @@ class InitiationClassifier(nn.Module):
 
     # ------------------------------------------------------------------ data
     def _write(self, u: Tensor, labels: Tensor, run: Tensor, opt: Tensor) -> Tensor:
-        """Append normalised points to the ring buffers; returns the touched mask ``[R, O]``."""
+        """Append normalised points to the ring buffers; returns the new-point counts ``[R, O]``."""
         R, O, C = self.num_runs, self.num_options, self.capacity
         key = run * O + opt
         n = key.shape[0]
@@ -192,13 +197,20 @@ class InitiationClassifier(nn.Module):
         self.store_y.view(R * O, C)[k, s] = labels[keep].bool()
         self.ptr.copy_(((ptr + counts) % C).view(R, O))
         self.size.copy_(torch.minimum(self.size + counts.view(R, O), torch.tensor(C, device=key.device)))
-        return (counts > 0).view(R, O)
+        return counts.view(R, O)
 
-    def _sweep(self, touched: Tensor, sweeps: int) -> None:
-        """``sweeps`` full-batch gradient steps for the touched ``(run, option)`` pairs."""
+    def _sweep(self, new_counts: Tensor, sweeps: Optional[int]) -> Tensor:
+        """Full-batch gradient steps for the touched ``(run, option)`` pairs (``new_counts > 0``):
+        ``sweeps`` each, or ``min(max_sweeps, sweeps_per_point * new_count)`` when ``None``.
+        Returns the touched mask ``[R, O]``."""
+        touched = new_counts > 0
         pairs = touched.nonzero(as_tuple=True)
         if pairs[0].numel() == 0:
-            return
+            return touched
+        if sweeps is None:
+            n_sw = torch.clamp(new_counts[pairs] * self.sweeps_per_point, max=self.max_sweeps)
+        else:
+            n_sw = torch.full_like(new_counts[pairs], int(sweeps))
         C = self.capacity
         u = self.store_x[pairs]  # [P, C, d]
         y = self.store_y[pairs]
@@ -208,11 +220,12 @@ class InitiationClassifier(nn.Module):
         L = torch.linalg.eigvalsh(gram.double())[..., -1].to(u.dtype) / 4.0 + self.l2
         step = torch.clamp(1.0 / L.clamp_min(1e-12), max=self.lr).unsqueeze(-1)  # [P, 1]
         w = self.weight[pairs].clone()
-        for _ in range(int(sweeps)):
+        for it in range(int(n_sw.max())):
             _, g = logistic_loss_grad(w, feats, y, valid, self.l2)
-            w = w - step * g
+            w = w - (step * (it < n_sw).unsqueeze(-1).to(step.dtype)) * g
         self.weight[pairs] = w
         self.fitted[pairs] = True
+        return touched
 
     def _prepare(self, states, run_idx, option_idx, labels):
         u = self.normalise(states)
@@ -230,12 +243,10 @@ class InitiationClassifier(nn.Module):
             sweeps: Optional[int] = None) -> Tensor:
         """Refine from later executions: ``states [n, D]`` (observations), ``labels [n]`` (True:
         success, False: failure), indices ``[n]`` or ints. Appends to the stores, then runs
-        ``sweeps`` sweeps (default ``self.sweeps``) warm-started on the touched pairs. Returns the
-        touched mask ``[R, O]``."""
+        sweeps (default: ``min(max_sweeps, sweeps_per_point * new points)`` per pair; an int
+        overrides) warm-started on the touched pairs. Returns the touched mask ``[R, O]``."""
         u, run, opt, lab = self._prepare(states, run_idx, option_idx, labels)
-        touched = self._write(u, lab, run, opt)
-        self._sweep(touched, self.sweeps if sweeps is None else sweeps)
-        return touched
+        return self._sweep(self._write(u, lab, run, opt), sweeps)
 
     @torch.no_grad()
     def fit(self, states: Tensor, run_idx: Tensor | int, option_idx: Tensor | int, labels: Optional[Tensor] = None,
@@ -267,9 +278,7 @@ class InitiationClassifier(nn.Module):
             lab = torch.cat([lab, torch.zeros_like(neg_key, dtype=torch.bool)])
             run = torch.cat([run, neg_key // O])
             opt = torch.cat([opt, neg_key % O])
-        touched = self._write(u, lab, run, opt)
-        self._sweep(touched, self.sweeps if sweeps is None else sweeps)
-        return touched
+        return self._sweep(self._write(u, lab, run, opt), sweeps)
 
     def data(self, run: int, option: int) -> tuple[Tensor, Tensor]:
         """The stored normalised states ``[k, d]`` and labels ``[k]`` of one pair (oldest first)."""
@@ -280,4 +289,5 @@ class InitiationClassifier(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"R={self.num_runs}, O={self.num_options}, d={self.dim}, F={self.num_features}, "
-                f"lr={self.lr}, sweeps={self.sweeps}, capacity={self.capacity}")
+                f"lr={self.lr}, sweeps_per_point={self.sweeps_per_point}, max_sweeps={self.max_sweeps}, "
+                f"capacity={self.capacity}")
