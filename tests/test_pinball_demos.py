@@ -66,6 +66,14 @@ def test_demonstrator_reaches_goal_and_replays(box_demos):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("name", ["pinball_empty", "pinball_medium", "pinball_simple_multi", "pinball_hard_single"])
+def test_demonstrator_every_start_of_other_layouts(name):
+    demos = demonstrate(name, n_per_start=1, seed=5)
+    assert len(demos) == len(load_layout(name).starts)
+    assert all(t["next", "terminated"][-1].item() for t in demos.trajectories)
+
+
+@pytest.mark.slow
 def test_demonstrator_hard_multi_both_starts():
     demos = demonstrate("pinball_hard_multi", n_per_start=1, seed=0)
     assert [tuple(t["state"][0, :2].tolist()) for t in demos.trajectories] == [(0.055, 0.95), (0.945, 0.95)]
