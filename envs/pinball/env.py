@@ -124,7 +124,7 @@ class PinBallEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         n = math.prod(self.batch_size)
-        state = tensordict.get("state").reshape(n, 4)
+        state = tensordict.get("state").reshape(n, 4).to(torch.float64)
         action = tensordict.get("action").reshape(n).long()
         was_done = tensordict.get("terminated", None)
         active = ~was_done.reshape(n) if was_done is not None else torch.ones(n, dtype=torch.bool, device=self.device)
