@@ -1,6 +1,21 @@
-"""Learners: batched linear Q-learning/Sarsa, initiation classifiers, ridge regression."""
+"""Learners: batched linear Q-learning/Sarsa, initiation classifiers, ridge regression.
+
+Imports only ``cst_torchrl.basis`` (and may import ``cst_torchrl.regression``).
+"""
 
 from .initiation import InitiationClassifier, logistic_loss_grad
 from .linear_q import LinearQ, discounted_sum, epsilon_greedy
+from .ridge import RidgeFit, default_lambdas, kfold_assignment, ridge, ridge_cv
 
-__all__ = ["LinearQ", "discounted_sum", "epsilon_greedy", "InitiationClassifier", "logistic_loss_grad"]
+__all__ = [
+    "LinearQ",
+    "discounted_sum",
+    "epsilon_greedy",
+    "InitiationClassifier",
+    "logistic_loss_grad",
+    "RidgeFit",
+    "default_lambdas",
+    "kfold_assignment",
+    "ridge",
+    "ridge_cv",
+]
