@@ -255,7 +255,8 @@ class InitiationClassifier(nn.Module):
         """First fit: forget the touched pairs' data and weights, store ``states [n, D]`` with
         ``labels [n]`` (default: all positive, e.g. a segment's states), add the background
         pseudo-negatives (``"uniform"``: ``negative_ratio`` per positive of each pair, uniform over
-        the abstraction's bounds box, drawn from ``generator``; ``"none"``: nothing), and sweep.
+        the abstraction's bounds box, drawn from ``generator``, which must live on the classifier's
+        device; ``"none"``: nothing), and sweep.
         Returns the touched mask ``[R, O]``."""
         if background not in ("uniform", "none"):
             raise ValueError(f"background must be 'uniform' or 'none', got {background!r}")
