@@ -123,8 +123,10 @@ def test_sor_keeps_exactly_m_and_every_heavy_particle():
     log_w = torch.log(torch.rand(8, 50, generator=g) ** 6)
     log_w[0, 40:] = -math.inf  # fewer live particles in one row
     w = torch.softmax(log_w, -1)
-    alpha, L = sor_threshold(w, 30)
+    log_alpha, L = sor_threshold(log_w, 30)
+    alpha = torch.exp(log_alpha - torch.logsumexp(log_w, -1))  # on the normalised weights
     torch.testing.assert_close(torch.minimum(torch.ones(()), w / alpha[:, None]).sum(-1), torch.full((8,), 30.0))
+    torch.testing.assert_close(L, (w >= alpha[:, None]).sum(-1))
     for _ in range(200):
         keep = stratified_optimal_resample(log_w, 30, g)
         assert (keep.sum(-1) == 30).all()
@@ -132,12 +134,22 @@ def test_sor_keeps_exactly_m_and_every_heavy_particle():
         assert not keep[0, 40:].any()
 
 
+def test_sor_keeps_exactly_m_when_weights_span_thousands_of_nats():
+    """MAP values differ by far more than exp() can hold: plain weights would underflow to 0."""
+    g = torch.Generator().manual_seed(3)
+    log_w = -torch.linspace(0, 5000, 50)[torch.randperm(50, generator=g)][None]
+    for _ in range(50):
+        keep = stratified_optimal_resample(log_w, 30, g)
+        assert keep.sum() == 30
+        assert keep[log_w >= log_w.topk(29).values.min()].all()  # the 29 best are certain
+
+
 def test_sor_inclusion_probability_is_w_over_alpha():
     g = torch.Generator().manual_seed(1)
     log_w = torch.log(torch.rand(1, 40, generator=g) ** 3)
     w = torch.softmax(log_w, -1)
-    alpha, _ = sor_threshold(w, 20)
-    p = torch.minimum(torch.ones(()), w / alpha[:, None])[0]
+    log_alpha, _ = sor_threshold(log_w, 20)
+    p = torch.minimum(torch.ones(()), w / torch.exp(log_alpha - torch.logsumexp(log_w, -1))[:, None])[0]
     R = 4000
     counts = sum(stratified_optimal_resample(log_w, 20, g)[0].double() for _ in range(R))
     sd = (p * (1 - p) / R).sqrt()

@@ -1,0 +1,142 @@
+"""Segmentation speed and memory (issue 2's targets). Prints a table and appends it to RESULTS.md.
+
+    python benchmarks/bench_segmentation.py            # all figures (about 5 minutes here)
+    python benchmarks/bench_segmentation.py --quick    # smaller sizes, no 10^6-step run
+
+Figures: steps/s of one trajectory (1 model, order-1 Fourier in 4-D = 16 features, M=30, N=50,
+T=10,000); trajectory-steps/s of 256 trajectories x 1,000 steps in one batched call; the speed-up
+over the plain per-particle reference (same output checked); the peak memory of one 10^6-step
+trajectory (a separate process, its max RSS); this machine's float64 matmul rate, for scale.
+Medians over repeats; the machine is shared, so ratios measured in the same run are what count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from reference_detector import reference_segment  # noqa: E402
+
+from cst_torchrl.basis import Abstraction, Model  # noqa: E402
+from cst_torchrl.changepoint import ChangepointDetector  # noqa: E402
+from cst_torchrl.regression import EvidencePrior  # noqa: E402
+
+FULL = Abstraction("pinball-state", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0, 1.0))
+PRIOR = EvidencePrior(weight_var=1e4, u=1e2, v=1.0)
+
+
+def synthetic(B: int, T: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """PinBall-like data: a ball's random walk in [0,1]^2 x [-1,1]^2, rewards -1 or -5 a step."""
+    g = torch.Generator().manual_seed(seed)
+    vel = torch.cumsum(0.02 * torch.randn(B, T, 2, generator=g, dtype=torch.float64), 1).clamp(-1, 1)
+    pos = (0.5 + torch.cumsum(0.01 * vel, 1)).remainder(2.0)
+    pos = torch.where(pos > 1, 2 - pos, pos)
+    obs = torch.cat([pos, vel], -1)
+    reward = torch.where(torch.rand(B, T, generator=g) < 0.6, -5.0, -1.0).double()
+    return obs, reward
+
+
+def detector(**kw) -> ChangepointDetector:
+    return ChangepointDetector([Model.fourier(FULL, 1)], expected_length=100, num_kept=30, max_particles=50,
+                               prior=PRIOR, **kw)
+
+
+def timed(fn, repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def matmul_gflops() -> float:
+    a = torch.randn(1024, 1024, dtype=torch.float64)
+    a @ a
+    ts = timed(lambda: a @ a, 5)
+    return 2 * 1024**3 / statistics.median(ts) / 1e9
+
+
+def peak_memory_child(T: int) -> None:
+    obs, reward = synthetic(1, T)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t = time.perf_counter()
+    chain = detector().segment(obs[0], reward[0], generator=torch.Generator().manual_seed(0))
+    dt = time.perf_counter() - t
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(f"{peak / 1024:.1f} {(peak - base) / 1024:.1f} {dt:.1f} {len(chain)}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--peak-child", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.peak_child:
+        peak_memory_child(args.peak_child)
+        return
+    rows = []
+    threads = torch.get_num_threads()
+    T1 = 2_000 if args.quick else 10_000
+    obs, rew = synthetic(1, T1)
+    det = detector()
+    det.segment(obs[0, :200], rew[0, :200])  # warm-up
+    ts = timed(lambda: det.segment(obs[0], rew[0], generator=torch.Generator().manual_seed(0)), 3)
+    single = T1 / statistics.median(ts)
+    rows.append(("one trajectory, T=%d: steps/s" % T1, f"{single:,.0f}", ">= 10,000"))
+
+    B, T = (64, 500) if args.quick else (256, 1_000)
+    obs_b, rew_b = synthetic(B, T, seed=1)
+    ts = timed(lambda: det.segment(obs_b, rew_b, generator=torch.Generator().manual_seed(0)), 1 if not args.quick else 2)
+    batched = B * T / statistics.median(ts)
+    flops = 75_000 * batched
+    peak = matmul_gflops()
+    rows.append((f"{B} x {T} batched: trajectory-steps/s", f"{batched:,.0f}", ">= 100,000"))
+    rows.append(("  at ~75 kflop a trajectory-step: GFLOP/s", f"{flops / 1e9:.2f}", f"matmul peak here {peak:.1f}"))
+
+    Tr = 600 if args.quick else 2_000
+    obs_r, rew_r = synthetic(1, Tr, seed=2)
+    g1, g2 = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    t = time.perf_counter()
+    ref_path, ref_lp = reference_segment(det.models, obs_r[0], rew_r[0], expected_length=100, num_kept=30,
+                                         max_particles=50, prior=PRIOR, generator=g1)
+    t_ref = time.perf_counter() - t
+    ts = timed(lambda: det.segment(obs_r[0], rew_r[0], generator=torch.Generator().manual_seed(7)), 3)
+    chain = det.segment(obs_r[0], rew_r[0], generator=g2)
+    same = [(s.start, s.model) for s in chain] == ref_path and abs(chain.log_prob - ref_lp) < 1e-6
+    rows.append((f"plain reference, T={Tr}: steps/s", f"{Tr / t_ref:,.0f}", "baseline"))
+    rows.append(("  speed-up of the detector (same output: %s)" % same, f"{t_ref / statistics.median(ts):.1f}x",
+                 ">= 10x"))
+
+    if not args.quick:
+        out = subprocess.run([sys.executable, __file__, "--peak-child", "1000000"], capture_output=True,
+                             text=True, check=True).stdout.split()
+        rows.append(("one 10^6-step trajectory: peak RSS MB (over start)", f"{out[0]} ({out[1]})", "< 500"))
+        rows.append(("  its time s / segments", f"{out[2]} / {out[3]}", ""))
+
+    width = max(len(r[0]) for r in rows)
+    lines = [f"| {'figure':{width}} | value | target |", f"|{'-' * (width + 2)}|-------|--------|"]
+    lines += [f"| {a:{width}} | {b} | {c} |" for a, b, c in rows]
+    stamp = (f"{datetime.date.today()} · {platform.node()} · {platform.processor() or platform.machine()} · "
+             f"torch {torch.__version__} · {threads} threads{' · quick' if args.quick else ''}")
+    text = "\n".join(lines)
+    print(stamp)
+    print(text)
+    results = HERE / "RESULTS.md"
+    prev = results.read_text() if results.exists() else "# Benchmark results\n"
+    results.write_text(prev.rstrip() + f"\n\n## Segmentation ({stamp})\n\n`python benchmarks/bench_segmentation.py`\n\n{text}\n")
+
+
+if __name__ == "__main__":
+    main()
