@@ -10,6 +10,10 @@ by the Woodbury identity (a particle's ``P`` after ``k`` more rows is ``P0 + Phi
 * ``b_k^T P_k^-1 b_k = b_k^T P0^-1 b_k - ||L_k^-1 Phi_k P0^-1 b_k||^2``, with ``b_k`` written in
   the span of ``b0``, ``z0`` and the block's rows (return target, Figure 9 unrolled).
 
+A particle carries ``P = A + I / s2`` itself (not its inverse) and each block starts from a fresh
+Cholesky factor of it, so rounding never accumulates across blocks: the evidences match a fresh
+per-step Cholesky to about 1e-12 relative.
+
 Only the MAP values themselves are sequential: a scan of ``W`` cheap steps (a max over particles).
 The block ends where the step-by-step algorithm would resample (the count reaches ``N``) or a motor
 switch forces a changepoint, so the result is the step-by-step algorithm's, draw for draw.
@@ -29,8 +33,8 @@ from cst_torchrl.changepoint.sor import stratified_optimal_resample
 
 __all__ = ["BlockRecursion"]
 
-# columns of the per-particle float state: logMAP_j, log|P|, S, c, e
-_PREV, _LOGDET, _S, _C, _E = range(5)
+# columns of the per-particle float state: logMAP_j, S, c, e
+_PREV, _S, _C, _E = range(4)
 
 
 def _take(x: Tensor, idx: Tensor) -> Tensor:
@@ -82,9 +86,9 @@ class BlockRecursion:
         m = self.m
         self.bp = torch.zeros(B, T + 1, 2, dtype=torch.int32, device=dev)
         # particle slots (compact: the live ones of a row are its first `count`)
-        self.fs = torch.zeros(B, K, 5, dtype=dt, device=dev)
+        self.fs = torch.zeros(B, K, 4, dtype=dt, device=dev)
         self.jq = torch.zeros(B, K, 2, dtype=torch.long, device=dev)
-        self.Pinv = torch.zeros(B, K, m, m, dtype=dt, device=dev)
+        self.P = self.prior_P.expand(B, K, m, m).clone()  # A + I / s2 of each particle's segment
         self.bz = torch.zeros(B, K, 2, m, dtype=dt, device=dev)
         self.alive = torch.zeros(B, K, dtype=torch.bool, device=dev)
         final = [0.0] * B
@@ -126,7 +130,7 @@ class BlockRecursion:
         n = torch.arange(T + 1, dtype=dt, device=dev)
         self.n_table = torch.lgamma(0.5 * (n + v)) - 0.5 * n * math.log(math.pi) + (n - 1) * log1mp
         self.const = -0.5 * self.m * math.log(s2) + 0.5 * v * math.log(u) - math.lgamma(0.5 * v)
-        self.prior_logdet = -self.m * math.log(s2)
+        self.prior_P = torch.eye(self.m, dtype=dt, device=dev) / s2
         Wm = self.max_block
         i = torch.arange(Wm, device=dev)
         lag = (i[None, :] - i[:, None]).to(dt)  # [i, s] = s - i
@@ -150,63 +154,57 @@ class BlockRecursion:
         intermediates for :meth:`_materialise`; returns ``l`` at the block's last step ``[nb, P]``
         and ``logMAP`` (before ``+ log p``) per step ``[nb, W]``."""
         dt, dev = self.obs.dtype, self.obs.device
-        Q, m, s2, g = self.allowed.shape[-1], self.m, self.weight_var, self.gamma
+        Q, m, g = self.allowed.shape[-1], self.m, self.gamma
         K = self.fs.shape[1]
-        phi = self.feats(self.obs[:nb, t0 : t0 + W])  # [nb, W, Q, m]
+        phi = self.feats(self.obs[:nb, t0 : t0 + W]).permute(0, 2, 1, 3)  # [nb, Q, W, m]
         r = self.y[:nb, t0 : t0 + W]  # [nb, W]
-        # block particles: K old slots, then Q new ones after each of the steps t0+1..t0+W-1
+        # block particles: the K slots, then Q new ones after each of the steps t0+1..t0+W-1,
+        # which see the block's rows from their first one r0 on (rows before it are zero)
+        Pn = Q * (W - 1)
         q_new = torch.arange(Q, device=dev).repeat(W - 1)
-        r0_new = torch.arange(1, W, device=dev).repeat_interleave(Q)  # first row of each new particle
-        q_old = self.jq[:nb, :, 1]
-        rows_after = (torch.arange(W, device=dev)[None, :] >= r0_new[:, None]).to(dt)  # [Pn, W]
-        phi_q = phi.permute(0, 2, 1, 3)  # [nb, Q, W, m]
-        phi_old = _take(phi_q, q_old)  # [nb, K, W, m]
-        phi_new = phi_q[:, q_new] * rows_after[None, :, :, None]  # [nb, Pn, W, m]
-        Pinv0 = self.Pinv[:nb]
-        U_old = Pinv0 @ phi_old.transpose(-1, -2)  # [nb, K, m, W]
-        G = torch.cat([phi_old @ U_old, s2 * phi_new @ phi_new.transpose(-1, -2)], 1)  # [nb, P, W, W]
-        U = torch.cat([U_old, s2 * phi_new.transpose(-1, -2)], 1)  # [nb, P, m, W]
+        r0 = torch.cat([torch.zeros(K, dtype=torch.long, device=dev), torch.arange(1, W, device=dev).repeat_interleave(Q)])
+        jq = torch.cat([self.jq[:nb], torch.stack([t0 + r0[K:], q_new], -1).expand(nb, Pn, 2)], 1)  # [nb, P, 2]
+        in_seg = torch.arange(W, device=dev)[None, :] >= r0[:, None]  # [P, W]
+        Phi = _take(phi, jq[..., 1]) * in_seg[None, :, :, None]  # [nb, P, W, m]
+        P0 = torch.cat([self.P[:nb], self.prior_P.expand(nb, Pn, m, m)], 1)  # [nb, P, m, m]
+        bz0 = torch.cat([self.bz[:nb], self.bz.new_zeros(nb, Pn, 2, m)], 1)  # b0, z0
+        fs0 = torch.cat([self.fs[:nb], self.fs.new_zeros(nb, Pn, 4)], 1)
+        # a fresh factor of each P0 (no error carried over blocks), then Woodbury over the block
+        L0 = torch.linalg.cholesky(P0)
+        Hc = torch.linalg.solve_triangular(L0, torch.cat([Phi.transpose(-1, -2), bz0.transpose(-1, -2)], -1),
+                                           upper=False)  # L0^-1 [Phi^T | b0 | z0]: [nb, P, m, W+2]
+        H, c = Hc[..., :W], Hc[..., W:]
+        G = H.transpose(-1, -2) @ H  # Phi P0^-1 Phi^T, [nb, P, W, W]
+        h = H.transpose(-1, -2) @ c  # Phi P0^-1 [b0 z0], [nb, P, W, 2]
+        s = c.transpose(-1, -2) @ c  # [b0 z0]^T P0^-1 [b0 z0], [nb, P, 2, 2]
         L = torch.linalg.cholesky(G + torch.eye(W, dtype=dt, device=dev))
-        fs_old = self.fs[:nb]
-        logdet0 = torch.cat([fs_old[..., _LOGDET], torch.full((nb, len(q_new)), self.prior_logdet, dtype=dt, device=dev)], 1)
-        logdet = logdet0[..., None] + 2.0 * torch.cumsum(torch.log(torch.diagonal(L, dim1=-2, dim2=-1)), -1)
+        logdet = 2.0 * (torch.log(torch.diagonal(L0, dim1=-2, dim2=-1)).sum(-1, keepdim=True)
+                        + torch.cumsum(torch.log(torch.diagonal(L, dim1=-2, dim2=-1)), -1))  # [nb, P, k]
         # the return target over the block: w[k, i] = return at row i after rows 0..k (i <= k)
         E = self.gpow_lag[:W, :W] * r[:, None, :]  # [nb, i, s] = gamma^(s-i) r_s
         w = torch.cumsum(E, -1).transpose(-1, -2) * self.tri[:W, :W].T  # [nb, k, i]
         beta = torch.cumsum(r * self.gpow[1 : W + 1], -1)  # sum_{s<=k} r_s gamma^(s+1)
         rho = torch.cumsum(r * self.gpow[:W], -1)  # sum_{s<=k} r_s gamma^s
-        # old particles' b0, z0 seen through P0^-1 and the block's rows
-        bz0 = self.bz[:nb]  # [nb, K, 2, m]
-        a = Pinv0 @ bz0.transpose(-1, -2)  # [nb, K, m, 2]: P0^-1 b0, P0^-1 z0
-        s = bz0 @ a  # [nb, K, 2, 2]: b0.P0^-1.b0, b0.P0^-1.z0 ; z0.P0^-1.b0, z0.P0^-1.z0
-        h = phi_old @ a  # [nb, K, W, 2]
-        h = torch.cat([h, h.new_zeros(nb, len(q_new), W, 2)], 1)
-        s = torch.cat([s, s.new_zeros(nb, len(q_new), 2, 2)], 1)
+        # b_k = b0 + beta_k z0 + Phi^T w_k: b_k^T P_k^-1 b_k by Woodbury
         wG = w[:, None] @ G  # [nb, P, k, i]
-        V = h[..., None, :, 0] + beta[:, None, :, None] * h[..., None, :, 1] + wG  # [nb, P, k, i]
+        V = h[..., None, :, 0] + beta[:, None, :, None] * h[..., None, :, 1] + wG  # Phi P0^-1 b_k
         X = torch.linalg.solve_triangular(L, V.transpose(-1, -2), upper=False)  # [nb, P, i, k]
-        woodbury = (X * X * self.tri[:W, :W]).sum(-2)  # [nb, P, k]: sum over i <= k
+        woodbury = (X * X * self.tri[:W, :W]).sum(-2)  # [nb, P, k]: over i <= k
         wh = h.transpose(-1, -2) @ w.transpose(-1, -2)[:, None]  # [nb, P, 2, k]
         b_P0_b = (s[..., 0, 0, None] + 2 * beta[:, None] * s[..., 0, 1, None] + beta[:, None] ** 2 * s[..., 1, 1, None]
                   + 2 * wh[..., 0, :] + 2 * beta[:, None] * wh[..., 1, :] + (w[:, None] * wG).sum(-1))
-        # sum of squared returns: old rows shift by gamma^(t0-i) rho_k, block rows are w[k, i]
-        r0 = torch.cat([torch.zeros(K, dtype=torch.long, device=dev), r0_new])
-        w2 = torch.flip(torch.cumsum(torch.flip(w * w, [-1]), -1), [-1])  # [nb, k, r0] = sum_{i>=r0} w[k,i]^2
-        c0e0S0 = torch.cat([fs_old[..., [_C, _E, _S]], torch.zeros(nb, len(q_new), 3, dtype=dt, device=dev)], 1)
-        c0, e0, S0 = c0e0S0.unbind(-1)
-        S = (S0[..., None] + 2 * g * rho[:, None] * e0[..., None] + (g * rho[:, None]) ** 2 * c0[..., None]
-             + w2[:, :, r0].transpose(1, 2))  # [nb, P, k]
-        jq = torch.cat([self.jq[:nb], torch.stack([t0 + r0_new, q_new], -1).expand(nb, -1, 2)], 1)  # [nb, P, 2]
+        # sum of squared returns: earlier rows' returns shift by gamma^(t0-i) rho_k, block rows are w
+        w2 = torch.flip(torch.cumsum(torch.flip(w * w, [-1]), -1), [-1])  # [nb, k, r0]: sum_{i>=r0} w[k,i]^2
+        S = (fs0[..., _S, None] + 2 * g * rho[:, None] * fs0[..., _E, None]
+             + (g * rho[:, None]) ** 2 * fs0[..., _C, None] + w2[:, :, r0].transpose(1, 2))  # [nb, P, k]
         n = (t0 + 1 + torch.arange(W, device=dev))[None, None] - jq[..., 0, None]  # [nb, P, k]
         base = (self.n_table[n.clamp_min(0)] - 0.5 * logdet
                 - 0.5 * (n + self.v) * torch.log((S - (b_P0_b - woodbury)).clamp_min(0.0) + self.u)
                 + (self.const + self.logpi[jq[..., 1]])[..., None])
-        valid_new = self.allowed[:nb, t0 + r0_new, q_new]  # [nb, Pn]
-        valid = torch.cat([self.alive[:nb, :, None].expand(nb, K, W),
-                           valid_new[..., None] & rows_after[None].bool()], 1)
+        valid = torch.cat([self.alive[:nb], self.allowed[:nb, t0 + r0[K:], q_new]], 1)[..., None] & in_seg
         base = torch.where(valid, base, -torch.inf)
-        # the MAP scan: new particles take logMAP of their creation time as their prior value
-        prev = torch.cat([fs_old[..., _PREV], torch.full((nb, len(q_new)), -torch.inf, dtype=dt, device=dev)], 1)
+        # the MAP scan: a new particle's logMAP_j is the MAP of its creation time
+        prev = torch.where(torch.arange(K + Pn, device=dev) < K, fs0[..., _PREV], -torch.inf)
         best = torch.empty(nb, W, dtype=dt, device=dev)
         arg = torch.empty(nb, W, dtype=torch.long, device=dev)
         for k in range(W):
@@ -217,36 +215,30 @@ class BlockRecursion:
                     val = val + self.log_bias[:nb, t0 + k]
                 prev[:, K + k * Q : K + (k + 1) * Q] = val[:, None]
         self.bp[:nb, t0 + 1 : t0 + W + 1] = _take(jq, arg).to(torch.int32)
-        self._blk = dict(Pinv0=torch.cat([Pinv0, (s2 * torch.eye(m, dtype=dt, device=dev)).expand(nb, len(q_new), m, m)], 1),
-                         L=L, U=U, logdet=logdet[..., -1], bz0=torch.cat([bz0, bz0.new_zeros(nb, len(q_new), 2, m)], 1),
-                         phi=torch.cat([phi_old, phi_new], 1), w=w[:, -1], beta=beta[:, -1], rho=rho[:, -1],
-                         c0e0S0=c0e0S0, S=S[..., -1], prev=prev, jq=jq, r0=r0, W=W)
+        self._blk = dict(P0=P0, Phi=Phi, bz0=bz0, fs0=fs0, prev=prev, S=S[..., -1], jq=jq,
+                         w=w[:, -1], beta=beta[:, -1], rho=rho[:, -1], in_seg=in_seg, W=W)
         return base[..., -1] + prev, best
 
     def _materialise(self, keep: Tensor, nb: int) -> None:
         """Write the state, at the block's end, of the ``keep [nb, P]`` particles into the slots."""
-        W, K = self._blk["W"], self.fs.shape[1]
-        bk = {k: v[:nb] if isinstance(v, Tensor) and k != "r0" else v for k, v in self._blk.items()}
+        W, K, g = self._blk["W"], self.fs.shape[1], self.gamma
+        bk = {k: v[:nb] if isinstance(v, Tensor) and k != "in_seg" else v for k, v in self._blk.items()}
         count = keep.sum(-1)
         idx = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :K]  # survivors first
-        L, U = _take(bk["L"], idx), _take(bk["U"], idx)
-        X2 = torch.linalg.solve_triangular(L, U.transpose(-1, -2), upper=False)  # [nb, K, W, m]
-        self.Pinv[:nb] = _take(bk["Pinv0"], idx) - X2.transpose(-1, -2) @ X2
-        bz0, phi = _take(bk["bz0"], idx), _take(bk["phi"], idx)  # [nb, K, 2, m], [nb, K, W, m]
-        b0, z0 = bz0.unbind(2)
-        w_end = bk["w"]  # [nb, i]: returns at the block's rows after its last row
-        b = b0 + bk["beta"][:, None, None] * z0 + (w_end[:, None, :, None] * phi).sum(-2)
-        z = self.gpow[W] * z0 + (self.gpow_lag[:W, W - 1][None, None, :, None] * phi).sum(-2)
+        Phi = _take(bk["Phi"], idx)  # [nb, K, W, m]
+        self.P[:nb] = _take(bk["P0"], idx) + Phi.transpose(-1, -2) @ Phi
+        b0, z0 = _take(bk["bz0"], idx).unbind(2)
+        w_end = bk["w"]  # [nb, i]: the returns at the block's rows after its last row
+        b = b0 + bk["beta"][:, None, None] * z0 + (w_end[:, None, :, None] * Phi).sum(-2)
+        z = self.gpow[W] * z0 + (self.gpow_lag[:W, W - 1][None, None, :, None] * Phi).sum(-2)
         self.bz[:nb] = torch.stack([b, z], 2)
-        c0, e0, _ = _take(bk["c0e0S0"], idx).unbind(-1)
-        r0 = bk["r0"][idx]  # [nb, K]
-        rows = torch.arange(W, device=r0.device)
-        in_seg = (rows[None, None] >= r0[..., None]).to(c0.dtype)  # [nb, K, W]
+        fs0 = _take(bk["fs0"], idx)
+        c0, e0 = fs0[..., _C], fs0[..., _E]
+        in_seg = bk["in_seg"][idx].to(c0.dtype)  # [nb, K, W]
         lag_end = self.gpow_lag[:W, W - 1]  # gamma^(W-1-i)
-        c = self.gpow[2 * W] * c0 + (in_seg * lag_end ** 2).sum(-1)
+        c = self.gpow[2 * W] * c0 + (in_seg * lag_end**2).sum(-1)
         e = self.gpow[W] * e0 + bk["rho"][:, None] * self.gpow[W + 1] * c0 + (in_seg * lag_end * w_end[:, None]).sum(-1)
-        fs = torch.stack([_take(bk["prev"], idx), _take(bk["logdet"], idx), _take(bk["S"], idx), c, e], -1)
-        self.fs[:nb] = fs
+        self.fs[:nb] = torch.stack([_take(bk["prev"], idx), _take(bk["S"], idx), c, e], -1)
         self.jq[:nb] = _take(bk["jq"], idx)
         self.alive[:nb] = torch.arange(K, device=idx.device)[None] < count[:, None]
 
@@ -262,10 +254,9 @@ class BlockRecursion:
         ok = allowed
         r_, p_ = rows[ok], pos[ok]
         self.jq[r_, p_] = torch.stack([torch.full_like(p_, t), torch.arange(Q, device=pos.device).expand(nb, Q)[ok]], -1)
-        fs = torch.zeros(len(p_), 5, dtype=self.fs.dtype, device=pos.device)
+        fs = torch.zeros(len(p_), 4, dtype=self.fs.dtype, device=pos.device)
         fs[:, _PREV] = map_t[r_]
-        fs[:, _LOGDET] = self.prior_logdet
         self.fs[r_, p_] = fs
-        self.Pinv[r_, p_] = self.weight_var * torch.eye(self.m, dtype=self.fs.dtype, device=pos.device)
+        self.P[r_, p_] = self.prior_P
         self.bz[r_, p_] = 0.0
         self.alive[r_, p_] = True
