@@ -11,7 +11,7 @@ import math
 
 import torch
 
-from cst_torchrl.changepoint.sor import stratified_optimal_resample
+from cst_torchrl.changepoint.sor import counter_uniform, stratified_optimal_resample
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 
 
@@ -49,6 +49,8 @@ def reference_segment(models, observation, reward, *, gamma=1.0, expected_length
                 if motor is None or mod.abstraction.motor is None or mod.abstraction.motor == int(motor[i])]
 
     particles = [_Particle(0, q, 0.0, models[q].num_features, torch.float64) for q in allowed(0)]
+    seed = torch.randint(0, 2**62, (1,), generator=generator)  # the detector's per-trajectory stream
+    draws = 0
     back = {}
     for i in range(T):
         t = i + 1
@@ -65,7 +67,9 @@ def reference_segment(models, observation, reward, *, gamma=1.0, expected_length
         if motor is not None and int(motor[t]) != int(motor[i]):
             particles = []
         elif len(particles) >= max_particles:
-            keep = stratified_optimal_resample(torch.tensor([scores], dtype=torch.float64), num_kept, generator)[0]
+            u = counter_uniform(seed, torch.tensor([draws]))
+            keep = stratified_optimal_resample(torch.tensor([scores], dtype=torch.float64), num_kept, u)[0]
+            draws += 1
             particles = [p for p, k in zip(particles, keep.tolist()) if k]
         particles += [_Particle(t, q, scores[best] + logp, models[q].num_features, torch.float64) for q in allowed(t)]
     path, t = [], T

@@ -94,17 +94,24 @@ def test_segment_scores_add_up_to_the_chain_log_prob():
 
 
 def test_batched_equals_one_at_a_time_with_different_lengths():
+    """With resampling: the first trajectory of a batch gets the seed a single call gets, and a
+    trajectory's chain depends neither on its neighbours nor on how the batch is chunked."""
     xs, ys = zip(*(figure2(s, n=(20 + 5 * s, 30, 25)) for s in range(3)))
     T = max(x.shape[0] for x in xs)
     X = torch.stack([torch.nn.functional.pad(x, (0, 0, 0, T - x.shape[0]), value=0.5) for x in xs])
     Y = torch.stack([torch.nn.functional.pad(y, (0, T - y.shape[0])) for y in ys])
     lengths = torch.tensor([x.shape[0] for x in xs])
-    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=30, num_kept=200, max_particles=400)
-    batched = det.segment(X, target=Y, lengths=lengths)
+    kw = dict(expected_length=30, num_kept=4, max_particles=8)
+    batched = ChangepointDetector([LINEAR, QUADRATIC], **kw).segment(
+        X, target=Y, lengths=lengths, generator=torch.Generator().manual_seed(1))
+    chunked = ChangepointDetector([LINEAR, QUADRATIC], batch_chunk=1, **kw).segment(
+        X, target=Y, lengths=lengths, generator=torch.Generator().manual_seed(1))
+    single = ChangepointDetector([LINEAR, QUADRATIC], **kw).segment(
+        xs[0], target=ys[0], generator=torch.Generator().manual_seed(1))
+    assert starts_models(batched[0]) == starts_models(single) and batched[0].log_prob == pytest.approx(single.log_prob)
     for b in range(3):
-        single = det.segment(xs[b], target=ys[b])
-        assert starts_models(batched[b]) == starts_models(single)
-        assert batched[b].log_prob == pytest.approx(single.log_prob)
+        assert starts_models(batched[b]) == starts_models(chunked[b])
+        assert batched[b].log_prob == pytest.approx(chunked[b].log_prob)
         assert batched[b].length == lengths[b]
 
 
@@ -128,7 +135,7 @@ def test_sor_keeps_exactly_m_and_every_heavy_particle():
     torch.testing.assert_close(torch.minimum(torch.ones(()), w / alpha[:, None]).sum(-1), torch.full((8,), 30.0))
     torch.testing.assert_close(L, (w >= alpha[:, None]).sum(-1))
     for _ in range(200):
-        keep = stratified_optimal_resample(log_w, 30, g)
+        keep = stratified_optimal_resample(log_w, 30, 1 - torch.rand(log_w.shape[0], generator=g))
         assert (keep.sum(-1) == 30).all()
         assert keep[w >= alpha[:, None]].all()
         assert not keep[0, 40:].any()
@@ -139,7 +146,7 @@ def test_sor_keeps_exactly_m_when_weights_span_thousands_of_nats():
     g = torch.Generator().manual_seed(3)
     log_w = -torch.linspace(0, 5000, 50)[torch.randperm(50, generator=g)][None]
     for _ in range(50):
-        keep = stratified_optimal_resample(log_w, 30, g)
+        keep = stratified_optimal_resample(log_w, 30, 1 - torch.rand(log_w.shape[0], generator=g))
         assert keep.sum() == 30
         assert keep[log_w >= log_w.topk(29).values.min()].all()  # the 29 best are certain
 
@@ -151,16 +158,16 @@ def test_sor_inclusion_probability_is_w_over_alpha():
     log_alpha, _ = sor_threshold(log_w, 20)
     p = torch.minimum(torch.ones(()), w / torch.exp(log_alpha - torch.logsumexp(log_w, -1))[:, None])[0]
     R = 4000
-    counts = sum(stratified_optimal_resample(log_w, 20, g)[0].double() for _ in range(R))
+    counts = sum(stratified_optimal_resample(log_w, 20, 1 - torch.rand(1, generator=g))[0].double() for _ in range(R))
     sd = (p * (1 - p) / R).sqrt()
     assert ((counts / R - p).abs() <= 5 * sd + 2 / R).all()
 
 
 def test_sor_leaves_rows_under_m_or_not_asked_alone():
     log_w = torch.log(torch.rand(2, 10, generator=torch.Generator().manual_seed(2)))
-    keep = stratified_optimal_resample(log_w, 5, rows=torch.tensor([False, True]))
+    keep = stratified_optimal_resample(log_w, 5, torch.rand(2), rows=torch.tensor([False, True]))
     assert keep[0].all() and keep[1].sum() == 5
-    assert stratified_optimal_resample(log_w, 12).all()
+    assert stratified_optimal_resample(log_w, 12, torch.rand(2)).all()
 
 
 def test_alignment_bias_moves_a_changepoint_toward_the_biased_state():

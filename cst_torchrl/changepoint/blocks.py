@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from cst_torchrl.changepoint.sor import stratified_optimal_resample
+from cst_torchrl.changepoint.sor import counter_uniform, stratified_optimal_resample
 
 __all__ = ["BlockRecursion"]
 
@@ -74,8 +74,10 @@ class BlockRecursion:
     v: float
     max_block: int = 24
 
-    def run(self, generator: torch.Generator | None) -> tuple[Tensor, list[float]]:
-        """Returns the back-pointer table ``[B, T + 1, 2]`` (``(j*, q*)`` of the MAP at each time) and
+    def run(self, seeds: Tensor) -> tuple[Tensor, list[float]]:
+        """``seeds [B]`` (int64) start each trajectory's own stream of resampling draws.
+
+        Returns the back-pointer table ``[B, T + 1, 2]`` (``(j*, q*)`` of the MAP at each time) and
         each trajectory's final log-probability."""
         obs, dev, dt = self.obs, self.obs.device, self.obs.dtype
         B, T = obs.shape[:2]
@@ -93,6 +95,7 @@ class BlockRecursion:
         self.alive = torch.zeros(B, K, dtype=torch.bool, device=dev)
         final = [0.0] * B
         n_allowed = self.allowed.sum(-1)  # [B, T]
+        draws = torch.zeros(B, dtype=torch.long, device=dev)  # resamplings so far, per trajectory
         nb = B
         self._add(0, torch.zeros(B, dtype=dt, device=dev), nb)
         t0 = 0
@@ -111,7 +114,9 @@ class BlockRecursion:
             keep = torch.isfinite(l_end[:nb]) & ~self.switch[:nb, t, None]
             need = keep.sum(-1) >= N
             if bool(need.any()):
-                keep &= stratified_optimal_resample(torch.where(keep, l_end[:nb], -torch.inf), M, generator, need)
+                u = counter_uniform(seeds[:nb], draws[:nb])
+                keep &= stratified_optimal_resample(torch.where(keep, l_end[:nb], -torch.inf), M, u, need)
+                draws[:nb] += need
             self._materialise(keep, nb)
             map_t = best[:nb, W - 1] + self.logp
             if self.log_bias is not None:
@@ -166,56 +171,54 @@ class BlockRecursion:
         jq = torch.cat([self.jq[:nb], torch.stack([t0 + r0[K:], q_new], -1).expand(nb, Pn, 2)], 1)  # [nb, P, 2]
         in_seg = torch.arange(W, device=dev)[None, :] >= r0[:, None]  # [P, W]
         Phi = _take(phi, jq[..., 1]) * in_seg[None, :, :, None]  # [nb, P, W, m]
-        P0 = torch.cat([self.P[:nb], self.prior_P.expand(nb, Pn, m, m)], 1)  # [nb, P, m, m]
         bz0 = torch.cat([self.bz[:nb], self.bz.new_zeros(nb, Pn, 2, m)], 1)  # b0, z0
         fs0 = torch.cat([self.fs[:nb], self.fs.new_zeros(nb, Pn, 4)], 1)
         # a fresh factor of each P0 (no error carried over blocks), then Woodbury over the block
-        L0 = torch.linalg.cholesky(P0)
-        Hc = torch.linalg.solve_triangular(L0, torch.cat([Phi.transpose(-1, -2), bz0.transpose(-1, -2)], -1),
-                                           upper=False)  # L0^-1 [Phi^T | b0 | z0]: [nb, P, m, W+2]
-        H, c = Hc[..., :W], Hc[..., W:]
-        G = H.transpose(-1, -2) @ H  # Phi P0^-1 Phi^T, [nb, P, W, W]
-        h = H.transpose(-1, -2) @ c  # Phi P0^-1 [b0 z0], [nb, P, W, 2]
-        s = c.transpose(-1, -2) @ c  # [b0 z0]^T P0^-1 [b0 z0], [nb, P, 2, 2]
-        L = torch.linalg.cholesky(G + torch.eye(W, dtype=dt, device=dev))
-        logdet = 2.0 * (torch.log(torch.diagonal(L0, dim1=-2, dim2=-1)).sum(-1, keepdim=True)
-                        + torch.cumsum(torch.log(torch.diagonal(L, dim1=-2, dim2=-1)), -1))  # [nb, P, k]
-        # the return target over the block: w[k, i] = return at row i after rows 0..k (i <= k)
+        # a fresh factor of each old P0 (no error carried over blocks); new ones have P0 = I / s2
+        L0 = torch.linalg.cholesky(self.P[:nb])
+        rhs = torch.cat([Phi.transpose(-1, -2), bz0.transpose(-1, -2)], -1)  # [Phi^T | b0 | z0]
+        Hc = torch.cat([torch.linalg.solve_triangular(L0, rhs[:, :K], upper=False),
+                        math.sqrt(self.weight_var) * rhs[:, K:]], 1)  # L0^-1 [Phi^T | b0 | z0]
+        logdet0 = torch.cat([2.0 * torch.log(torch.diagonal(L0, dim1=-2, dim2=-1)).sum(-1),
+                             torch.full((nb, Pn), -m * math.log(self.weight_var), dtype=dt, device=dev)], 1)
+        # Gram of [Phi^T | b0 | z0] under P0^-1: G = Phi P0^-1 Phi^T in its leading W x W block
+        Mg = Hc.transpose(-1, -2) @ Hc  # [nb, P, W+2, W+2]
+        L = torch.linalg.cholesky(Mg[..., :W, :W] + torch.eye(W, dtype=dt, device=dev))
+        logdet = logdet0[..., None] + 2.0 * torch.cumsum(torch.log(torch.diagonal(L, dim1=-2, dim2=-1)), -1)
+        # the return target over the block: w[k, i] = return at row i after rows 0..k (i <= k), and
+        # b_k = b0 + beta_k z0 + Phi^T w_k = [Phi^T | b0 | z0] omega_k with omega_k = [w_k, 1, beta_k]
         E = self.gpow_lag[:W, :W] * r[:, None, :]  # [nb, i, s] = gamma^(s-i) r_s
         w = torch.cumsum(E, -1).transpose(-1, -2) * self.tri[:W, :W].T  # [nb, k, i]
         beta = torch.cumsum(r * self.gpow[1 : W + 1], -1)  # sum_{s<=k} r_s gamma^(s+1)
         rho = torch.cumsum(r * self.gpow[:W], -1)  # sum_{s<=k} r_s gamma^s
-        # b_k = b0 + beta_k z0 + Phi^T w_k: b_k^T P_k^-1 b_k by Woodbury
-        wG = w[:, None] @ G  # [nb, P, k, i]
-        V = h[..., None, :, 0] + beta[:, None, :, None] * h[..., None, :, 1] + wG  # Phi P0^-1 b_k
-        X = torch.linalg.solve_triangular(L, V.transpose(-1, -2), upper=False)  # [nb, P, i, k]
-        woodbury = (X * X * self.tri[:W, :W]).sum(-2)  # [nb, P, k]: over i <= k
-        wh = h.transpose(-1, -2) @ w.transpose(-1, -2)[:, None]  # [nb, P, 2, k]
-        b_P0_b = (s[..., 0, 0, None] + 2 * beta[:, None] * s[..., 0, 1, None] + beta[:, None] ** 2 * s[..., 1, 1, None]
-                  + 2 * wh[..., 0, :] + 2 * beta[:, None] * wh[..., 1, :] + (w[:, None] * wG).sum(-1))
+        omega = torch.cat([w, torch.ones_like(beta)[..., None], beta[..., None]], -1)  # [nb, k, W+2]
+        # b_k^T P_k^-1 b_k = omega^T Mg omega - ||L_k^-1 (Phi P0^-1 b_k)_{<=k}||^2  (Woodbury)
+        OM = omega[:, None] @ Mg  # [nb, P, k, W+2]; its first W columns are Phi P0^-1 b_k
+        X = torch.linalg.solve_triangular(L.transpose(-1, -2), OM[..., :W], upper=True, left=False)  # [nb, P, k, i]
+        quad = (OM * omega[:, None]).sum(-1) - (X * X * self.tri[:W, :W].T).sum(-1)  # [nb, P, k]
         # sum of squared returns: earlier rows' returns shift by gamma^(t0-i) rho_k, block rows are w
         w2 = torch.flip(torch.cumsum(torch.flip(w * w, [-1]), -1), [-1])  # [nb, k, r0]: sum_{i>=r0} w[k,i]^2
         S = (fs0[..., _S, None] + 2 * g * rho[:, None] * fs0[..., _E, None]
              + (g * rho[:, None]) ** 2 * fs0[..., _C, None] + w2[:, :, r0].transpose(1, 2))  # [nb, P, k]
         n = (t0 + 1 + torch.arange(W, device=dev))[None, None] - jq[..., 0, None]  # [nb, P, k]
         base = (self.n_table[n.clamp_min(0)] - 0.5 * logdet
-                - 0.5 * (n + self.v) * torch.log((S - (b_P0_b - woodbury)).clamp_min(0.0) + self.u)
+                - 0.5 * (n + self.v) * torch.log((S - quad).clamp_min(0.0) + self.u)
                 + (self.const + self.logpi[jq[..., 1]])[..., None])
         valid = torch.cat([self.alive[:nb], self.allowed[:nb, t0 + r0[K:], q_new]], 1)[..., None] & in_seg
         base = torch.where(valid, base, -torch.inf)
         # the MAP scan: a new particle's logMAP_j is the MAP of its creation time
         prev = torch.where(torch.arange(K + Pn, device=dev) < K, fs0[..., _PREV], -torch.inf)
-        best = torch.empty(nb, W, dtype=dt, device=dev)
-        arg = torch.empty(nb, W, dtype=torch.long, device=dev)
+        step_base = base.permute(2, 0, 1).contiguous()  # [k, nb, P]
+        start = self.logp if self.log_bias is None else self.logp + self.log_bias[:nb, t0 : t0 + W].T[..., None]
+        out = []
         for k in range(W):
-            best[:, k], arg[:, k] = (base[..., k] + prev).max(-1)
-            if k < W - 1:
-                val = best[:, k] + self.logp
-                if self.log_bias is not None:
-                    val = val + self.log_bias[:nb, t0 + k]
-                prev[:, K + k * Q : K + (k + 1) * Q] = val[:, None]
+            out.append((step_base[k] + prev).max(-1))
+            if k < W - 1:  # the particles created after this step start from logMAP_t + log p (+ bias)
+                prev[:, K + k * Q : K + (k + 1) * Q] = out[-1][0][:, None] + (start if isinstance(start, float) else start[k])
+        best = torch.stack([o[0] for o in out], 1)  # [nb, W]
+        arg = torch.stack([o[1] for o in out], 1)
         self.bp[:nb, t0 + 1 : t0 + W + 1] = _take(jq, arg).to(torch.int32)
-        self._blk = dict(P0=P0, Phi=Phi, bz0=bz0, fs0=fs0, prev=prev, S=S[..., -1], jq=jq,
+        self._blk = dict(Phi=Phi, bz0=bz0, fs0=fs0, prev=prev, S=S[..., -1], jq=jq,
                          w=w[:, -1], beta=beta[:, -1], rho=rho[:, -1], in_seg=in_seg, W=W)
         return base[..., -1] + prev, best
 
@@ -226,7 +229,8 @@ class BlockRecursion:
         count = keep.sum(-1)
         idx = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :K]  # survivors first
         Phi = _take(bk["Phi"], idx)  # [nb, K, W, m]
-        self.P[:nb] = _take(bk["P0"], idx) + Phi.transpose(-1, -2) @ Phi
+        P0 = torch.cat([self.P[:nb], self.prior_P.expand(nb, bk["Phi"].shape[1] - K, *self.prior_P.shape)], 1)
+        self.P[:nb] = _take(P0, idx) + Phi.transpose(-1, -2) @ Phi
         b0, z0 = _take(bk["bz0"], idx).unbind(2)
         w_end = bk["w"]  # [nb, i]: the returns at the block's rows after its last row
         b = b0 + bk["beta"][:, None, None] * z0 + (w_end[:, None, :, None] * Phi).sum(-2)

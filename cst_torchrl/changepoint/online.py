@@ -70,6 +70,8 @@ class ChangepointDetector:
         merge_order: if set, every result segment also carries the sufficient statistics of an
             order-``merge_order`` Fourier basis over its model's abstraction (for merging).
         dtype: float dtype of the computation (float64 keeps the rank-one updates exact).
+        batch_chunk: trajectories advanced together (bounds the working set; results do not
+            depend on it).
         max_block: longest block of steps advanced at once (see ``blocks.py``); memory grows with
             its square, speed with it up to ``N - M``.
     """
@@ -82,6 +84,7 @@ class ChangepointDetector:
     prior: EvidencePrior = EvidencePrior()
     merge_order: int | None = None
     dtype: torch.dtype = torch.float64
+    batch_chunk: int = 64
     max_block: int = 24
 
     def __post_init__(self) -> None:
@@ -118,7 +121,9 @@ class ChangepointDetector:
                 only for models whose ``abstraction.motor`` matches (or is ``None``), and a switch
                 of motor abstraction forces a changepoint.
             alignment: a bias for all trajectories, or one (or ``None``) per trajectory.
-            generator: the source of every random draw (resampling).
+            generator: the source of every random draw: one seed per trajectory for its own
+                counter-based stream of resampling draws, so a trajectory's chain does not depend
+                on what else is in the batch.
 
         Returns:
             A :class:`SkillChain`, or a list of them for batched input.
@@ -146,18 +151,23 @@ class ChangepointDetector:
         # trajectories longest first: the active ones are always a prefix of the batch
         order = torch.argsort(lengths.cpu(), descending=True, stable=True).to(obs.device)
         allowed, switch = self._motor_masks(motor, B, T, obs.device)
-        rec = BlockRecursion(
-            self.features, obs[order], y[order], lengths[order].tolist(), allowed[order], switch[order],
-            None if log_bias is None else log_bias[order], self._log_priors(obs), gamma,
-            self.expected_length, self.num_kept, self.max_particles,
-            self.prior.weight_var, self.prior.u, self.prior.v, self.max_block,
-        )
-        bp, log_prob = rec.run(generator)
-        bp = bp.cpu()
+        # one seed per trajectory: its resampling draws do not depend on the rest of the batch
+        seeds = torch.randint(0, 2**62, (B,), generator=generator).to(obs.device)
         chains = [None] * B
-        for rank, b in enumerate(order.tolist()):
-            path = _backtrack(bp[rank], int(lengths[b]))
-            chains[b] = self._chain(obs[b, : lengths[b]], y[b, : lengths[b]], path, log_prob[rank], gamma)
+        for lo in range(0, B, self.batch_chunk):  # chunks of rows keep the working set in cache
+            rows = order[lo : lo + self.batch_chunk]
+            Tc = int(lengths[rows[0]])
+            rec = BlockRecursion(
+                self.features, obs[rows, :Tc], y[rows, :Tc], lengths[rows].tolist(), allowed[rows, :Tc],
+                switch[rows, : Tc + 1], None if log_bias is None else log_bias[rows, :Tc], self._log_priors(obs),
+                gamma, self.expected_length, self.num_kept, self.max_particles,
+                self.prior.weight_var, self.prior.u, self.prior.v, self.max_block,
+            )
+            bp, log_prob = rec.run(seeds[rows])
+            bp = bp.cpu()
+            for rank, b in enumerate(rows.tolist()):
+                path = _backtrack(bp[rank], int(lengths[b]))
+                chains[b] = self._chain(obs[b, : lengths[b]], y[b, : lengths[b]], path, log_prob[rank], gamma)
         return chains[0] if single else chains
 
     # ------------------------------------------------------------------ internals

@@ -14,7 +14,32 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["sor_threshold", "stratified_optimal_resample"]
+__all__ = ["counter_uniform", "sor_threshold", "stratified_optimal_resample"]
+
+_MASK64 = (1 << 64) - 1
+
+
+def _i64(c: int) -> int:
+    """An unsigned 64-bit constant as the int64 with the same bits."""
+    return c - (1 << 64) if c >= 1 << 63 else c
+
+
+def _srl(x: Tensor, k: int) -> Tensor:
+    """Logical right shift of int64 bits (torch's ``>>`` is arithmetic)."""
+    return (x >> k) & ((1 << (64 - k)) - 1)
+
+
+def counter_uniform(seed: Tensor, counter: Tensor) -> Tensor:
+    """Uniforms in ``(0, 1]``, one per element: splitmix64 of ``(seed, counter)`` (int64 tensors).
+
+    A counter-based stream: a trajectory's draws depend on its own seed and on how many draws it
+    has made, never on which other trajectories share the batch.
+    """
+    z = seed * _i64(0xD1B54A32D192ED03) + counter * _i64(0x9E3779B97F4A7C15)
+    z = (z ^ _srl(z, 30)) * _i64(0xBF58476D1CE4E5B9)
+    z = (z ^ _srl(z, 27)) * _i64(0x94D049BB133111EB)
+    z = z ^ _srl(z, 31)
+    return 1.0 - _srl(z, 11).to(torch.float64) / float(1 << 53)
 
 
 def sor_threshold(log_w: Tensor, M: int) -> tuple[Tensor, Tensor]:
@@ -35,16 +60,14 @@ def sor_threshold(log_w: Tensor, M: int) -> tuple[Tensor, Tensor]:
     return log_alpha.gather(1, first[:, None]).squeeze(1), first
 
 
-def stratified_optimal_resample(
-    log_w: Tensor, M: int, generator: torch.Generator | None = None, rows: Tensor | None = None
-) -> Tensor:
+def stratified_optimal_resample(log_w: Tensor, M: int, u: Tensor, rows: Tensor | None = None) -> Tensor:
     """Which particles survive, as a bool mask ``[B, K]``.
 
     Args:
         log_w: ``[B, K]`` unnormalised log-weights; ``-inf`` marks an empty slot. Slots are in
             changepoint-time order (the order of the stratified pass).
         M: survivors per row.
-        generator: the source of the one uniform draw per row (drawn for every row).
+        u: ``[B]`` one uniform in ``(0, 1]`` per row (the stratified pass's offset).
         rows: optional bool ``[B]``; rows where it is false (and rows with at most ``M`` particles)
             keep every particle.
     """
@@ -61,7 +84,7 @@ def stratified_optimal_resample(
     total = (M - sure.sum(-1)).to(log_w.dtype)  # what the stratified pass must keep
     c = torch.minimum(c / c[:, -1:].clamp_min(1e-300) * total[:, None], total[:, None])
     c[:, -1] = total
-    u = 1.0 - torch.rand(log_w.shape[0], dtype=log_w.dtype, device=log_w.device, generator=generator)  # (0, 1]
+    u = u.to(log_w.dtype)
     n_le = torch.floor(c - u[:, None] + 1.0).clamp_min(0.0)  # points u, u+1, ... at or below c
     picked = torch.diff(n_le, dim=-1, prepend=torch.zeros_like(n_le[:, :1])) > 0
     keep = sure | (picked & alive)
