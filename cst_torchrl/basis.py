@@ -160,12 +160,14 @@ def make_basis(kind: str, dim: int, order: int) -> _Basis:
 class Model:
     """A candidate model for a segment: an abstraction, a basis over it, a prior weight.
 
-    ``features(observation)`` maps ``[..., D]`` to ``[..., m]``.
+    ``features(observation)`` maps ``[..., D]`` to ``[..., m]``. ``label`` names the model where
+    several share an abstraction (default: the abstraction's name).
     """
 
     abstraction: Abstraction
     basis: _Basis = field(compare=False)
     prior: float = 1.0
+    label: str | None = None
 
     def __post_init__(self) -> None:
         if self.basis.dim != self.abstraction.dim:
@@ -177,7 +179,7 @@ class Model:
 
     @property
     def name(self) -> str:
-        return self.abstraction.name
+        return self.label or self.abstraction.name
 
     @property
     def num_features(self) -> int:
@@ -188,7 +190,7 @@ class Model:
 
     def with_basis(self, basis: _Basis) -> "Model":
         """The same abstraction and prior with another basis (e.g. the learner's, for merging)."""
-        return Model(self.abstraction, basis, self.prior)
+        return Model(self.abstraction, basis, self.prior, self.label)
 
     @classmethod
     def fourier(cls, abstraction: Abstraction, order: int, prior: float = 1.0) -> "Model":

@@ -12,10 +12,19 @@ from cst_torchrl.changepoint import (
 )
 from cst_torchrl.regression import EvidencePrior
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """These checks are about float64 arithmetic; restore the default for other modules."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 TIME = Abstraction("t", (0,), (0.0,), (1.0,))
-LINEAR, QUADRATIC = Model(TIME, PolynomialBasis(1, 1)), Model(TIME, PolynomialBasis(1, 2))
+LINEAR = Model(TIME, PolynomialBasis(1, 1), label="linear")
+QUADRATIC = Model(TIME, PolynomialBasis(1, 2), label="quadratic")
 COL = [Abstraction(f"x{i}", (i,), (0.0,), (1.0,)) for i in range(2)]
 PER_COLUMN = [Model(a, PolynomialBasis(1, 1)) for a in COL]
 
@@ -50,7 +59,7 @@ def test_figure2_three_segments_with_the_right_models():
         x, y = figure2(seed)
         det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40, num_kept=30, max_particles=50)
         chain = det.segment(x, target=y, generator=torch.Generator().manual_seed(seed))
-        assert chain.model_names == ["t", "t", "t"] and [s.model for s in chain] == [0, 1, 0]
+        assert chain.model_names == ["linear", "quadratic", "linear"]
         assert all(abs(c - e) <= 2 for c, e in zip(chain.changepoints, [39, 79]))
 
 
