@@ -1,0 +1,266 @@
+"""Merging skill chains into a skill tree (the paper's section 3), and saving it.
+
+All demonstrations reach the same goal, so chains are merged from their final segments backwards.
+A segment may join a node only when its successor joined that node's parent (same target). For a
+pair: the fast overlap test in state space, then the evidence test with the learner's basis:
+one model over the summed statistics against the block-diagonal model of two separate skills. The
+first failure ends the merge; the rest of the chain branches off. Chains whose final segments do
+not merge become further roots: the tree is a forest under the goal.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+from cst_torchrl.basis import Abstraction, Model, make_basis
+from cst_torchrl.changepoint import AlignmentBias, ChangepointDetector
+from cst_torchrl.regression import EvidencePrior, SufficientStats
+from cst_torchrl.skills.chain import Segment, SkillChain
+
+__all__ = ["SkillNode", "SkillTree", "TREE_FORMAT", "TREE_VERSION", "segment_aligned"]
+
+TREE_FORMAT = "cst-torchrl/skill-tree"
+TREE_VERSION = 1
+
+
+@dataclass
+class SkillNode:
+    """One skill: the demonstration segments assigned to it and their summed merge statistics.
+
+    ``parent`` is the node whose initiation set this skill targets (``None``: the task goal).
+    ``members`` are ``(trajectory, segment)`` index pairs into the tree's chains.
+    """
+
+    id: int
+    parent: int | None
+    model: int
+    model_name: str
+    stats: SufficientStats = field(repr=False)
+    members: list[tuple[int, int]] = field(default_factory=list)
+
+
+@dataclass
+class SkillTree:
+    """A forest of skills whose roots reach the goal.
+
+    Args:
+        models: the segmentation models (their abstractions are the skills' abstractions).
+        merge_order: order of the learner's Fourier basis used for the evidence test.
+        prior: evidence prior of the merge test.
+        overlap: two segments overlap when some pair of their states is within this distance
+            (Euclidean, in the abstraction's ``[0, 1]^d`` coordinates).
+    """
+
+    models: list[Model]
+    merge_order: int
+    prior: EvidencePrior = EvidencePrior()
+    overlap: float = 0.05
+    nodes: list[SkillNode] = field(default_factory=list)
+    chains: list[SkillChain] = field(default_factory=list)
+    observations: list[Tensor] = field(default_factory=list, repr=False)
+    assignment: list[list[int]] = field(default_factory=list)
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def from_chains(cls, chains: Sequence[SkillChain], observations: Sequence[Tensor], models: Sequence[Model],
+                    *, merge_order: int, prior: EvidencePrior = EvidencePrior(), overlap: float = 0.05) -> "SkillTree":
+        """Merge ``chains`` (segmented with ``merge_order`` statistics) of ``observations [T_k, D]``."""
+        if len(chains) != len(observations):
+            raise ValueError(f"{len(chains)} chains but {len(observations)} observation tensors")
+        tree = cls(list(models), merge_order, prior, overlap)
+        for chain, obs in zip(chains, observations):
+            tree.add_chain(chain, obs)
+        return tree
+
+    def add_chain(self, chain: SkillChain, observation: Tensor) -> list[int]:
+        """Merge one chain into the tree; returns the node id of each of its segments."""
+        if observation.shape[0] != chain.length:
+            raise ValueError(f"chain of {chain.length} steps but observation of {observation.shape[0]}")
+        for s in chain:
+            if s.merge_stats is None:
+                raise ValueError("segments carry no merge statistics: segment with ChangepointDetector(merge_order=...)")
+            if s.merge_stats.num_features != self._merge_features(s.model):
+                raise ValueError(f"merge statistics have {s.merge_stats.num_features} features, the tree's "
+                                 f"order-{self.merge_order} basis over {s.model_name!r} has {self._merge_features(s.model)}")
+        k = len(self.chains)
+        self.chains.append(chain)
+        self.observations.append(observation)
+        ids = [-1] * len(chain)
+        parent, candidates = None, self.roots
+        i = len(chain) - 1
+        while i >= 0:  # from the final segment backwards, as long as segments merge
+            node = self._best_match(chain[i], observation, candidates)
+            if node is None:
+                break
+            node.stats = node.stats + chain[i].merge_stats
+            node.members.append((k, i))
+            ids[i], parent = node.id, node.id
+            candidates = self.children(node.id)
+            i -= 1
+        for j in range(i, -1, -1):  # the rest branches off
+            s = chain[j]
+            node = SkillNode(len(self.nodes), parent, s.model, s.model_name, s.merge_stats, [(k, j)])
+            self.nodes.append(node)
+            ids[j], parent = node.id, node.id
+        self.assignment.append(ids)
+        return ids
+
+    def _merge_features(self, model: int) -> int:
+        return (self.merge_order + 1) ** self.models[model].abstraction.dim
+
+    def _best_match(self, seg: Segment, obs: Tensor, candidates: list[SkillNode]) -> SkillNode | None:
+        """The candidate the segment merges with (overlap, then the largest evidence gain), if any."""
+        best, best_gain = None, 0.0
+        for node in candidates:
+            if node.model != seg.model or not self.overlaps(node, obs[seg.start : seg.end + 1], seg.model):
+                continue
+            merged = (node.stats + seg.merge_stats).log_evidence(self.prior)
+            separate = node.stats.block_diag(seg.merge_stats).log_evidence(self.prior)
+            gain = float(merged - separate)
+            if gain > best_gain:
+                best, best_gain = node, gain
+        return best
+
+    def overlaps(self, node: SkillNode, states: Tensor, model: int) -> bool:
+        """The fast test: is some state of ``states [n, D]`` within ``overlap`` of the node's states?"""
+        ab = self.models[model].abstraction
+        a = ab(states.double())
+        b = ab(self.member_states(node.id).double())
+        return bool(torch.cdist(a, b).min() <= self.overlap)
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def roots(self) -> list[SkillNode]:
+        return [n for n in self.nodes if n.parent is None]
+
+    def children(self, node_id: int) -> list[SkillNode]:
+        return [n for n in self.nodes if n.parent == node_id]
+
+    def __len__(self) -> int:
+        return len(self.nodes)
+
+    def is_chain(self) -> bool:
+        """One root, and no node with two children."""
+        return len(self.roots) == 1 and all(len(self.children(n.id)) <= 1 for n in self.nodes)
+
+    def member_states(self, node_id: int) -> Tensor:
+        """All observations ``[n, D]`` of the segments assigned to a node."""
+        node = self.nodes[node_id]
+        return torch.cat([self.observations[k][self.chains[k][j].start : self.chains[k][j].end + 1]
+                          for k, j in node.members])
+
+    def depth(self, node_id: int) -> int:
+        """0 for a root (it reaches the goal), 1 for its children, ..."""
+        d, n = 0, self.nodes[node_id]
+        while n.parent is not None:
+            d, n = d + 1, self.nodes[n.parent]
+        return d
+
+    def node_labels(self, trajectory: int) -> Tensor:
+        """Per-step node id of one trajectory, ``[T]`` (long)."""
+        chain = self.chains[trajectory]
+        ids = torch.tensor(self.assignment[trajectory])
+        return torch.repeat_interleave(ids, torch.tensor([s.length for s in chain]))
+
+    def describe(self) -> str:
+        """The tree as indented text, roots first."""
+        lines = []
+
+        def walk(n: SkillNode, indent: int) -> None:
+            segs = ", ".join(f"demo {k} [{self.chains[k][j].start}-{self.chains[k][j].end}]" for k, j in n.members)
+            lines.append(f"{'  ' * indent}skill {n.id} ({n.model_name}): {segs}")
+            for c in self.children(n.id):
+                walk(c, indent + 1)
+
+        for r in self.roots:
+            walk(r, 0)
+        return "\n".join(lines)
+
+    # ------------------------------------------------------------------ disk
+    def save(self, path: str | Path) -> Path:
+        """Tensors plus JSON in a ``torch.save`` file that loads with ``weights_only=True``."""
+        meta = {
+            "models": [_model_spec(m) for m in self.models],
+            "merge_order": self.merge_order,
+            "prior": [self.prior.weight_var, self.prior.u, self.prior.v],
+            "overlap": self.overlap,
+            "nodes": [{"id": n.id, "parent": n.parent, "model": n.model, "model_name": n.model_name,
+                       "members": n.members} for n in self.nodes],
+            "chains": [c.to_dict() | {"models": [s.model for s in c]} for c in self.chains],
+            "assignment": self.assignment,
+        }
+        tensors = {f"obs{k}": o.detach().cpu() for k, o in enumerate(self.observations)}
+        for n in self.nodes:
+            for name, t in n.stats.to_dict().items():
+                tensors[f"node{n.id}.{name}"] = torch.as_tensor(t).detach().cpu()
+        path = Path(path)
+        torch.save({"format": TREE_FORMAT, "version": TREE_VERSION, "meta": json.dumps(meta), "tensors": tensors}, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SkillTree":
+        """Read a tree written by :meth:`save`; no code runs on load. A corrupt or foreign file, or
+        another version, raises ``ValueError`` naming it."""
+        path = Path(path)
+        try:
+            payload = torch.load(path, weights_only=True, map_location="cpu")
+        except FileNotFoundError:
+            raise
+        except Exception as e:  # noqa: BLE001 - anything unreadable is "not a tree file"
+            raise ValueError(f"{path}: not a cst-torchrl skill tree ({type(e).__name__})") from None
+        if not isinstance(payload, dict) or payload.get("format") != TREE_FORMAT:
+            raise ValueError(f"{path}: not a cst-torchrl skill tree (format {payload.get('format') if isinstance(payload, dict) else type(payload).__name__!r})")
+        if payload.get("version") != TREE_VERSION:
+            raise ValueError(f"{path}: skill tree version {payload.get('version')}, this cst-torchrl reads {TREE_VERSION}")
+        try:
+            meta, t = json.loads(payload["meta"]), payload["tensors"]
+            models = [_model_from_spec(s) for s in meta["models"]]
+            tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"])
+            for n in meta["nodes"]:
+                stats = SufficientStats(*(t[f"node{n['id']}.{k}"] for k in ("A", "b", "S", "n")))
+                tree.nodes.append(SkillNode(n["id"], n["parent"], n["model"], n["model_name"], stats,
+                                            [tuple(m) for m in n["members"]]))
+            for k, c in enumerate(meta["chains"]):
+                segs = [Segment(s["start"], s["end"], q, s["model"], s["log_evidence"])
+                        for s, q in zip(c["segments"], c["models"])]
+                tree.chains.append(SkillChain(segs, c["length"], c["log_prob"]))
+                tree.observations.append(t[f"obs{k}"])
+            tree.assignment = meta["assignment"]
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{path}: corrupt skill tree ({type(e).__name__}: {e})") from None
+        return tree
+
+
+def segment_aligned(detector: ChangepointDetector, observations: Sequence[Tensor], rewards: Sequence[Tensor], *,
+                    variance: float, abstraction: Abstraction | None = None,
+                    generator: torch.Generator | None = None) -> list[SkillChain]:
+    """Segment demonstrations in turn, each biased toward the changepoint states of the ones before
+    (the paper's alignment bias; PinBall: ``variance = 0.5**2`` in the normalised state space).
+
+    ``abstraction`` is the space of the bias (default: the first model's).
+    """
+    ab = abstraction or detector.models[0].abstraction
+    chains: list[SkillChain] = []
+    for obs, r in zip(observations, rewards):
+        states = [o[c.changepoints] for o, c in zip(observations, chains)]
+        bias = AlignmentBias(ab(torch.cat(states)) if states else ab(obs[:0]), variance, ab) if chains else None
+        chains.append(detector.segment(obs, r, alignment=bias, generator=generator))
+    return chains
+
+
+def _model_spec(m: Model) -> dict:
+    a = m.abstraction
+    return {"name": a.name, "columns": list(a.columns), "low": list(a.low), "high": list(a.high), "motor": a.motor,
+            "basis": m.basis.spec(), "prior": m.prior, "label": m.label}
+
+
+def _model_from_spec(s: dict) -> Model:
+    ab = Abstraction(s["name"], tuple(s["columns"]), tuple(s["low"]), tuple(s["high"]), s["motor"])
+    b = s["basis"]
+    return Model(ab, make_basis(b["kind"], b["dim"], b["order"]), s["prior"], s["label"])

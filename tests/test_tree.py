@@ -1,0 +1,117 @@
+"""Merging chains into a skill tree, and its file format."""
+
+import pytest
+import torch
+
+from cst_torchrl.basis import Abstraction, FourierBasis, Model
+from cst_torchrl.regression import EvidencePrior, SufficientStats
+from cst_torchrl.skills import Segment, SkillChain
+from cst_torchrl.skills.tree import SkillTree
+
+XY = Abstraction("xy", (0, 1), (0.0, 0.0), (1.0, 1.0))
+MODELS = [Model.fourier(XY, 1)]
+ORDER = 2
+PRIOR = EvidencePrior(1e4, 1e-2, 1.0)
+# three generating pieces along a path from (0.1, 0.1) to (0.9, 0.9): value = a . (x, y) + c
+PIECES = [((3.0, -1.0), 0.0), ((-2.0, 2.5), 1.0), ((0.5, 0.5), -0.5)]
+
+
+def trajectory(seed, pieces=PIECES, offset=0.0, n=40):
+    g = torch.Generator().manual_seed(seed)
+    T = n * len(pieces)
+    s = torch.linspace(0.1, 0.9, T, dtype=torch.float64)
+    obs = torch.stack([s, s.flip(0) * 0 + s], -1) + 0.02 * torch.randn(T, 2, generator=g, dtype=torch.float64) + offset
+    y = torch.empty(T, dtype=torch.float64)
+    for k, (a, c) in enumerate(pieces):
+        sl = slice(k * n, (k + 1) * n)
+        y[sl] = obs[sl] @ torch.tensor(a, dtype=torch.float64) + c
+    return obs, y + 0.01 * torch.randn(T, generator=g, dtype=torch.float64)
+
+
+def chain_of(obs, y, n=40):
+    """The true segmentation, with merge statistics of the order-2 basis (direct target)."""
+    hi = FourierBasis(2, ORDER)
+    segs = []
+    for k in range(obs.shape[0] // n):
+        sl = slice(k * n, (k + 1) * n)
+        stats = SufficientStats.from_targets(MODELS[0].features(obs[sl]), y[sl])
+        merge = SufficientStats.from_targets(hi(XY(obs[sl])), y[sl])
+        segs.append(Segment(k * n, (k + 1) * n - 1, 0, "xy", float(stats.log_evidence(PRIOR)), stats, merge))
+    return SkillChain(segs, obs.shape[0], 0.0)
+
+
+def build(trajs):
+    return SkillTree.from_chains([chain_of(o, y) for o, y in trajs], [o for o, _ in trajs], MODELS,
+                                 merge_order=ORDER, prior=PRIOR, overlap=0.05)
+
+
+def test_chains_from_the_same_generating_segments_merge_into_one_chain():
+    tree = build([trajectory(0), trajectory(1), trajectory(2)])
+    assert len(tree) == 3 and tree.is_chain()
+    assert tree.assignment == [[2, 1, 0]] * 3
+    assert [tree.depth(i) for i in range(3)] == [0, 1, 2]
+    assert int(tree.nodes[0].stats.n) == 120
+
+
+def test_chains_whose_segments_differ_branch_at_the_right_node():
+    other = [((-4.0, 1.0), 2.0)] + PIECES[1:]  # the first skill differs, the last two are shared
+    tree = build([trajectory(0), trajectory(1, pieces=other)])
+    assert tree.assignment[1][1:] == tree.assignment[0][1:]  # the two last segments merged
+    branch = tree.nodes[tree.assignment[1][0]]
+    assert tree.assignment[1][0] != tree.assignment[0][0] and branch.parent == tree.assignment[0][1]
+    assert not tree.is_chain() and len(tree.roots) == 1
+
+
+def test_a_failed_merge_ends_the_merge_even_if_earlier_segments_match():
+    other = [PIECES[0], ((-4.0, 1.0), 2.0), PIECES[2]]  # the middle differs: the first cannot merge
+    tree = build([trajectory(0), trajectory(1, pieces=other)])
+    a0, a1 = tree.assignment
+    assert a1[2] == a0[2] and a1[1] != a0[1] and a1[0] != a0[0]
+
+
+def test_non_overlapping_segments_never_merge():
+    far = trajectory(1, offset=0.5)  # the same functions, in another part of the space
+    tree = build([trajectory(0), far])
+    assert len(tree.roots) == 2 and len(tree) == 6
+
+
+def test_save_load_round_trips_exactly(tmp_path):
+    tree = build([trajectory(0), trajectory(1, pieces=[((-4.0, 1.0), 2.0)] + PIECES[1:])])
+    back = SkillTree.load(tree.save(tmp_path / "tree.pt"))
+    assert back.assignment == tree.assignment and back.describe() == tree.describe()
+    assert back.merge_order == tree.merge_order and back.prior == tree.prior and back.overlap == tree.overlap
+    for a, b in zip(tree.nodes, back.nodes):
+        assert (a.id, a.parent, a.model, a.model_name, a.members) == (b.id, b.parent, b.model, b.model_name, b.members)
+        for k in ("A", "b", "S", "n"):
+            assert torch.equal(getattr(a.stats, k), getattr(b.stats, k))
+    for a, b in zip(tree.observations, back.observations):
+        assert torch.equal(a, b)
+    assert back.models[0].abstraction == XY and back.models[0].basis == MODELS[0].basis
+    # and the loaded tree keeps merging like the original
+    t3 = trajectory(3)
+    assert back.add_chain(chain_of(*t3), t3[0]) == tree.add_chain(chain_of(*t3), t3[0])
+
+
+def test_corrupt_foreign_and_future_files_are_refused_clearly(tmp_path):
+    (tmp_path / "junk.pt").write_bytes(b"not a tree at all")
+    with pytest.raises(ValueError, match="not a cst-torchrl skill tree"):
+        SkillTree.load(tmp_path / "junk.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="not a cst-torchrl skill tree"):
+        SkillTree.load(tmp_path / "foreign.pt")
+    path = build([trajectory(0)]).save(tmp_path / "t.pt")
+    payload = torch.load(path, weights_only=True)
+    torch.save(payload | {"version": 99}, tmp_path / "future.pt")
+    with pytest.raises(ValueError, match="version 99"):
+        SkillTree.load(tmp_path / "future.pt")
+    torch.save(payload | {"meta": "{}"}, tmp_path / "broken.pt")
+    with pytest.raises(ValueError, match="corrupt skill tree"):
+        SkillTree.load(tmp_path / "broken.pt")
+
+
+def test_chains_without_merge_statistics_are_refused():
+    o, y = trajectory(0)
+    c = chain_of(o, y)
+    c.segments[0].merge_stats = None
+    with pytest.raises(ValueError, match="merge_order"):
+        SkillTree.from_chains([c], [o], MODELS, merge_order=ORDER)
