@@ -189,7 +189,9 @@ def test_alignment_biases_toward_earlier_changepoints():
     t.generator = torch.Generator().manual_seed(SEED)
     t.segment_batch(torch.cat(TRAJS[1:]))
     bias = AlignmentBias.from_changepoints(TRAJS[0]["observation"], first[0].changepoints, XY, 0.05**2)
-    assert [c.changepoints for c in t.chains[1:]] == [c.changepoints for c in truth(det, TRAJS[1:], alignment=bias)]
+    aligned = [c.changepoints for c in truth(det, TRAJS[1:], alignment=bias)]
+    assert [c.changepoints for c in t.chains[1:]] == aligned
+    assert aligned != [c.changepoints for c in truth(det, TRAJS[1:])]  # the bias did move changepoints
 
 
 def test_construction_errors():
