@@ -254,3 +254,17 @@ def test_pinball_demonstrations_into_a_buffer(demos):
         lo += d.shape[0]
         assert torch.equal(labels, t.tree.node_labels(k))
     print(t.tree.describe())
+
+
+def test_motor_key_forces_a_changepoint_at_a_switch():
+    data = TRAJS[0].clone()
+    motor = torch.zeros(90, dtype=torch.long)
+    motor[50:] = 1
+    data.set("motor", motor)
+    det = detector()
+    t = CSTTransform(det, motor_key="motor", generator=torch.Generator().manual_seed(SEED))
+    out = t.segment_batch(data)
+    assert bool(out["changepoint"][49])
+    ref = det.segment(data["observation"], data["next", "reward"].squeeze(-1), motor=motor,
+                      generator=torch.Generator().manual_seed(SEED))
+    assert t.chains[0].changepoints == ref.changepoints
