@@ -178,6 +178,35 @@ def _segment(args: argparse.Namespace) -> int:
     return 0
 
 
+def default_config_dir() -> Path:
+    """``configs/`` beside the package (an editable or source checkout)."""
+    return Path(__file__).resolve().parents[1] / "configs"
+
+
+def load_config(name: str, overrides: list[str], config_dir: str | None = None):
+    """A Hydra config from ``config_dir`` (default ``configs/``) with ``key=value`` overrides."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    cdir = Path(config_dir) if config_dir else default_config_dir()
+    if not (cdir / f"{name}.yaml").exists():
+        raise InputError(f"no config {name}.yaml in {cdir} (give --config-dir)")
+    try:
+        with initialize_config_dir(config_dir=str(cdir.resolve()), version_base=None):
+            return compose(config_name=name, overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as e:
+        raise InputError(f"config {name}: {str(e).splitlines()[0]}") from None
+
+
+def _pinball(args: argparse.Namespace) -> int:
+    from cst_torchrl.experiments.pinball import run
+
+    cfg = load_config("pinball", args.overrides, args.config_dir)
+    run(cfg)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cst-torchrl", description="CST: skill trees from demonstrations (TorchRL).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -195,6 +224,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--v", type=float, default=1.0, help="noise prior InvGamma(v/2, u/2): v")
     s.add_argument("--seed", type=int, default=0, help="seed of the resampling draws")
     s.set_defaults(func=_segment)
+    p = sub.add_parser("pinball", help="the paper's PinBall pipeline: demonstrations, skill tree, Figure 3, learning")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/pinball.yaml, e.g. train.runs=4 seed=1")
+    p.add_argument("--config-dir", help="directory holding pinball.yaml (default: the repository's configs/)")
+    p.set_defaults(func=_pinball)
     return ap
 
 

@@ -1,0 +1,27 @@
+# The paper's PinBall pipeline (section 4): `make demo`, or `cst-torchrl pinball [key=value ...]`.
+layout: pinball_hard_multi
+seed: 0
+out: outputs/pinball
+
+demos:
+  path: null        # a saved DemonstrationSet directory (envs.pinball.io); null: the automatic demonstrator
+  per_start: 1      # demonstrations per start state (the paper: one pair, one per start)
+
+segment:
+  expected_length: 100   # k
+  num_kept: 30           # M (the paper prints M and N swapped)
+  max_particles: 50      # N
+  order: 1               # Fourier order of the segmentation models (16 features in 4-D)
+  merge_order: 3         # the learner's basis, used for merging
+  gamma: 1.0
+  weight_var: 1.0e8      # prior weight variance (paper's delta read as a ridge; broad enough for the goal's 1e4)
+  u: 100.0               # noise prior InvGamma(v/2, u/2), chosen for PinBall's return scale
+  v: 1.0
+  alignment_variance: 0.25   # 0.5^2 isotropic Gaussians at the first demonstration's changepoints; 0: none
+  overlap: 0.05              # merge overlap test: closest states within this distance in [0,1]^4
+
+train:
+  runs: 10            # independent agents (seeds) per method, run as one batch
+  episodes: 20
+  max_actions: 10000  # episode cap
+  flat_baseline: true

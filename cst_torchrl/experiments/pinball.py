@@ -1,0 +1,110 @@
+"""The paper's PinBall pipeline end to end (``make demo``, ``cst-torchrl pinball``).
+
+demonstrations (automatic planner, or a recorded set) -> segmentation (the second demonstration
+of each pair biased toward the first's changepoints) -> skill tree -> Figure 3 -> CST agents and
+flat Sarsa agents trained from it -> learning curves (Figure 4 without its skill-chaining curves).
+
+This is the integration layer: it is the one part of ``cst_torchrl`` that imports a domain.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+
+from cst_torchrl.basis import Abstraction, Model
+from cst_torchrl.changepoint import ChangepointDetector
+from cst_torchrl.regression import EvidencePrior
+from cst_torchrl.skills.tree import SkillTree, segment_aligned
+
+__all__ = ["run", "demonstrations", "build_tree", "figure3"]
+
+
+def demonstrations(cfg: DictConfig):
+    """The configured demonstration set: ``demos.path`` (a saved set) or the automatic demonstrator."""
+    from envs.pinball import demonstrate
+    from envs.pinball.io import DemonstrationSet
+
+    if cfg.demos.get("path"):
+        ds = DemonstrationSet.load(cfg.demos.path)
+        if ds.layout != cfg.layout:
+            raise ValueError(f"{cfg.demos.path}: demonstrations of {ds.layout!r}, the config's layout is {cfg.layout!r}")
+        return ds
+    return demonstrate(cfg.layout, n_per_start=cfg.demos.per_start, seed=cfg.seed, dtype=torch.float64)
+
+
+def build_tree(cfg: DictConfig, trajectories) -> SkillTree:
+    """Segment (aligned in order) and merge the demonstrations' chains into a tree."""
+    from envs.pinball import PINBALL_ABSTRACTIONS
+
+    s = cfg.segment
+    prior = EvidencePrior(s.weight_var, s.u, s.v)
+    model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), s.order)
+    det = ChangepointDetector([model], expected_length=s.expected_length, num_kept=s.num_kept,
+                              max_particles=s.max_particles, gamma=s.gamma, prior=prior, merge_order=s.merge_order)
+    obs = [td["observation"].double() for td in trajectories]
+    rew = [td["next", "reward"].squeeze(-1).double() for td in trajectories]
+    gen = torch.Generator().manual_seed(cfg.seed)
+    if s.alignment_variance:
+        chains = segment_aligned(det, obs, rew, variance=s.alignment_variance, generator=gen)
+    else:
+        chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
+    return SkillTree.from_chains(chains, obs, det.models, merge_order=s.merge_order, prior=prior, overlap=s.overlap)
+
+
+def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:
+    """The paper's Figure 3: (a) the layout, (b, c) two segmented demonstrations, (d) the merged
+    assignment (both demonstrations coloured by skill-tree node)."""
+    import matplotlib.pyplot as plt
+
+    from envs.pinball.render import render_frame
+
+    a, b = pair
+    panels = [("(a) " + layout, render_frame(layout, size=360))]
+    for k, tag in ((a, "(b)"), (b, "(c)")):
+        o = tree.observations[k]
+        panels.append((f"{tag} demonstration {k}: {len(tree.chains[k])} segments",
+                       render_frame(layout, state=o[0], trajectory=o, segments=tree.chains[k].segment_ids(), size=360)))
+    merged = render_frame(layout, trajectory=tree.observations[a], segments=tree.node_labels(a), size=360).copy()
+    second = render_frame(layout, trajectory=tree.observations[b], segments=tree.node_labels(b), size=360)
+    background = render_frame(layout, size=360)
+    drawn = (second != background).any(-1)
+    merged[drawn] = second[drawn]
+    panels.append((f"(d) merged: {len(tree)} skills", merged))
+    fig, axes = plt.subplots(1, 4, figsize=(14, 3.9))
+    for ax, (title, img) in zip(axes, panels):
+        ax.imshow(img)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(cfg: DictConfig) -> dict:
+    """The whole pipeline; returns a summary (also written as ``summary.json`` under ``cfg.out``)."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    ds = demonstrations(cfg)
+    print(f"[1/4] {len(ds)} demonstrations of {cfg.layout} ({ds.source}) in {time.perf_counter() - t0:.0f} s: "
+          f"lengths {[len(td) for td in ds.trajectories]}")
+    ds.save(out / "demonstrations")
+    tree = build_tree(cfg, ds.trajectories)
+    tree.save(out / "skill_tree.pt")
+    print(f"[2/4] skill tree: {len(tree)} skills, {len(tree.roots)} root(s)\n{tree.describe()}")
+    figure3(cfg.layout, tree, out / "figure3.png")
+    print(f"[3/4] wrote {out / 'figure3.png'}")
+    summary = {"demonstrations": [len(td) for td in ds.trajectories], "skills": len(tree),
+               "roots": len(tree.roots), "assignment": tree.assignment}
+    if cfg.train.episodes > 0:
+        from cst_torchrl.experiments.learning import learning_curves
+
+        summary["learning"] = learning_curves(cfg, tree, out)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(f"done in {time.perf_counter() - t0:.0f} s; outputs in {out}")
+    return summary

@@ -1,0 +1,39 @@
+"""The PinBall pipeline's configuration and its stages on a cheap layout."""
+
+import json
+
+import pytest
+
+from cst_torchrl.cli import load_config, main
+
+
+def test_config_overrides_and_bad_keys(capsys):
+    cfg = load_config("pinball", ["train.runs=3", "segment.num_kept=20"])
+    assert cfg.train.runs == 3 and cfg.segment.num_kept == 20 and cfg.layout == "pinball_hard_multi"
+    assert main(["pinball", "no_such_key=1"]) == 2
+    assert "Could not override" in capsys.readouterr().err
+
+
+def test_pipeline_stages_on_a_small_layout(tmp_path):
+    from cst_torchrl.experiments.pinball import run
+
+    cfg = load_config("pinball", ["layout=pinball_simple_multi", "train.episodes=0", f"out={tmp_path}",
+                                  "segment.expected_length=40"])
+    summary = run(cfg)
+    assert len(summary["demonstrations"]) == 3  # one per start of the layout
+    assert (tmp_path / "figure3.png").stat().st_size > 10_000
+    from cst_torchrl.skills.tree import SkillTree
+
+    tree = SkillTree.load(tmp_path / "skill_tree.pt")
+    assert len(tree) == summary["skills"] and tree.assignment == summary["assignment"]
+    assert json.loads((tmp_path / "summary.json").read_text())["roots"] == len(tree.roots)
+
+
+def test_recorded_demonstrations_of_another_layout_are_refused(tmp_path):
+    from envs.pinball import demonstrate
+    from cst_torchrl.experiments.pinball import demonstrations
+
+    demonstrate("pinball_empty", n_per_start=1, seed=0).save(tmp_path / "set")
+    cfg = load_config("pinball", [f"demos.path={tmp_path / 'set'}"])
+    with pytest.raises(ValueError, match="pinball_empty"):
+        demonstrations(cfg)
