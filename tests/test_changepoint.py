@@ -13,14 +13,7 @@ from cst_torchrl.changepoint import (
 from cst_torchrl.regression import EvidencePrior
 
 
-
-@pytest.fixture(autouse=True)
-def _float64():
-    """These checks are about float64 arithmetic; restore the default for other modules."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64")  # these checks are about float64 arithmetic
 
 TIME = Abstraction("t", (0,), (0.0,), (1.0,))
 LINEAR = Model(TIME, PolynomialBasis(1, 1), label="linear")

@@ -8,14 +8,7 @@ import torch
 from cst_torchrl.regression import EvidencePrior, SufficientStats, discounted_returns
 
 
-
-@pytest.fixture(autouse=True)
-def _float64():
-    """These checks are about float64 arithmetic; restore the default for other modules."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64")  # these checks are about float64 arithmetic
 
 
 def _numerical_evidence(phi, y, prior):
