@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -68,14 +67,24 @@ def matmul_gflops() -> float:
     return 2 * 1024**3 / statistics.median(ts) / 1e9
 
 
+def _status_mb(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def peak_memory_child(T: int) -> None:
+    """Peak RSS of segmenting one T-step trajectory: the whole process, and above the RSS it had
+    with the data in memory (the kernel's peak counter is reset just before the call)."""
     obs, reward = synthetic(1, T)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM (peak RSS) to the current RSS
+    base = _status_mb("VmRSS")
     t = time.perf_counter()
     chain = detector().segment(obs[0], reward[0], generator=torch.Generator().manual_seed(0))
     dt = time.perf_counter() - t
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(f"{peak / 1024:.1f} {(peak - base) / 1024:.1f} {dt:.1f} {len(chain)}")
+    peak = _status_mb("VmHWM")
+    print(f"{peak:.1f} {peak - base:.1f} {dt:.1f} {len(chain)}")
 
 
 def main() -> None:
@@ -122,7 +131,7 @@ def main() -> None:
     if not args.quick:
         out = subprocess.run([sys.executable, __file__, "--peak-child", "1000000"], capture_output=True,
                              text=True, check=True).stdout.split()
-        rows.append(("one 10^6-step trajectory: peak RSS MB (over start)", f"{out[0]} ({out[1]})", "< 500"))
+        rows.append(("one 10^6-step trajectory: peak RSS MB (above the data)", f"{out[0]} ({out[1]})", "< 500"))
         rows.append(("  its time s / segments", f"{out[2]} / {out[3]}", ""))
 
     width = max(len(r[0]) for r in rows)
