@@ -85,6 +85,7 @@ class BlockRecursion:
         N, M = self.max_particles, self.num_kept
         K = N + Q - 1
         self._setup(T, dt, dev)
+        self._fc_lo = -1  # first step of the feature cache (none yet)
         m = self.m
         self.bp = torch.zeros(B, T + 1, 2, dtype=torch.int32, device=dev)
         # particle slots (compact: the live ones of a row are its first `count`)
@@ -143,6 +144,14 @@ class BlockRecursion:
         self.gpow_lag = torch.where(self.tri, self.gamma ** lag.clamp_min(0), 0.0)  # gamma^(s-i)
         self.gpow = self.gamma ** torch.arange(2 * Wm + 2, dtype=dt, device=dev)
 
+    def _features(self, t0: int, W: int, nb: int, chunk: int = 4096) -> Tensor:
+        """Features of steps ``t0..t0+W-1``, ``[nb, Q, W, m]``, computed ``chunk`` steps at a time."""
+        lo = self._fc_lo
+        if lo < 0 or t0 + W > lo + self._fc.shape[2] or self._fc.shape[0] < nb:
+            self._fc_lo = lo = t0
+            self._fc = self.feats(self.obs[:nb, t0 : t0 + max(chunk, W)]).permute(0, 2, 1, 3)
+        return self._fc[:nb, :, t0 - lo : t0 - lo + W]
+
     def _block_length(self, t0: int, n_allowed: Tensor, nb: int) -> int:
         """Steps until the first row must resample or switch motor (at most ``max_block``)."""
         W = min(self.max_block, self.lengths[0] - t0)
@@ -161,7 +170,7 @@ class BlockRecursion:
         dt, dev = self.obs.dtype, self.obs.device
         Q, m, g = self.allowed.shape[-1], self.m, self.gamma
         K = self.fs.shape[1]
-        phi = self.feats(self.obs[:nb, t0 : t0 + W]).permute(0, 2, 1, 3)  # [nb, Q, W, m]
+        phi = self._features(t0, W, nb)  # [nb, Q, W, m]
         r = self.y[:nb, t0 : t0 + W]  # [nb, W]
         # block particles: the K slots, then Q new ones after each of the steps t0+1..t0+W-1,
         # which see the block's rows from their first one r0 on (rows before it are zero)
