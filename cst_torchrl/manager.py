@@ -1,0 +1,204 @@
+"""``OptionManager``: the CST agent's overall-task policy as a TorchRL module (ALGORITHM.md section 6).
+
+Per environment the manager chooses an *extended action* ("choice"): one of the ``A`` primitive
+actions (``0..A-1``) or an option (``A + o``) whose initiation set holds at the current state (and
+whose target does not already hold there), epsilon-greedily (epsilon 0.01) from linear action
+values over an order-5 Fourier basis of the full state (alpha 0.0005 scaled per feature, gamma 1),
+learnt by SMDP Sarsa (:meth:`OptionManager.smdp_update`). A chosen option runs its own policy until
+its termination (:meth:`OptionSet.terminates`: target reached, or its step cap); a primitive choice
+lasts one step.
+
+Per-env state in the tensordict (all at the root; :meth:`make_tensordict_primer` puts them in the
+env's specs so that ``env.rollout(policy=manager)``, ``Collector`` and batched envs carry them from
+step to step and reset them, per env, on (partial) resets):
+
+* ``"option"`` long: the executing option, -1 = none (a primitive choice, or nothing yet);
+* ``"option_steps"`` long: steps taken by the current choice;
+* ``"choice"`` long: the current extended action (-1 = none yet);
+* ``"choice_start"`` float ``[D]``: the observation where the current choice was made (the SMDP
+  update's ``s`` and the initiation refinement's start state).
+
+``forward`` also writes ``"action"`` (the primitive action to take), ``"decision"`` (bool: a new
+choice was made at this state) and ``"option_ended"`` / ``"option_success"`` (bool: the option
+executing up to this state terminated here / reached its target). Rewards are not seen by the
+policy (``step_mdp`` drops them); the SMDP return of a choice is accumulated by the training loop
+(:mod:`cst_torchrl.agents.loop`), which calls the same tensor-level :meth:`OptionManager.step`.
+
+Runs: ``R`` independent learners live in the leading dimension of the weights; env ``b`` of a
+flattened batch of ``B = R * E`` belongs to run ``b // E`` (``envs_per_run = E``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor
+
+from cst_torchrl.basis import Abstraction, FourierBasis
+from cst_torchrl.learners import LinearQ, epsilon_greedy
+
+__all__ = ["OptionManager", "OptionState"]
+
+
+class OptionState(NamedTuple):
+    """Per-env manager state (flat ``[B]`` tensors; ``start`` is ``[B, D]``)."""
+
+    option: Tensor
+    steps: Tensor
+    choice: Tensor
+    start: Tensor
+
+    @classmethod
+    def empty(cls, batch: int, obs_dim: int, dtype=torch.float32, device=None) -> "OptionState":
+        z = torch.zeros(batch, dtype=torch.long, device=device)
+        return cls(z - 1, z.clone(), z - 1, torch.zeros(batch, obs_dim, dtype=dtype, device=device))
+
+
+class StepOut(NamedTuple):
+    action: Tensor      # [B] primitive action to take
+    state: OptionState  # the state after this decision (steps already counted)
+    decision: Tensor    # [B] bool: a new choice was made here
+    ended: Tensor       # [B] bool: the option executing up to here terminated here
+    success: Tensor     # [B] bool: ... by reaching its target
+    prev: OptionState   # the state before (for the loop's bookkeeping)
+
+
+class OptionManager(TensorDictModuleBase):
+    """SMDP Sarsa over primitive actions and options (module docstring).
+
+    Args:
+        options: an :class:`~cst_torchrl.skills.option.OptionSet` (``None``: primitives only,
+            i.e. a flat Sarsa agent).
+        abstraction: the manager's view of the observation (PinBall: the full state).
+        num_runs: ``R``.
+        num_actions: primitive actions ``A``.
+        order: Fourier order (paper: 5).
+        alpha, gamma, epsilon: Sarsa parameters (paper: 0.0005, 1, 0.01).
+        envs_per_run: ``E`` (env ``b`` belongs to run ``b // E``).
+        observation_key: the observation's key.
+        generator: the ``torch.Generator`` of all exploration draws (manager and options).
+    """
+
+    def __init__(self, options, abstraction: Abstraction, num_runs: int, *, num_actions: int = 5, order: int = 5,
+                 alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01, envs_per_run: int = 1,
+                 observation_key="observation", generator: Optional[torch.Generator] = None,
+                 dtype: torch.dtype = torch.float32):
+        super().__init__()
+        self.options = options
+        self.abstraction = abstraction
+        self.basis = FourierBasis(abstraction.dim, order)
+        self.num_runs, self.num_actions, self.envs_per_run = int(num_runs), int(num_actions), int(envs_per_run)
+        self.num_options = 0 if options is None else options.num_options
+        if options is not None and options.num_runs != self.num_runs:
+            raise ValueError(f"OptionSet has {options.num_runs} runs, the manager {num_runs}")
+        self.q = LinearQ.from_basis(self.basis, num_runs, num_actions + self.num_options, 1,
+                                    alpha=alpha, gamma=gamma, epsilon=epsilon, dtype=dtype)
+        self.generator = generator if generator is not None else torch.Generator()
+        self.observation_key = observation_key
+        self.in_keys = [observation_key, "option", "option_steps", "choice", "choice_start"]
+        self.out_keys = ["action", "option", "option_steps", "choice", "choice_start", "decision",
+                         "option_ended", "option_success"]
+
+    # ------------------------------------------------------------------ tensor-level API
+    def features(self, obs: Tensor) -> Tensor:
+        return self.basis(self.abstraction(obs.to(self.q.weight.dtype)))
+
+    def run_index(self, batch: int, device=None) -> Tensor:
+        return torch.arange(batch, device=device) // self.envs_per_run
+
+    def mask(self, obs: Tensor, run: Tensor) -> Tensor:
+        """Allowed choices ``[B, A + O]``: every primitive, and the available options."""
+        prim = torch.ones(obs.shape[0], self.num_actions, dtype=torch.bool, device=obs.device)
+        if self.options is None:
+            return prim
+        return torch.cat([prim, self.options.available(obs, run)], 1)
+
+    def choose(self, obs: Tensor, run: Tensor, phi: Optional[Tensor] = None, epsilon: Optional[float] = None) -> Tensor:
+        """Epsilon-greedy choices among the allowed ones at ``obs [B, D]``: ``[B]`` long."""
+        phi = self.features(obs) if phi is None else phi
+        q = self.q.q_values(phi, run, torch.zeros_like(run))
+        eps = self.q.epsilon if epsilon is None else epsilon
+        return epsilon_greedy(q, eps, self.generator, self.mask(obs, run))
+
+    def step(self, obs: Tensor, state: OptionState, run: Optional[Tensor] = None) -> StepOut:
+        """One decision for every env at ``obs [B, D]`` given the current per-env state.
+
+        Ends options whose termination holds here (target or step cap), makes a new choice where
+        no option runs, and returns the primitive action of every env."""
+        B = obs.shape[0]
+        run = self.run_index(B, obs.device) if run is None else run
+        option, steps, choice, start = state
+        if self.options is not None:
+            ended, success = self.options.terminates(obs, run, option, steps)
+        else:
+            ended = success = torch.zeros(B, dtype=torch.bool, device=obs.device)
+        need = (option < 0) | ended
+        new = self.choose(obs, run)
+        choice = torch.where(need, new, choice)
+        is_opt = choice >= self.num_actions
+        option = torch.where(need, torch.where(is_opt, choice - self.num_actions, -1), option)
+        steps = torch.where(need, torch.zeros_like(steps), steps)
+        start = torch.where(need.unsqueeze(-1), obs.to(start.dtype), start)
+        if self.options is not None and bool((option >= 0).any()):
+            opt_action = self.options.act(obs, run, option, self.generator)
+            action = torch.where(option >= 0, opt_action, choice)
+        else:
+            action = choice
+        return StepOut(action, OptionState(option, steps + 1, choice, start), need, ended, success, state)
+
+    @torch.no_grad()
+    def smdp_update(self, start_obs: Tensor, choice: Tensor, reward: Tensor, duration: Tensor, next_obs: Tensor,
+                    next_choice: Tensor, terminal: Tensor, run: Tensor) -> Tensor:
+        """SMDP Sarsa for ``n`` completed choices: ``Q(s, c) += alpha (G + gamma^k (1 - terminal)
+        Q(s', c') - Q(s, c))``; returns ``delta [n]``."""
+        if start_obs.shape[0] == 0:
+            return start_obs.new_zeros(0)
+        zero = torch.zeros_like(run)
+        return self.q.sarsa_update(self.features(start_obs), choice, reward, self.features(next_obs), next_choice,
+                                   terminal, run, zero, duration=duration)
+
+    # ------------------------------------------------------------------ TensorDict face
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        bs = tensordict.batch_size
+        obs = tensordict.get(self.observation_key)
+        D = obs.shape[-1]
+        flat = obs.reshape(-1, D)
+        B = flat.shape[0]
+
+        def get(key, default):
+            v = tensordict.get(key, None)
+            return default if v is None else v.reshape(default.shape).to(default.dtype)
+
+        empty = OptionState.empty(B, D, obs.dtype, obs.device)
+        state = OptionState(get("option", empty.option), get("option_steps", empty.steps),
+                            get("choice", empty.choice), get("choice_start", empty.start))
+        out = self.step(flat, state)
+        tensordict.set("action", out.action.reshape(bs))
+        tensordict.set("option", out.state.option.reshape(bs))
+        tensordict.set("option_steps", out.state.steps.reshape(bs))
+        tensordict.set("choice", out.state.choice.reshape(bs))
+        tensordict.set("choice_start", out.state.start.reshape(*bs, D))
+        tensordict.set("decision", out.decision.reshape(bs))
+        tensordict.set("option_ended", out.ended.reshape(bs))
+        tensordict.set("option_success", out.success.reshape(bs))
+        return tensordict
+
+    def make_tensordict_primer(self, obs_dim: Optional[int] = None, dtype: torch.dtype = torch.float32):
+        """A :class:`~torchrl.envs.TensorDictPrimer` of the per-env state (``"option"`` and
+        ``"choice"`` default -1, ``"option_steps"`` 0, ``"choice_start"`` zeros ``[obs_dim]``),
+        with ``expand_specs=True`` so it fits batched envs."""
+        from torchrl.data import Composite, Unbounded
+        from torchrl.envs import TensorDictPrimer
+
+        D = int(obs_dim if obs_dim is not None else max(self.abstraction.columns) + 1)
+        spec = Composite(
+            option=Unbounded((), dtype=torch.long),
+            option_steps=Unbounded((), dtype=torch.long),
+            choice=Unbounded((), dtype=torch.long),
+            choice_start=Unbounded((D,), dtype=dtype),
+        )
+        return TensorDictPrimer(spec, default_value={"option": -1, "option_steps": 0, "choice": -1,
+                                                     "choice_start": 0.0}, expand_specs=True)

@@ -1,0 +1,333 @@
+"""Options built from a skill tree (paper sections 3 and 4.1; ALGORITHM.md section 6).
+
+Every tree node becomes an option ``o``:
+
+* **Initiation set** ``I_o``: an :class:`~cst_torchrl.learners.InitiationClassifier` (logistic
+  regression on 2nd-order polynomial features of the node's abstraction, learning rate 0.1, 100
+  sweeps per new point), first fit on the states of the node's demonstrated segments (against
+  uniform pseudo-negatives, see the classifier's docstring) and refined from later executions:
+  the start state of an execution that reached its target is a positive, of one that ran out of
+  steps a negative (:meth:`OptionSet.refine`).
+* **Termination** ``beta_o``: the option's target holds -- its parent's initiation set
+  (``parent[o] >= 0``), or the task goal (the env's termination) for a root (``parent[o] = -1``).
+  An execution also ends after ``step_cap[o]`` steps (a failure; default twice the option's longest
+  demonstrated segment, at least ``min_step_cap`` = 50 and at most ``max_step_cap`` = 500) and when
+  the episode ends. It does *not* end on leaving the option's own initiation set (skill chaining
+  runs an option until its target or its time-out; the initiation set only gates the start).
+* **Policy**: Q-learning (alpha 0.0005 scaled per feature by ``1/||c||``, gamma 1, epsilon 0.01)
+  over an order-3 Fourier basis of the node's abstraction. Option reward = the domain reward, plus
+  ``termination_reward`` on reaching the target for a non-root option (default 10,000, the
+  PinBall goal reward: the paper, section 7, "each option reward can be obtained from [the domain
+  reward] by adding in a termination reward"; without it a non-root option's demonstrated actions
+  would be the only ones pushed *below* the untried actions' zero initial values by replay). A
+  root's target is the goal, whose reward the domain already pays, so it gets nothing extra.
+  Steps that reach the target are terminal (no bootstrap); a time-out bootstraps.
+* **Initialisation** (``init=``): ``"replay"`` (the paper's choice): ``replay_passes`` (10) passes
+  of experience replay of the option's demonstrated segments, each a forward sweep over the
+  segments' ``(s, a, r, s')`` transitions with Q-learning updates, the segment's last transition
+  terminal (with the termination reward); all options' transitions at the same offset go in one
+  batched update. ``"lstsq"``: ``Q(s, a) = V(s)`` for all ``a`` with ``V`` the least-squares value
+  fit of the node's merge statistics (``SufficientStats.weights``; needs ``tree.merge_order`` equal
+  to the option order). ``"lstsq+replay"``: the fit, then replay. ``"none"``: zeros.
+
+All options of a tree are ONE batched structure, :class:`OptionSet`: options are grouped by
+abstraction (PinBall: one group); each group holds one :class:`~cst_torchrl.learners.LinearQ`
+``[R, O_g, A, m_g]`` and one initiation classifier ``[R, O_g, F_g]`` for all ``R`` runs and its
+``O_g`` options. Per-step work loops over the groups only (never over options or envs).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from cst_torchrl.basis import Abstraction, FourierBasis
+from cst_torchrl.learners import InitiationClassifier, LinearQ
+
+__all__ = ["Option", "OptionSet"]
+
+
+@dataclass(frozen=True)
+class Option:
+    """Description of one option (a tree node): its id, target (``parent``, -1 = the goal),
+    abstraction group and index in it, step cap and demonstrated segments ``(traj, start, end)``."""
+
+    id: int
+    parent: int
+    group: int
+    local: int
+    step_cap: int
+    segments: tuple[tuple[int, int, int], ...] = ()
+
+
+class _Group(nn.Module):
+    """The options of one abstraction: one Q-learner and one initiation classifier."""
+
+    def __init__(self, abstraction: Abstraction, num_runs: int, num_options: int, num_actions: int, order: int,
+                 q_kw: dict, init_kw: dict):
+        super().__init__()
+        self.abstraction = abstraction
+        self.basis = FourierBasis(abstraction.dim, order)
+        self.q = LinearQ.from_basis(self.basis, num_runs, num_actions, num_options, **q_kw)
+        self.initiation = InitiationClassifier(num_runs, num_options, abstraction, **init_kw)
+
+    def features(self, obs: Tensor) -> Tensor:
+        return self.basis(self.abstraction(obs.to(self.q.weight.dtype)))
+
+
+class OptionSet(nn.Module):
+    """``O`` options (of ``R`` runs) as one batched structure.
+
+    Args:
+        num_runs: ``R``.
+        abstractions: one per group.
+        groups: ``[O]`` group of each option.
+        parents: ``[O]`` target of each option (-1: the goal).
+        step_caps: ``[O]`` step cap of one execution.
+        num_actions: primitive actions ``A`` (PinBall: 5).
+        order: Fourier order of the option policies (paper: 3).
+        alpha, gamma, epsilon: Q-learning parameters (paper: 0.0005, 1, 0.01).
+        termination_reward: added on reaching the target for non-root options (module docstring).
+        initiation_kw: extra arguments of :class:`InitiationClassifier` (defaults: order 2, lr 0.1,
+            100 sweeps per point).
+        options: optional :class:`Option` descriptions (kept for reference).
+
+    Buffers: ``parent [O]``, ``step_cap [O]``, ``group [O]``, ``local [O]`` (long); each group's
+    ``q.weight [R, O_g, A, m_g]`` and classifier buffers (all in ``state_dict``).
+    """
+
+    parent: Tensor
+    step_cap: Tensor
+    group: Tensor
+    local: Tensor
+
+    def __init__(self, num_runs: int, abstractions: Sequence[Abstraction], groups: Sequence[int],
+                 parents: Sequence[int], step_caps: Sequence[int], *, num_actions: int = 5, order: int = 3,
+                 alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01,
+                 termination_reward: float = 10000.0, initiation_kw: Optional[dict] = None,
+                 options: Optional[Sequence[Option]] = None, dtype: torch.dtype = torch.float32):
+        super().__init__()
+        O = len(groups)
+        if not (len(parents) == len(step_caps) == O) or O == 0:
+            raise ValueError("OptionSet: groups, parents and step_caps need one entry per option (at least one)")
+        if any(p >= O or p < -1 for p in parents):
+            raise ValueError("OptionSet: a parent must be -1 or an option index")
+        self.num_runs, self.num_options, self.num_actions = int(num_runs), O, int(num_actions)
+        self.order, self.gamma, self.termination_reward = int(order), float(gamma), float(termination_reward)
+        self.options = list(options) if options is not None else []
+        g = torch.as_tensor(list(groups), dtype=torch.long)
+        local = torch.zeros(O, dtype=torch.long)
+        for k in range(len(abstractions)):
+            sel = (g == k).nonzero().squeeze(-1)
+            local[sel] = torch.arange(sel.numel())
+        self.register_buffer("group", g)
+        self.register_buffer("local", local)
+        self.register_buffer("parent", torch.as_tensor(list(parents), dtype=torch.long))
+        self.register_buffer("step_cap", torch.as_tensor(list(step_caps), dtype=torch.long))
+        q_kw = dict(alpha=alpha, gamma=gamma, epsilon=epsilon, dtype=dtype)
+        init_kw = dict(order=2, lr=0.1, sweeps_per_point=100, dtype=dtype) | dict(initiation_kw or {})
+        self.groups = nn.ModuleList(
+            _Group(ab, num_runs, int((g == k).sum()), num_actions, order, q_kw, init_kw)
+            for k, ab in enumerate(abstractions)
+        )
+        if any(int((g == k).sum()) == 0 for k in range(len(abstractions))):
+            raise ValueError("OptionSet: every abstraction group needs an option")
+        self._members = [(g == k).nonzero().squeeze(-1) for k in range(len(abstractions))]
+
+    # ------------------------------------------------------------------ building from a tree
+    @classmethod
+    def from_tree(cls, tree, num_runs: int, *, actions: Optional[Sequence[Tensor]] = None,
+                  rewards: Optional[Sequence[Tensor]] = None, init: str = "replay", replay_passes: int = 10,
+                  min_step_cap: int = 50, max_step_cap: int = 500, generator: Optional[torch.Generator] = None,
+                  **kw) -> "OptionSet":
+        """Options of every node of ``tree`` (a ``SkillTree``; option ``k`` = node ``k``).
+
+        ``actions[k] [T_k]`` and ``rewards[k] [T_k]`` are the demonstrations behind
+        ``tree.observations[k]`` (needed by ``init="replay"``). The initiation sets are fit on the
+        nodes' member states (pseudo-negatives from ``generator``). ``kw`` go to the constructor.
+        """
+        models = tree.models
+        used = sorted({n.model for n in tree.nodes})
+        group_of_model = {m: k for k, m in enumerate(used)}
+        opts = []
+        for n in tree.nodes:
+            segs = tuple((k, tree.chains[k][j].start, tree.chains[k][j].end) for k, j in n.members)
+            longest = max(e - s + 1 for _, s, e in segs)
+            cap = int(min(max_step_cap, max(min_step_cap, 2 * longest)))
+            opts.append(Option(n.id, -1 if n.parent is None else int(n.parent), group_of_model[n.model], 0, cap, segs))
+        self = cls(num_runs, [models[m].abstraction for m in used], [o.group for o in opts], [o.parent for o in opts],
+                   [o.step_cap for o in opts], options=opts, **kw)
+        self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
+        self.fit_initiation([tree.member_states(n.id) for n in tree.nodes], generator=generator)
+        if init in ("lstsq", "lstsq+replay"):
+            if tree.merge_order != self.order:
+                raise ValueError(f"init='lstsq' needs the tree's merge order ({tree.merge_order}) = option order ({self.order})")
+            self.init_least_squares([n.stats.weights(tree.prior) for n in tree.nodes])
+        if init in ("replay", "lstsq+replay"):
+            if actions is None or rewards is None:
+                raise ValueError("init='replay' needs the demonstrations' actions and rewards")
+            self.replay(tree.observations, actions, rewards, passes=replay_passes)
+        elif init not in ("lstsq", "none"):
+            raise ValueError(f"init must be 'replay', 'lstsq', 'lstsq+replay' or 'none', got {init!r}")
+        return self
+
+    @torch.no_grad()
+    def fit_initiation(self, states: Sequence[Tensor], generator: Optional[torch.Generator] = None) -> None:
+        """First fit of every option's initiation set (all runs) on ``states[o] [n_o, D]``."""
+        for k, grp in enumerate(self.groups):
+            mem = self._members[k].tolist()
+            xs = [states[o] for o in mem]
+            x = torch.cat(xs).repeat(self.num_runs, 1)
+            n = torch.tensor([s.shape[0] for s in xs])
+            opt = torch.repeat_interleave(torch.arange(len(mem)), n).repeat(self.num_runs)
+            run = torch.arange(self.num_runs).repeat_interleave(int(n.sum()))
+            grp.initiation.fit(x, run, opt, generator=generator)
+
+    @torch.no_grad()
+    def init_least_squares(self, value_weights: Sequence[Tensor]) -> None:
+        """``Q_o(s, a) = value_weights[o] . phi_o(s)`` for every action and run."""
+        for k, grp in enumerate(self.groups):
+            for j, o in enumerate(self._members[k].tolist()):
+                grp.q.init_from_value(value_weights[o].reshape(1, -1).expand(self.num_runs, -1),
+                                      torch.arange(self.num_runs), j)
+
+    @torch.no_grad()
+    def replay(self, observations: Sequence[Tensor], actions: Sequence[Tensor], rewards: Sequence[Tensor],
+               passes: int = 10) -> None:
+        """Experience replay of the demonstrated segments (module docstring), computed for run 0
+        and copied to every run (replay is deterministic)."""
+        if not self.options:
+            raise ValueError("replay needs the options' segments (build with from_tree)")
+        s, a, r, s2, term, opt, off = [], [], [], [], [], [], []
+        for o in self.options:
+            for k, st, en in o.segments:
+                obs = observations[k].double()
+                t = torch.arange(st, en + 1)
+                s.append(obs[t])
+                s2.append(obs[(t + 1).clamp(max=obs.shape[0] - 1)])
+                a.append(torch.as_tensor(actions[k]).reshape(-1)[t].long())
+                rr = torch.as_tensor(rewards[k], dtype=torch.float64).reshape(-1)[t].clone()
+                last = t == en
+                if o.parent >= 0:
+                    rr = rr + last.double() * self.termination_reward
+                r.append(rr)
+                term.append(last)
+                opt.append(torch.full_like(t, o.id))
+                off.append(t - st)
+        s, s2, a, r = torch.cat(s), torch.cat(s2), torch.cat(a), torch.cat(r)
+        term, opt, off = torch.cat(term), torch.cat(opt), torch.cat(off)
+        order = torch.argsort(off, stable=True)
+        s, s2, a, r, term, opt, off = (v[order] for v in (s, s2, a, r, term, opt, off))
+        counts = torch.bincount(off).tolist()
+        bounds = [0] + torch.cumsum(torch.tensor(counts), 0).tolist()
+        run0 = torch.zeros_like(opt)
+        for _ in range(int(passes)):
+            for i in range(len(counts)):
+                sl = slice(bounds[i], bounds[i + 1])
+                self.q_update(s[sl], a[sl], r[sl], s2[sl], term[sl], run0[sl], opt[sl], add_termination_reward=False)
+        for grp in self.groups:
+            grp.q.weight.copy_(grp.q.weight[:1].expand_as(grp.q.weight))
+
+    # ------------------------------------------------------------------ per-step queries
+    def _split(self, option: Tensor):
+        """Yield ``(group, rows, local index)`` of the rows whose option is in each group."""
+        if len(self.groups) == 1:
+            yield self.groups[0], None, self.local[option]
+            return
+        g = self.group[option]
+        for k, grp in enumerate(self.groups):
+            rows = (g == k).nonzero().squeeze(-1)
+            if rows.numel():
+                yield grp, rows, self.local[option[rows]]
+
+    def contains(self, obs: Tensor, run: Tensor) -> Tensor:
+        """Initiation sets at ``obs [B, D]`` for runs ``run [B]``: ``[B, O]`` bool."""
+        if len(self.groups) == 1:
+            return self.groups[0].initiation.contains(obs, run)
+        out = torch.zeros(obs.shape[0], self.num_options, dtype=torch.bool, device=obs.device)
+        for k, grp in enumerate(self.groups):
+            out[:, self._members[k]] = grp.initiation.contains(obs, run)
+        return out
+
+    def target_holds(self, obs: Tensor, run: Tensor, goal: Optional[Tensor] = None, inside: Optional[Tensor] = None) -> Tensor:
+        """``beta_o(obs)`` for every option: the parent's initiation set holds (root: ``goal [B]``,
+        default False): ``[B, O]`` bool. ``inside`` reuses a :meth:`contains` result."""
+        inside = self.contains(obs, run) if inside is None else inside
+        par = self.parent.clamp(min=0).expand(obs.shape[0], -1)
+        hold = inside.gather(1, par)
+        root = (self.parent < 0).expand_as(hold)
+        g = torch.zeros(obs.shape[0], 1, dtype=torch.bool, device=obs.device) if goal is None else goal.reshape(-1, 1).bool()
+        return torch.where(root, g.expand_as(hold), hold)
+
+    def available(self, obs: Tensor, run: Tensor) -> Tensor:
+        """Options that may start at ``obs``: own initiation set holds and the target does not
+        (an option whose target already holds would end at once): ``[B, O]`` bool."""
+        inside = self.contains(obs, run)
+        return inside & ~self.target_holds(obs, run, inside=inside)
+
+    def terminates(self, obs: Tensor, run: Tensor, option: Tensor, steps: Tensor,
+                   goal: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+        """For rows executing ``option [B]`` (>= 0) after ``steps [B]`` steps, now at ``obs``:
+        ``(ended, success)`` with ``success`` = target reached, ``ended`` = success or time-out."""
+        opt = option.clamp(min=0)
+        hold = self.target_holds(obs, run, goal).gather(1, opt.unsqueeze(1)).squeeze(1)
+        success = hold & (option >= 0)
+        ended = success | ((option >= 0) & (steps >= self.step_cap[opt]))
+        return ended, success
+
+    def q_values(self, obs: Tensor, run: Tensor, option: Tensor) -> Tensor:
+        """``Q_o(obs, .)`` of each row's option: ``[B, A]``."""
+        opt = option.clamp(min=0)
+        out = torch.zeros(obs.shape[0], self.num_actions, dtype=self.groups[0].q.weight.dtype, device=obs.device)
+        for grp, rows, loc in self._split(opt):
+            if rows is None:
+                return grp.q.q_values(grp.features(obs), run, loc)
+            out[rows] = grp.q.q_values(grp.features(obs[rows]), run[rows], loc)
+        return out
+
+    def act(self, obs: Tensor, run: Tensor, option: Tensor, generator: Optional[torch.Generator] = None,
+            epsilon: Optional[float] = None) -> Tensor:
+        """Epsilon-greedy primitive actions of each row's option: ``[B]`` long."""
+        from cst_torchrl.learners import epsilon_greedy
+
+        eps = self.groups[0].q.epsilon if epsilon is None else epsilon
+        return epsilon_greedy(self.q_values(obs, run, option), eps, generator)
+
+    # ------------------------------------------------------------------ learning
+    @torch.no_grad()
+    def q_update(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor,
+                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True) -> None:
+        """Intra-option Q-learning of the executing options on ``(s, a, r, s')`` (``[B]`` rows):
+        ``success`` marks steps that reached the option's target (terminal, plus the termination
+        reward for non-roots when ``add_termination_reward``)."""
+        if obs.shape[0] == 0:
+            return
+        reward = reward.to(torch.float64)
+        if add_termination_reward and self.termination_reward:
+            bonus = success.bool() & (self.parent[option] >= 0)
+            reward = reward + bonus.double() * self.termination_reward
+        for grp, rows, loc in self._split(option):
+            if rows is None:
+                grp.q.q_learning_update(grp.features(obs), action, reward, grp.features(next_obs), success.bool(), run, loc)
+            else:
+                grp.q.q_learning_update(grp.features(obs[rows]), action[rows], reward[rows], grp.features(next_obs[rows]),
+                                        success[rows].bool(), run[rows], loc)
+
+    @torch.no_grad()
+    def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:
+        """Add ``start_obs [n, D]`` of finished executions to their options' initiation data
+        (``success`` True: positive, False: negative) and re-sweep the touched classifiers."""
+        if start_obs.shape[0] == 0:
+            return
+        for grp, rows, loc in self._split(option):
+            if rows is None:
+                grp.initiation.add(start_obs, success, run, loc)
+            else:
+                grp.initiation.add(start_obs[rows], success[rows], run[rows], loc)
+
+    def extra_repr(self) -> str:
+        return (f"R={self.num_runs}, O={self.num_options}, A={self.num_actions}, groups={len(self.groups)}, "
+                f"parents={self.parent.tolist()}, step_caps={self.step_cap.tolist()}")
