@@ -1,0 +1,55 @@
+# uBot door-and-panel: segment, flag, merge, regress and replay (examples/ubot_skill_chain.py).
+# Paper: Konidaris et al. 2010, section 5 and appendix B. Lengths in metres, angles in radians,
+# times in control steps of 0.1 s.
+seed: 0
+
+demos:
+  n: 12            # demonstrations generated (paper: 12) ...
+  degraded: 3      # ... of which this many have noisy / dropped-out perception (paper: 3 discarded)
+
+detector:          # appendix B: k = 50, M = 60, N = 120, order-1 Fourier over each abstraction
+  order: 1
+  expected_length: 50
+  num_kept: 60
+  max_particles: 120
+  prior: {weight_var: 10000.0, u: 100.0, v: 1.0}
+
+quality:           # cst_torchrl.skills.quality.assess_chains
+  z_threshold: 3.5         # flag a chain whose per-step log-prob is this many robust SDs below the median
+  min_scale: 0.05          # nats per step: floor of the robust scale
+  expected_segments: null  # optional extra tests, off
+  min_segment_length: null
+
+merge:             # cst_torchrl.skills.tree.SkillTree.from_chains
+  order: 5         # the uBot's learner basis (appendix B: order-5 Fourier for the policies)
+  overlap: 0.05
+  # Noise floor of the merge test. Operators drive at different speeds (+-17%), so two
+  # demonstrations' returns over the same states differ by ~10-30 steps: over a node's ~1000
+  # points that is a residual sum of squares ~1e5, which u = 1e5 does not tell apart from a fit.
+  # With the segmentation prior (u = 100) the test splits nearly every pair; with u = 1e4, 4-9 of
+  # 9 chains merge depending on the seed; with u = 1e5, 8-9 of 9 (seeds 0-5).
+  prior: {weight_var: 10000.0, u: 100000.0, v: 1.0}
+
+policy:            # appendix B: ridge over an order-5 Fourier basis, lambda by 10-fold CV
+  order: 5
+  folds: 10
+  drop_idle: true  # leave out rows with a zero motor action (the operator's reaction delay)
+
+replay:
+  trials: 10               # perturbed starts per test (paper: 9 of 10 successes)
+  success: 9               # successes out of `trials` that count as "replays"
+  max_demos: 9             # largest n tried for "demonstrations needed"
+  time_factor: 2.0         # a skill fails if it runs longer than this times its longest demo segment
+  start_pose: [0.7, 0.0, 0.0]
+  perturbation: [0.2, 0.25, 0.15]   # uniform +- (x m, y m, heading rad) around start_pose
+  noise_scale: 1.0         # sensor noise of the replay robots
+  seed: 1
+
+# Hard-coded stopping conditions (the next skill's initiation set, as the demonstrator switches;
+# distances are the far ends of the demonstrator's per-demonstration stop ranges).
+stop:
+  a_door_distance: 0.58    # a: door marker in view and the torso within this distance of it
+  c_orange_distance: 1.48  # c: orange marker in view and the torso within this distance of it
+  e_panel_distance: 0.86   # e: panel marker in view and the torso within this distance of it
+  # b: the door is wide open and the orange marker is in view; d: the panel marker comes into
+  # view; f: the panel registers the press (the episode terminates).
