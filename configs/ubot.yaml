@@ -42,6 +42,8 @@ replay:
   time_factor: 2.0         # a skill fails if it runs longer than this times its longest demo segment
   start_pose: [0.7, 0.0, 0.0]
   perturbation: [0.2, 0.25, 0.15]   # uniform +- (x m, y m, heading rad) around start_pose
+  extra_perturbations:     # further runs of the same tests with wider start ranges
+    - [0.4, 0.5, 0.3]
   noise_scale: 1.0         # sensor noise of the replay robots
   seed: 1
 

@@ -208,12 +208,14 @@ def stop_condition(skill: int, obs: torch.Tensor, door_angle: torch.Tensor, term
     ][skill]()
 
 
-def start_poses(cfg: dict) -> torch.Tensor:
-    """``trials`` perturbed start poses [trials, 3] (seeded)."""
+def start_poses(cfg: dict, perturbation=None) -> torch.Tensor:
+    """``trials`` start poses [trials, 3]: ``start_pose`` + uniform +-``perturbation`` (default the
+    config's), seeded by ``replay.seed``."""
     r = cfg["replay"]
     g = torch.Generator().manual_seed(int(r["seed"]))
     u = torch.rand(int(r["trials"]), 3, generator=g) * 2 - 1
-    return torch.tensor(r["start_pose"], dtype=torch.float32) + torch.tensor(r["perturbation"], dtype=torch.float32) * u
+    half = torch.tensor(r["perturbation"] if perturbation is None else perturbation, dtype=torch.float32)
+    return torch.tensor(r["start_pose"], dtype=torch.float32) + half * u
 
 
 def run_replay(skills: list[SkillData], weights: list[torch.Tensor], poses: torch.Tensor, limits: list[int],
@@ -279,8 +281,9 @@ def run_replay(skills: list[SkillData], weights: list[torch.Tensor], poses: torc
     return out
 
 
-def replay_experiments(skills: list[SkillData], cfg: dict, log=print) -> dict:
-    """Full-data replay plus "demonstrations needed" per skill, all trials in one batched env."""
+def replay_experiments(skills: list[SkillData], cfg: dict, log=print, perturbation=None) -> dict:
+    """Full-data replay plus "demonstrations needed" per skill, all trials in one batched env
+    (start poses perturbed by ``perturbation``, default the config's)."""
     r = cfg["replay"]
     trials, need = int(r["trials"]), int(r["success"])
     K = len(skills)
@@ -292,7 +295,7 @@ def replay_experiments(skills: list[SkillData], cfg: dict, log=print) -> dict:
     groups = [None] + list(partial)  # None: every skill from all demonstrations
     log(f"  fitted {K + len(partial)} policies (lambda of the full fits: "
         + ", ".join(f"{SKILLS[k]} {p.fit.lam:.2g}" for k, p in enumerate(full)) + ")")
-    poses = start_poses(cfg).repeat(len(groups), 1)
+    poses = start_poses(cfg, perturbation).repeat(len(groups), 1)
     weights = []
     for k in range(K):
         w = [partial[g].weight if (g is not None and g[0] == k) else full[k].weight for g in groups]
@@ -310,7 +313,8 @@ def replay_experiments(skills: list[SkillData], cfg: dict, log=print) -> dict:
         needed.append(next((n for n, c in enumerate(curve, 1) if c >= need), None))
     return {
         "trials": trials, "success_threshold": need, "time_limits": limits,
-        "start_poses": start_poses(cfg).tolist(),
+        "perturbation": list(cfg["replay"]["perturbation"] if perturbation is None else perturbation),
+        "start_poses": start_poses(cfg, perturbation).tolist(),
         "full": {"success": full_success, "task_success": int(reached[0].all(-1).sum()),
                  "steps": res["steps"][:trials].tolist(), "demos_used": [len(s.observations) for s in skills],
                  "lambda": [p.fit.lam for p in full]},
@@ -336,8 +340,7 @@ def figure6(rows: list[dict], path: Path) -> None:
     table.set_fontsize(9)
     table.scale(1.0, 1.4)
     ax.set_title("Figure 6 (simulated uBot): skills of the merged chain", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -452,6 +455,11 @@ def run(cfg: dict, out: Path | None, log=print, figures: bool = True) -> dict:
         skills = [skill_data(tree, n, keep, demos, models) for n in path]
         log(f"5-6. policies and replay (demos per skill: {[len(s.observations) for s in skills]})")
         replay = replay_experiments(skills, cfg, log)
+        extra = []
+        for pert in cfg["replay"].get("extra_perturbations") or []:
+            e = replay_experiments(skills, cfg, lambda *a: None, perturbation=pert)
+            extra.append({k: v for k, v in e.items() if not k.startswith("_")})
+        replay["extra_perturbations"] = extra
         log(f"   ({time.perf_counter() - t0:.1f} s)")
     result["replay"] = {k: v for k, v in replay.items() if not k.startswith("_")}
     result["replay"]["config"] = {"replay": cfg["replay"], "stop": cfg["stop"], "policy": cfg["policy"]}
@@ -465,6 +473,9 @@ def run(cfg: dict, out: Path | None, log=print, figures: bool = True) -> dict:
             log(f"   {SKILLS[k]}      {chain_names[k]:16s} {DESCRIPTIONS[k]:18s} {replay['full']['success'][k]:2d}/{replay['trials']}"
                 f"                {str(replay['success_by_demos'][k]):27s} {str(replay['demos_needed'][k]):7s} {PAPER_DEMOS_NEEDED[k]}")
         log(f"   whole task from perturbed starts: {replay['full']['task_success']}/{replay['trials']}")
+        for e in replay["extra_perturbations"]:
+            log(f"   perturbation +-{e['perturbation']}: success (all demos) {e['full']['success']}, "
+                f"whole task {e['full']['task_success']}/{e['trials']}, demos needed {e['demos_needed']}")
     result["figure6"] = rows
 
     if out is not None:
@@ -489,7 +500,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--config", default=str(ROOT / "configs" / "ubot.yaml"))
     ap.add_argument("--out", default="outputs/ubot")
     ap.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch intra-op threads (default 1: the tensors are small, and more threads than free cores slow it down many times)")
     args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
     cfg = load_config(args.config)
     if args.seed is not None:
         cfg["seed"] = args.seed

@@ -61,6 +61,8 @@ def test_regressed_skills_replay(result):
     assert all(len(c) == 2 for c in rp["success_by_demos"])
     assert any(n is not None for n in rp["demos_needed"])
     assert len(res["figure6"]) == 6
+    (extra,) = rp["extra_perturbations"]
+    assert extra["perturbation"] == [0.4, 0.5, 0.3] and len(extra["full"]["success"]) == 6
 
 
 def test_written_files_and_segmentation_schema(result):
