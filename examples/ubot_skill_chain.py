@@ -7,12 +7,15 @@
    M = 60, N = 120; particles only for the engaged motor abstraction).
 3. Flag untrustworthy chains (``cst_torchrl.skills.quality``: robust z-score of the per-step
    log-probability) and set them aside.
-4. Merge the kept chains (``SkillTree.from_chains``); the largest group of demonstrations with
-   the same node path is "the single chain".
+4. Merge the kept chains (``SkillTree.from_chains``, order-5 statistics, merge noise floor
+   ``u = 1e5``: see configs/ubot.yaml); the largest group of demonstrations with the same node
+   path is "the single chain".
 5. Regress each skill's policy (``cst_torchrl.skills.policy.fit_policy``): observation rows of
    the segments assigned to the skill's node -> the action part of its motor abstraction
    (base: v, omega; hand: 3-D velocity), ridge over an order-5 Fourier basis of its abstraction,
-   lambda by 10-fold cross-validation.
+   lambda by 10-fold cross-validation. Rows with an all-zero motor action (the operator's
+   reaction delay at the start of a skill, robot at rest) are left out (``policy.drop_idle``):
+   kept, they teach the policy to rest where the skill starts, a fixed point it never leaves.
 6. Replay in ``UBotEnv`` from perturbed start poses, the regressed skills in sequence. Each skill
    runs until its hard-coded stopping condition (the next skill's initiation set, as the
    demonstrator switches; see ``stop_condition``) or a time limit (``time_factor`` x its longest
@@ -330,12 +333,12 @@ def figure6(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.6, 0.45 * len(rows) + 1.0), dpi=120)
+    fig, ax = plt.subplots(figsize=(7.6, 0.3 * len(rows) + 0.6), dpi=120)
     ax.axis("off")
     cells = [[r["skill"], r["abstraction"], r["description"], str(r["demos_needed"] if r["demos_needed"] is not None else "> max"),
               str(r["paper"])] for r in rows]
     table = ax.table(cellText=cells, colLabels=["#", "Abstraction", "Description", "Trajectories required", "paper"],
-                     loc="center", cellLoc="center")
+                     colWidths=[0.06, 0.25, 0.27, 0.28, 0.12], loc="center", cellLoc="center")
     table.auto_set_font_size(False)
     table.set_fontsize(9)
     table.scale(1.0, 1.4)
