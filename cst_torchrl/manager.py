@@ -123,15 +123,19 @@ class OptionManager(TensorDictModuleBase):
         eps = self.q.epsilon if epsilon is None else epsilon
         return epsilon_greedy(q, eps, self.generator, self.mask(obs, run))
 
-    def step(self, obs: Tensor, state: OptionState, run: Optional[Tensor] = None) -> StepOut:
+    def step(self, obs: Tensor, state: OptionState, run: Optional[Tensor] = None,
+             termination: Optional[tuple[Tensor, Tensor]] = None) -> StepOut:
         """One decision for every env at ``obs [B, D]`` given the current per-env state.
 
-        Ends options whose termination holds here (target or step cap), makes a new choice where
-        no option runs, and returns the primitive action of every env."""
+        Ends options whose termination holds here (target or step cap; ``termination = (ended,
+        success)`` passes an :meth:`OptionSet.terminates` result already computed at ``obs``),
+        makes a new choice where no option runs, and returns the primitive action of every env."""
         B = obs.shape[0]
         run = self.run_index(B, obs.device) if run is None else run
         option, steps, choice, start = state
-        if self.options is not None:
+        if termination is not None:
+            ended, success = termination
+        elif self.options is not None:
             ended, success = self.options.terminates(obs, run, option, steps)
         else:
             ended = success = torch.zeros(B, dtype=torch.bool, device=obs.device)

@@ -1,0 +1,9 @@
+"""Agents: the CST agent (options from a skill tree under an SMDP manager), the flat Sarsa baseline,
+and the training loop they share. Agents take an environment object or a batched step function;
+they import no domain."""
+
+from .cst_agent import CSTAgent
+from .flat import FlatAgent
+from .loop import CHECKPOINT_FORMAT, BatchedStepFn, EnvStepper, train
+
+__all__ = ["CSTAgent", "FlatAgent", "BatchedStepFn", "EnvStepper", "train", "CHECKPOINT_FORMAT"]

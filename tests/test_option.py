@@ -1,0 +1,106 @@
+"""Options: termination = the parent's initiation set, replay initialisation, refinement."""
+
+import torch
+
+from cst_torchrl.basis import Abstraction, FourierBasis
+from cst_torchrl.regression import EvidencePrior, SufficientStats
+from cst_torchrl.skills.option import Option, OptionSet
+
+X = Abstraction("x", (0,), (0.0,), (1.0,))
+
+
+def two_options(**kw):
+    """Option 0 targets the goal, option 1 targets option 0's initiation set {x >= 0.5}."""
+    opts = OptionSet(1, [X], groups=[0, 0], parents=[-1, 0], step_caps=[5, 7], num_actions=3, **kw)
+    init = opts.groups[0].initiation
+    # polynomial features of z = 2x - 1: [1, z, z^2]; logit of option 0 = 4 z (x >= 0.5),
+    # of option 1 = -4 z (x <= 0.5)
+    init.weight[0, 0] = torch.tensor([0.0, 4.0, 0.0])
+    init.weight[0, 1] = torch.tensor([0.0, -4.0, 0.0])
+    init.fitted.fill_(True)
+    return opts
+
+
+def test_termination_is_the_parents_initiation_set_and_the_goal_for_a_root():
+    opts = two_options()
+    x = torch.linspace(0.0, 1.0, 101).unsqueeze(-1)
+    run = torch.zeros(101, dtype=torch.long)
+    goal = torch.zeros(101, dtype=torch.bool)
+    goal[::10] = True
+    steps = torch.ones(101, dtype=torch.long)
+    ended1, succ1 = opts.terminates(x, run, torch.ones(101, dtype=torch.long), steps, goal)
+    assert torch.equal(succ1, x[:, 0] >= 0.5) and torch.equal(ended1, succ1)  # goal flags do not matter
+    ended0, succ0 = opts.terminates(x, run, torch.zeros(101, dtype=torch.long), steps, goal)
+    assert torch.equal(succ0, goal) and torch.equal(ended0, goal)  # the root: the goal only
+    # the step cap ends an execution without success
+    ended, succ = opts.terminates(x, run, torch.ones(101, dtype=torch.long), torch.full((101,), 7), goal)
+    assert ended.all() and torch.equal(succ, x[:, 0] >= 0.5)
+    # no option running: nothing ends
+    ended, _ = opts.terminates(x, run, torch.full((101,), -1), steps, goal)
+    assert not ended.any()
+
+
+def test_available_needs_own_set_and_not_the_target():
+    opts = two_options()
+    x = torch.tensor([[0.2], [0.7]])
+    av = opts.available(x, torch.zeros(2, dtype=torch.long))
+    # x = 0.2: option 1 (its set, target not yet reached); x = 0.7: option 0 only
+    assert av.tolist() == [[False, True], [True, False]]
+
+
+def chain_demo():
+    """A deterministic 1-D demonstration: x moves right by 0.05 a step with action 1 of 3."""
+    obs = torch.linspace(0.05, 0.95, 19, dtype=torch.float64).unsqueeze(-1)
+    actions = torch.ones(19, dtype=torch.long)
+    rewards = -torch.ones(19, dtype=torch.float64)
+    rewards[-1] = 100.0  # the goal
+    return obs, actions, rewards
+
+
+def test_experience_replay_makes_the_demonstrated_action_greedy():
+    obs, actions, rewards = chain_demo()
+    for bonus in (0.0, 100.0):
+        kw = {"termination_reward": bonus}
+        opts = OptionSet(1, [X], groups=[0, 0], parents=[-1, 0], step_caps=[50, 50], num_actions=3, **kw)
+        # option 1 = steps 0-9 (target: option 0), option 0 = steps 10-18 (target: the goal)
+        opts.options = [Option(0, -1, 0, 0, 50, ((0, 10, 18),)), Option(1, 0, 0, 1, 50, ((0, 0, 9),))]
+        before = opts.q_values(obs, torch.zeros(19, dtype=torch.long), torch.zeros(19, dtype=torch.long)).clone()
+        opts.replay([obs], [actions], [rewards], passes=10)
+        lab = torch.cat([torch.ones(10), torch.zeros(9)]).long()
+        q = opts.q_values(obs, torch.zeros(19, dtype=torch.long), lab)
+        assert torch.equal(before, torch.zeros_like(before))
+        root = lab == 0
+        # the root's segment ends at the goal (+100): its demonstrated action is greedy everywhere
+        assert (q[root].argmax(1) == 1).all(), q[root]
+        if bonus:  # with a termination reward the non-root option's demonstrated action is greedy too
+            assert (q[~root].argmax(1) == 1).all(), q[~root]
+        else:  # without one, replay only pushes its demonstrated action's values down (all -1 rewards)
+            assert (q[~root, 1] < 0).all()
+
+
+def test_least_squares_init_sets_every_action_to_the_value_fit():
+    obs, actions, rewards = chain_demo()
+    basis = FourierBasis(1, 3)
+    stats = SufficientStats.from_rewards(basis(X(obs)), rewards, 1.0)
+    w = stats.weights(EvidencePrior(1e4, 1.0, 1.0))
+    opts = OptionSet(2, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3)
+    opts.init_least_squares([w])
+    q = opts.q_values(obs, torch.ones(19, dtype=torch.long), torch.zeros(19, dtype=torch.long)).double()
+    v = basis(X(obs)) @ w
+    assert torch.allclose(q, v.unsqueeze(-1).expand(-1, 3), atol=1e-2 * float(v.abs().max()))
+
+
+def test_refine_moves_the_initiation_set_toward_successes_and_failures():
+    opts = OptionSet(1, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3)
+    g = torch.Generator().manual_seed(0)
+    opts.fit_initiation([torch.linspace(0.3, 0.7, 40).unsqueeze(-1)], generator=g)
+    run0, opt0 = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
+    far = torch.tensor([[0.95]])
+    assert not opts.contains(far, run0)[0, 0]
+    p0 = opts.groups[0].initiation.prob(far, run0, opt0)
+    opts.refine(far.repeat(5, 1), torch.ones(5, dtype=torch.bool), run0.repeat(5), opt0.repeat(5))
+    assert opts.groups[0].initiation.prob(far, run0, opt0) > p0
+    mid = torch.tensor([[0.5]])
+    p1 = opts.groups[0].initiation.prob(mid, run0, opt0)
+    opts.refine(mid.repeat(5, 1), torch.zeros(5, dtype=torch.bool), run0.repeat(5), opt0.repeat(5))
+    assert opts.groups[0].initiation.prob(mid, run0, opt0) < p1
