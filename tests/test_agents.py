@@ -1,0 +1,109 @@
+"""The training loop: checkpoint/resume, logs, and a flat agent that learns on a tiny layout."""
+
+import csv
+
+import pytest
+import torch
+
+from cst_torchrl.agents import BatchedStepFn, CSTAgent, FlatAgent, train
+from cst_torchrl.basis import Abstraction, FourierBasis, Model
+from cst_torchrl.regression import EvidencePrior, SufficientStats
+from cst_torchrl.skills import Segment, SkillChain
+from cst_torchrl.skills.tree import SkillTree
+
+FULL = Abstraction("full", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0, 1.0))
+
+
+def pinball(layout):
+    from envs.pinball import Geometry, load_layout, pinball_step
+
+    lay = load_layout(layout)
+    geom = Geometry(lay)
+
+    def step_fn(s, a):
+        nxt, goal, r = pinball_step(geom, s, a)
+        return nxt, r, goal
+
+    starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
+    return BatchedStepFn(step_fn, starts), lay
+
+
+def small_tree():
+    """A two-skill chain cut from a scripted pinball_empty trajectory (accelerate right, then down)."""
+    from envs.pinball import Geometry, load_layout, pinball_step
+
+    geom = Geometry(load_layout("pinball_empty"))
+    s = torch.tensor([[0.2, 0.9, 0.0, 0.0]], dtype=torch.float64)
+    obs, acts, rews = [], [], []
+    for t in range(60):
+        a = torch.tensor([0 if t < 30 else 3])
+        obs.append(s[0])
+        s, _, r = pinball_step(geom, s, a)
+        acts.append(a[0])
+        rews.append(r[0])
+    obs, acts, rews = torch.stack(obs), torch.stack(acts), torch.stack(rews)
+    hi, lo = FourierBasis(4, 3), Model.fourier(FULL, 1)
+    segs = []
+    for st, en in ((0, 29), (30, 59)):
+        x, r = obs[st:en + 1], rews[st:en + 1]
+        segs.append(Segment(st, en, 0, "full", 0.0, SufficientStats.from_rewards(lo.features(x), r, 1.0),
+                            SufficientStats.from_rewards(hi(FULL(x)), r, 1.0)))
+    tree = SkillTree.from_chains([SkillChain(segs, 60, 0.0)], [obs], [lo], merge_order=3,
+                                 prior=EvidencePrior(1e8, 100.0, 1.0))
+    return tree, acts, rews
+
+
+@pytest.mark.parametrize("kind", ["flat", "cst"])
+def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, kind):
+    if kind == "flat":
+        agent = FlatAgent(FULL, order=2)
+    else:
+        tree, acts, rews = small_tree()
+        agent = CSTAgent(tree, FULL, [acts], [rews], manager_order=2, option_order=2,
+                         option_kw=dict(min_step_cap=10, max_step_cap=20))
+    kw = dict(episodes=3, runs=2, seed=3, max_episode_steps=60, progress=False, return_manager=True)
+    ref, man_ref = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "ref.csv",
+                         checkpoint_path=tmp_path / "ref.pt", **kw)
+    part, _ = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "run.csv",
+                    checkpoint_path=tmp_path / "run.pt", stop_after_steps=70, **kw)
+    assert torch.isnan(part).any()  # interrupted before the end
+    payload = torch.load(tmp_path / "run.pt", weights_only=True)
+    assert payload["total_steps"] == 70
+    out, man = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "run.csv",
+                     checkpoint_path=tmp_path / "run.pt", resume=True, **kw)
+    assert not torch.isnan(ref).any()
+    assert torch.equal(out, ref)
+    for (name, a), (_, b) in zip(man_ref.state_dict().items(), man.state_dict().items()):
+        assert torch.equal(a, b), name
+    rows = list(csv.DictReader(open(tmp_path / "run.csv")))
+    assert rows == list(csv.DictReader(open(tmp_path / "ref.csv")))
+    assert len(rows) == 6 and set(rows[0]) == {"run", "episode", "return", "steps", "reached_goal"}
+
+
+def test_a_checkpoint_of_another_configuration_is_refused(tmp_path):
+    agent = FlatAgent(FULL, order=1)
+    kw = dict(episodes=1, seed=0, max_episode_steps=5, progress=False, checkpoint_path=tmp_path / "c.pt")
+    train(agent, pinball("pinball_empty")[0], runs=1, **kw)
+    with pytest.raises(ValueError, match="checkpoint of"):
+        train(agent, pinball("pinball_empty")[0], runs=2, resume=True, **kw)
+
+
+def test_cst_loop_runs_options_and_refines_their_initiation_sets():
+    tree, acts, rews = small_tree()
+    agent = CSTAgent(tree, FULL, [acts], [rews], manager_order=2, option_kw=dict(min_step_cap=10, max_step_cap=20))
+    ret, man = train(agent, pinball("pinball_empty")[0], episodes=2, runs=2, seed=0, max_episode_steps=150,
+                     progress=False, return_manager=True)
+    c = train.last_counts
+    assert sum(c["option_starts"]) > 0
+    assert sum(c["option_successes"]) + sum(c["option_timeouts"]) > 0
+    init = man.options.groups[0].initiation
+    assert (init.size > 60).any()  # refinement added points to the first fit's 60 (+ pseudo-negatives)
+
+
+def test_flat_sarsa_improves_on_a_tiny_layout():
+    # pinball_empty (no obstacle), order 3, and ten times the paper's step size so that 20 episodes
+    # show it (with alpha = 0.0005 flat Sarsa needs far more episodes: the point of the paper)
+    ret = train(FlatAgent(FULL, order=3, alpha=0.005), pinball("pinball_empty")[0], episodes=20, runs=8, seed=0,
+                max_episode_steps=800, progress=False)
+    first, last = ret[:, :5].mean(), ret[:, -5:].mean()
+    assert last > first + 2000, (first, last)
