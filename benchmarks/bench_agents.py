@@ -1,0 +1,73 @@
+"""Steps per second of CST and flat agents acting and learning in the batched PinBall physics.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_agents.py [--runs 10] [--steps 400]
+
+Each agent: ``train(...)`` on ``pinball_hard_multi`` with ``runs`` env rows (one per run), stopped
+after ``steps`` loop steps (``stop_after_steps``); the raw physics alone at the same batch is the
+floor. Needs a skill tree: built from one planner demonstration pair (about 20 s) unless
+``--tree DIR`` holds ``tree.pt`` and ``demos.pt`` (as written by examples/pinball_learning_curves.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--runs", type=int, default=10)
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--tree", default="runs/bench_agents")
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    from envs.pinball import PINBALL_ABSTRACTIONS, Geometry, load_layout, pinball_step
+    from cst_torchrl.agents import BatchedStepFn, CSTAgent, FlatAgent, train
+    from cst_torchrl.basis import Abstraction
+    from cst_torchrl.skills.tree import SkillTree
+    from pinball_learning_curves import make_tree
+
+    out = Path(a.tree)
+    out.mkdir(parents=True, exist_ok=True)
+    make_tree(out, 0)
+    lay = load_layout("pinball_hard_multi")
+    geom = Geometry(lay)
+
+    def step_fn(s, act):
+        nxt, goal, r = pinball_step(geom, s, act)
+        return nxt, r, goal
+
+    starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
+    ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
+    d = torch.load(out / "demos.pt", weights_only=True)
+    agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "tree.pt"), ab, d["actions"], d["rewards"])}
+    s = starts[torch.zeros(a.runs, dtype=torch.long)]
+    t = time.perf_counter()
+    for _ in range(a.steps):
+        s, _, _ = step_fn(s, torch.randint(0, 5, (a.runs,)))
+    phys = a.steps / (time.perf_counter() - t)
+    print(f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, "
+          f"{time.strftime('%Y-%m-%d')}, B = {a.runs}")
+    print(f"raw physics: {phys:.0f} loop steps/s ({phys * a.runs:.0f} ball-actions/s)")
+    for name, agent in agents.items():
+        # build cost (options: initiation fits and replay) is excluded: time a 1-step call first
+        t = time.perf_counter()
+        train(agent, BatchedStepFn(step_fn, starts), 1000, a.runs, seed=0, stop_after_steps=1, progress=False)
+        build = time.perf_counter() - t
+        t = time.perf_counter()
+        train(agent, BatchedStepFn(step_fn, starts), 1000, a.runs, seed=0, stop_after_steps=a.steps, progress=False)
+        dt = time.perf_counter() - t - build
+        sps = a.steps / dt
+        print(f"{name}: {sps:.0f} loop steps/s ({sps * a.runs:.0f} agent-actions/s), build {build:.1f} s, "
+              f"{1e3 / sps:.2f} ms/step vs physics {1e3 / phys:.2f} ms/step")
+
+
+if __name__ == "__main__":
+    main()
