@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python examples/demo.py --out outputs/demo
+	$(BIN)/cst-torchrl pinball out=outputs/pinball
 
 test: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n 2 -q
@@ -27,6 +27,7 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_segmentation.py
 	$(BIN)/python benchmarks/bench_pinball.py
+	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/bench_agents.py
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

@@ -5,20 +5,17 @@
 Each agent: ``train(...)`` on ``pinball_hard_multi`` with ``runs`` env rows (one per run), stopped
 after ``steps`` loop steps (``stop_after_steps``); the raw physics alone at the same batch is the
 floor. Needs a skill tree: built from one planner demonstration pair (about 20 s) unless
-``--tree DIR`` holds ``tree.pt`` and ``demos.pt`` (as written by examples/pinball_learning_curves.py).
+``--tree DIR`` holds ``skill_tree.pt`` and ``demo_actions.pt`` (as `cst-torchrl pinball` writes them).
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
-import sys
 import time
 from pathlib import Path
 
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 
 def main():
@@ -32,11 +29,17 @@ def main():
     from cst_torchrl.agents import BatchedStepFn, CSTAgent, FlatAgent, train
     from cst_torchrl.basis import Abstraction
     from cst_torchrl.skills.tree import SkillTree
-    from pinball_learning_curves import make_tree
+    from cst_torchrl.cli import load_config
+    from cst_torchrl.experiments.learning import save_demo_actions
+    from cst_torchrl.experiments.pinball import build_tree, demonstrations
 
     out = Path(a.tree)
     out.mkdir(parents=True, exist_ok=True)
-    make_tree(out, 0)
+    if not (out / "skill_tree.pt").exists():
+        cfg = load_config("pinball", [])
+        ds = demonstrations(cfg)
+        build_tree(cfg, ds.trajectories).save(out / "skill_tree.pt")
+        save_demo_actions(ds.trajectories, out)
     lay = load_layout("pinball_hard_multi")
     geom = Geometry(lay)
 
@@ -46,8 +49,8 @@ def main():
 
     starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
-    d = torch.load(out / "demos.pt", weights_only=True)
-    agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "tree.pt"), ab, d["actions"], d["rewards"])}
+    d = torch.load(out / "demo_actions.pt", weights_only=True)
+    agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "skill_tree.pt"), ab, d["actions"], d["rewards"])}
     s = starts[torch.zeros(a.runs, dtype=torch.long)]
     t = time.perf_counter()
     for _ in range(a.steps):

@@ -20,8 +20,9 @@ segment:
   alignment_variance: 0.25   # 0.5^2 isotropic Gaussians at the first demonstration's changepoints; 0: none
   overlap: 0.05              # merge overlap test: closest states within this distance in [0,1]^4
 
-train:
-  runs: 10            # independent agents (seeds) per method, run as one batch
-  episodes: 20
-  max_actions: 10000  # episode cap
+train:                # the default is a short run (minutes); the paper's experiment:
+  runs: 4             #   train.runs=10 train.episodes=20 train.max_actions=10000 (about 30 min here)
+  episodes: 6         # independent agents (seeds) per method, run as one batch; episodes each
+  max_actions: 2000   # episode cap
   flat_baseline: true
+  resume: false       # continue from the checkpoints in `out`

@@ -17,9 +17,14 @@ def test_config_overrides_and_bad_keys(capsys):
 def test_pipeline_stages_on_a_small_layout(tmp_path):
     from cst_torchrl.experiments.pinball import run
 
-    cfg = load_config("pinball", ["layout=pinball_simple_multi", "train.episodes=0", f"out={tmp_path}",
-                                  "segment.expected_length=40"])
+    cfg = load_config("pinball", ["layout=pinball_simple_multi", f"out={tmp_path}", "segment.expected_length=40",
+                                  "train.runs=2", "train.episodes=2", "train.max_actions=40"])
     summary = run(cfg)
+    for agent in ("cst", "flat"):  # both agents trained, logged and summarised
+        rows = (tmp_path / f"{agent}.csv").read_text().strip().splitlines()
+        assert len(rows) == 1 + 2 * 2
+        assert summary["learning"][agent]["mean_steps"] <= 40
+    assert (tmp_path / "learning_curves.png").stat().st_size > 10_000
     assert len(summary["demonstrations"]) == 3  # one per start of the layout
     assert (tmp_path / "figure3.png").stat().st_size > 10_000
     from cst_torchrl.skills.tree import SkillTree

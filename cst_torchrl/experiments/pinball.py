@@ -104,7 +104,7 @@ def run(cfg: DictConfig) -> dict:
     if cfg.train.episodes > 0:
         from cst_torchrl.experiments.learning import learning_curves
 
-        summary["learning"] = learning_curves(cfg, tree, out)
+        summary["learning"] = learning_curves(cfg, tree, ds.trajectories, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(f"done in {time.perf_counter() - t0:.0f} s; outputs in {out}")
     return summary

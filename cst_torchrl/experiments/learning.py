@@ -1,0 +1,108 @@
+"""CST agents (from a skill tree) against flat Sarsa agents in PinBall: the paper's Figure 4 setting.
+
+Every node of the tree is an option (initiation classifier, termination = the parent's initiation
+set, Q-learning policy initialised by 10 passes of replay of its segments); the manager is SMDP
+Sarsa over an order-5 Fourier basis; episodes are capped at ``train.max_actions``. All runs of an
+agent step together through the batched physics; the agents train in parallel processes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from cst_torchrl.skills.tree import SkillTree
+
+__all__ = ["learning_curves", "train_agent", "read_log", "save_demo_actions"]
+
+
+def save_demo_actions(trajectories, out: Path) -> Path:
+    """The demonstrations' actions and rewards, which the CST agent's option replay needs."""
+    path = Path(out) / "demo_actions.pt"
+    torch.save({"actions": [tr["action"] for tr in trajectories],
+                "rewards": [tr["next", "reward"].reshape(-1).double() for tr in trajectories]}, path)
+    return path
+
+
+def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed: int, cap: int, resume: bool,
+                init: str = "replay") -> None:
+    """Train ``runs`` agents of kind ``name`` ("cst" or "flat"); the CST agent reads the tree and
+    the demonstrations' actions and rewards saved in ``out`` (``skill_tree.pt``, ``demo_actions.pt``)."""
+    torch.set_num_threads(1)
+    from envs.pinball import PINBALL_ABSTRACTIONS, Geometry, load_layout, pinball_step
+
+    from cst_torchrl.agents import BatchedStepFn, CSTAgent, FlatAgent, train
+    from cst_torchrl.basis import Abstraction
+
+    out = Path(out)
+    lay = load_layout(layout)
+    geom = Geometry(lay)
+
+    def step_fn(s, a):
+        nxt, goal, r = pinball_step(geom, s, a)
+        return nxt, r, goal
+
+    starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
+    ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
+    if name == "cst":
+        d = torch.load(out / "demo_actions.pt", weights_only=True)
+        agent = CSTAgent(SkillTree.load(out / "skill_tree.pt"), ab, d["actions"], d["rewards"], init=init)
+    else:
+        agent = FlatAgent(ab)
+    t = time.time()
+    train(agent, BatchedStepFn(step_fn, starts), episodes, runs, seed=seed, log_path=out / f"{name}.csv",
+          checkpoint_path=out / f"{name}.ckpt", resume=resume, max_episode_steps=cap, progress=True)
+    (out / f"{name}.json").write_text(json.dumps({"seconds": time.time() - t, "counts": getattr(train, "last_counts", {})}))
+
+
+def read_log(path: Path, runs: int, episodes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Returns, steps and goal flags ``[runs, episodes]`` from a training CSV (NaN where missing)."""
+    ret = np.full((runs, episodes), np.nan)
+    steps = np.zeros((runs, episodes), dtype=int)
+    goal = np.zeros((runs, episodes), dtype=bool)
+    with open(path) as f:
+        for r in csv.DictReader(f):
+            i, e = int(r["run"]), int(r["episode"])
+            ret[i, e], steps[i, e], goal[i, e] = float(r["return"]), int(r["steps"]), r["reached_goal"] in ("1", "True")
+    return ret, steps, goal
+
+
+def learning_curves(cfg: DictConfig, tree: SkillTree, trajectories, out: Path) -> dict:
+    """Train CST (and flat, if configured) agents; write ``learning_curves.png`` / ``.csv``; return a summary."""
+    from cst_torchrl.plotting import plot_learning_curves
+
+    t = cfg.train
+    save_demo_actions(trajectories, out)
+    names = ["cst", "flat"] if t.flat_baseline else ["cst"]
+    jobs = [(n, cfg.layout, str(out), t.runs, t.episodes, cfg.seed, t.max_actions, t.get("resume", False))
+            for n in names]
+    print(f"[4/4] training {' and '.join(names)} agents: {t.runs} runs x {t.episodes} episodes "
+          f"(cap {t.max_actions} actions)")
+    with mp.get_context("spawn").Pool(len(names)) as pool:
+        pool.starmap(train_agent, jobs)
+    curves, rows, summary = {}, [], {}
+    late = slice(min(9, t.episodes - 1), None)  # episode 10 (1-based) on, or the last one of a short run
+    for n in names:
+        ret, steps, goal = read_log(out / f"{n}.csv", t.runs, t.episodes)
+        curves[n] = ret
+        rows += [[n, r, e, ret[r, e], steps[r, e], int(goal[r, e])] for r in range(t.runs) for e in range(t.episodes)]
+        per_run = ret[:, late].mean(1)
+        summary[n] = {"goal_rate_late": float(goal[:, late].mean()), "mean_return_late": float(per_run.mean()),
+                      "std_over_runs": float(per_run.std(ddof=1)) if t.runs > 1 else 0.0,
+                      "mean_steps": float(steps.mean()), "first_late_episode": late.start + 1}
+        print(f"  {n}: from episode {late.start + 1}: goal rate {summary[n]['goal_rate_late']:.2f}, "
+              f"mean return {per_run.mean():.0f} (std over runs {summary[n]['std_over_runs']:.0f})")
+    with open(out / "learning_curves.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["agent", "run", "episode", "return", "steps", "reached_goal"])
+        w.writerows(rows)
+    plot_learning_curves(curves, path=out / "learning_curves.png", title=f"PinBall ({cfg.layout}): CST vs flat Sarsa")
+    print(f"  wrote {out / 'learning_curves.png'}")
+    return summary
