@@ -25,12 +25,12 @@ def main():
     p.add_argument("--tree", default="runs/bench_agents")
     a = p.parse_args()
     torch.set_num_threads(1)
-    from envs.pinball import PINBALL_ABSTRACTIONS, Geometry, load_layout, pinball_step
-    from cst_torchrl.agents import BatchedStepFn, CSTAgent, FlatAgent, train
+    from envs.pinball import PINBALL_ABSTRACTIONS
+    from cst_torchrl.agents import CSTAgent, FlatAgent, train
     from cst_torchrl.basis import Abstraction
     from cst_torchrl.skills.tree import SkillTree
     from cst_torchrl.cli import load_config
-    from cst_torchrl.experiments.learning import save_demo_actions
+    from cst_torchrl.experiments.learning import pinball_stepper, save_demo_actions
     from cst_torchrl.experiments.pinball import build_tree, demonstrations
 
     out = Path(a.tree)
@@ -40,14 +40,8 @@ def main():
         ds = demonstrations(cfg)
         build_tree(cfg, ds.trajectories).save(out / "skill_tree.pt")
         save_demo_actions(ds.trajectories, out)
-    lay = load_layout("pinball_hard_multi")
-    geom = Geometry(lay)
-
-    def step_fn(s, act):
-        nxt, goal, r = pinball_step(geom, s, act)
-        return nxt, r, goal
-
-    starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
+    stepper, _ = pinball_stepper("pinball_hard_multi")
+    step_fn, starts = stepper.step_fn, stepper.starts
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     d = torch.load(out / "demo_actions.pt", weights_only=True)
     agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "skill_tree.pt"), ab, d["actions"], d["rewards"])}
@@ -62,10 +56,10 @@ def main():
     for name, agent in agents.items():
         # build cost (options: initiation fits and replay) is excluded: time a 1-step call first
         t = time.perf_counter()
-        train(agent, BatchedStepFn(step_fn, starts), 1000, a.runs, seed=0, stop_after_steps=1, progress=False)
+        train(agent, stepper, 1000, a.runs, seed=0, stop_after_steps=1, progress=False)
         build = time.perf_counter() - t
         t = time.perf_counter()
-        train(agent, BatchedStepFn(step_fn, starts), 1000, a.runs, seed=0, stop_after_steps=a.steps, progress=False)
+        train(agent, stepper, 1000, a.runs, seed=0, stop_after_steps=a.steps, progress=False)
         dt = time.perf_counter() - t - build
         sps = a.steps / dt
         print(f"{name}: {sps:.0f} loop steps/s ({sps * a.runs:.0f} agent-actions/s), build {build:.1f} s, "

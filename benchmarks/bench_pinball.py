@@ -9,7 +9,6 @@ It prints a table and appends a "## PinBall" section to benchmarks/RESULTS.md.
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 

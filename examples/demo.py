@@ -23,7 +23,7 @@ import torch
 from cst_torchrl.basis import Abstraction, Model, PolynomialBasis
 from cst_torchrl.changepoint import ChangepointDetector
 from cst_torchrl.plotting import plot_segmentation
-from cst_torchrl.regression import EvidencePrior, discounted_returns
+from cst_torchrl.regression import EvidencePrior
 
 # PinBall's return target spans -10^3..10^4 (the goal pays 10^4): a weight prior broad enough for
 # that constant (s2 = 1e8) and a noise floor u = 100 (returns move by 1-5 a step). Guessed, see README.
@@ -73,7 +73,7 @@ def pinball(out: Path, seed: int) -> list[dict]:
 
 
 def ubot(out: Path, seed: int, n: int) -> list[dict]:
-    from envs.ubot import ABSTRACTIONS, MOTOR_COL, SKILLS, generate_demonstrations
+    from envs.ubot import ABSTRACTIONS, SKILLS, generate_demonstrations
     from envs.ubot.render import render, save_png
 
     demos = generate_demonstrations(n, seed=seed)

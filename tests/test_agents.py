@@ -5,7 +5,7 @@ import csv
 import pytest
 import torch
 
-from cst_torchrl.agents import BatchedStepFn, CSTAgent, FlatAgent, train
+from cst_torchrl.agents import CSTAgent, FlatAgent, train
 from cst_torchrl.basis import Abstraction, FourierBasis, Model
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.skills import Segment, SkillChain
@@ -15,17 +15,9 @@ FULL = Abstraction("full", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0,
 
 
 def pinball(layout):
-    from envs.pinball import Geometry, load_layout, pinball_step
+    from cst_torchrl.experiments.learning import pinball_stepper
 
-    lay = load_layout(layout)
-    geom = Geometry(lay)
-
-    def step_fn(s, a):
-        nxt, goal, r = pinball_step(geom, s, a)
-        return nxt, r, goal
-
-    starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
-    return BatchedStepFn(step_fn, starts), lay
+    return pinball_stepper(layout)
 
 
 def small_tree():

@@ -35,8 +35,6 @@ from __future__ import annotations
 
 import csv
 import os
-import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 

@@ -233,7 +233,7 @@ class BlockRecursion:
 
     def _materialise(self, keep: Tensor, nb: int) -> None:
         """Write the state, at the block's end, of the ``keep [nb, P]`` particles into the slots."""
-        W, K, g = self._blk["W"], self.fs.shape[1], self.gamma
+        W, K = self._blk["W"], self.fs.shape[1]
         bk = {k: v[:nb] if isinstance(v, Tensor) and k != "in_seg" else v for k, v in self._blk.items()}
         count = keep.sum(-1)
         idx = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :K]  # survivors first

@@ -13,7 +13,6 @@ feature counts share the slots by zero-padding features to the largest ``m``: a 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Sequence
 

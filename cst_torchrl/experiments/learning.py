@@ -20,7 +20,25 @@ from omegaconf import DictConfig
 
 from cst_torchrl.skills.tree import SkillTree
 
-__all__ = ["learning_curves", "train_agent", "read_log", "save_demo_actions"]
+__all__ = ["learning_curves", "pinball_stepper", "train_agent", "read_log", "save_demo_actions"]
+
+
+def pinball_stepper(layout: str):
+    """The batched PinBall physics as the training loop's :class:`BatchedStepFn` (starts: the
+    layout's, at rest), and the layout."""
+    from envs.pinball import Geometry, load_layout, pinball_step
+
+    from cst_torchrl.agents import BatchedStepFn
+
+    lay = load_layout(layout)
+    geom = Geometry(lay)
+
+    def step_fn(s, a):
+        nxt, goal, r = pinball_step(geom, s, a)
+        return nxt, r, goal
+
+    starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
+    return BatchedStepFn(step_fn, starts), lay
 
 
 def save_demo_actions(trajectories, out: Path) -> Path:
@@ -36,20 +54,13 @@ def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed
     """Train ``runs`` agents of kind ``name`` ("cst" or "flat"); the CST agent reads the tree and
     the demonstrations' actions and rewards saved in ``out`` (``skill_tree.pt``, ``demo_actions.pt``)."""
     torch.set_num_threads(1)
-    from envs.pinball import PINBALL_ABSTRACTIONS, Geometry, load_layout, pinball_step
+    from envs.pinball import PINBALL_ABSTRACTIONS
 
-    from cst_torchrl.agents import BatchedStepFn, CSTAgent, FlatAgent, train
+    from cst_torchrl.agents import CSTAgent, FlatAgent, train
     from cst_torchrl.basis import Abstraction
 
     out = Path(out)
-    lay = load_layout(layout)
-    geom = Geometry(lay)
-
-    def step_fn(s, a):
-        nxt, goal, r = pinball_step(geom, s, a)
-        return nxt, r, goal
-
-    starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
+    stepper, _ = pinball_stepper(layout)
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     if name == "cst":
         d = torch.load(out / "demo_actions.pt", weights_only=True)
@@ -57,7 +68,7 @@ def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed
     else:
         agent = FlatAgent(ab)
     t = time.time()
-    train(agent, BatchedStepFn(step_fn, starts), episodes, runs, seed=seed, log_path=out / f"{name}.csv",
+    train(agent, stepper, episodes, runs, seed=seed, log_path=out / f"{name}.csv",
           checkpoint_path=out / f"{name}.ckpt", resume=resume, max_episode_steps=cap, progress=True)
     (out / f"{name}.json").write_text(json.dumps({"seconds": time.time() - t, "counts": getattr(train, "last_counts", {})}))
 
