@@ -53,16 +53,16 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, kind):
         tree, acts, rews = small_tree()
         agent = CSTAgent(tree, FULL, [acts], [rews], manager_order=2, option_order=2,
                          option_kw=dict(min_step_cap=10, max_step_cap=20))
-    kw = dict(episodes=3, runs=2, seed=3, max_episode_steps=60, progress=False, return_manager=True)
-    ref, man_ref = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "ref.csv",
-                         checkpoint_path=tmp_path / "ref.pt", **kw)
-    part, _ = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "run.csv",
-                    checkpoint_path=tmp_path / "run.pt", stop_after_steps=70, **kw)
+    kw = dict(episodes=3, runs=2, seed=3, max_episode_steps=60, progress=False)
+    ref, man_ref, _ = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "ref.csv",
+                            checkpoint_path=tmp_path / "ref.pt", **kw)
+    part = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "run.csv",
+                    checkpoint_path=tmp_path / "run.pt", stop_after_steps=70, **kw).returns
     assert torch.isnan(part).any()  # interrupted before the end
     payload = torch.load(tmp_path / "run.pt", weights_only=True)
     assert payload["total_steps"] == 70
-    out, man = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "run.csv",
-                     checkpoint_path=tmp_path / "run.pt", resume=True, **kw)
+    out, man, _ = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "run.csv",
+                        checkpoint_path=tmp_path / "run.pt", resume=True, **kw)
     assert not torch.isnan(ref).any()
     assert torch.equal(out, ref)
     for (name, a), (_, b) in zip(man_ref.state_dict().items(), man.state_dict().items()):
@@ -83,9 +83,8 @@ def test_a_checkpoint_of_another_configuration_is_refused(tmp_path):
 def test_cst_loop_runs_options_and_refines_their_initiation_sets():
     tree, acts, rews = small_tree()
     agent = CSTAgent(tree, FULL, [acts], [rews], manager_order=2, option_kw=dict(min_step_cap=10, max_step_cap=20))
-    ret, man = train(agent, pinball("pinball_empty")[0], episodes=2, runs=2, seed=0, max_episode_steps=150,
-                     progress=False, return_manager=True)
-    c = train.last_counts
+    ret, man, c = train(agent, pinball("pinball_empty")[0], episodes=2, runs=2, seed=0, max_episode_steps=150,
+                        progress=False)
     assert sum(c["option_starts"]) > 0
     assert sum(c["option_successes"]) + sum(c["option_timeouts"]) > 0
     init = man.options.groups[0].initiation
@@ -96,6 +95,6 @@ def test_flat_sarsa_improves_on_a_tiny_layout():
     # pinball_empty (no obstacle), order 3, and ten times the paper's step size so that 20 episodes
     # show it (with alpha = 0.0005 flat Sarsa needs far more episodes: the point of the paper)
     ret = train(FlatAgent(FULL, order=3, alpha=0.005), pinball("pinball_empty")[0], episodes=20, runs=8, seed=0,
-                max_episode_steps=800, progress=False)
+                max_episode_steps=800, progress=False).returns
     first, last = ret[:, :5].mean(), ret[:, -5:].mean()
     assert last > first + 2000, (first, last)

@@ -4,6 +4,6 @@ they import no domain."""
 
 from .cst_agent import CSTAgent
 from .flat import FlatAgent
-from .loop import CHECKPOINT_FORMAT, BatchedStepFn, EnvStepper, train
+from .loop import CHECKPOINT_FORMAT, BatchedStepFn, EnvStepper, TrainResult, train
 
-__all__ = ["CSTAgent", "FlatAgent", "BatchedStepFn", "EnvStepper", "train", "CHECKPOINT_FORMAT"]
+__all__ = ["CSTAgent", "FlatAgent", "BatchedStepFn", "EnvStepper", "TrainResult", "train", "CHECKPOINT_FORMAT"]

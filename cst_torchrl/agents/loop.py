@@ -36,17 +36,26 @@ from __future__ import annotations
 import csv
 import os
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import torch
 from torch import Tensor
 
 from cst_torchrl.manager import OptionManager, OptionState
 
-__all__ = ["BatchedStepFn", "EnvStepper", "train", "CHECKPOINT_FORMAT"]
+__all__ = ["BatchedStepFn", "EnvStepper", "TrainResult", "train", "CHECKPOINT_FORMAT"]
 
 CHECKPOINT_FORMAT = "cst-torchrl/agent-checkpoint"
 CHECKPOINT_VERSION = 1
+
+
+class TrainResult(NamedTuple):
+    """What :func:`train` returns: ``returns [runs, episodes]`` (NaN where unfinished), the trained
+    manager, and counts of the run's events (e.g. option starts) for diagnostics."""
+
+    returns: Tensor
+    manager: OptionManager
+    counts: dict
 
 
 class BatchedStepFn:
@@ -168,7 +177,7 @@ def _write_csv(path: Path, rows, mode: str) -> None:
 def train(agent, env_or_step_fn, episodes: int, runs: int, seed: int = 0, log_path=None, checkpoint_path=None,
           resume: bool = False, *, envs_per_run: int = 1, max_episode_steps: int = 10000,
           checkpoint_every: int = 20000, stop_after_steps: Optional[int] = None, progress: bool = True,
-          logger=None, return_manager: bool = False):
+          logger=None) -> TrainResult:
     """Train ``runs`` independent agents for ``episodes`` episodes each.
 
     Args:
@@ -185,11 +194,10 @@ def train(agent, env_or_step_fn, episodes: int, runs: int, seed: int = 0, log_pa
             (simulates an interruption; the returned arrays then hold NaN for unfinished episodes).
         logger: optional ``torchrl.record.loggers`` logger; gets ``"{name}/return"`` per episode
             (step = the episode's global index ``run * episodes + episode``).
-        return_manager: also return the trained :class:`OptionManager`.
 
     Returns:
-        ``returns [runs, episodes]`` (float64; and the manager when ``return_manager``). The steps
-        and goal flags are in the CSV and the checkpoint.
+        a :class:`TrainResult` (returns float64). The steps and goal flags are in the CSV and the
+        checkpoint.
     """
     stepper = _as_stepper(env_or_step_fn)
     R, E = int(runs), int(envs_per_run)
@@ -360,5 +368,4 @@ def train(agent, env_or_step_fn, episodes: int, runs: int, seed: int = 0, log_pa
     save_checkpoint()
     if bar is not None:
         bar.close()
-    train.last_counts = {kk: v.tolist() for kk, v in counts.items()}  # diagnostics of the last call
-    return (returns, manager) if return_manager else returns
+    return TrainResult(returns, manager, {kk: v.tolist() for kk, v in counts.items()})

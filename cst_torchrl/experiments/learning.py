@@ -68,9 +68,9 @@ def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed
     else:
         agent = FlatAgent(ab)
     t = time.time()
-    train(agent, stepper, episodes, runs, seed=seed, log_path=out / f"{name}.csv",
+    result = train(agent, stepper, episodes, runs, seed=seed, log_path=out / f"{name}.csv",
           checkpoint_path=out / f"{name}.ckpt", resume=resume, max_episode_steps=cap, progress=True)
-    (out / f"{name}.json").write_text(json.dumps({"seconds": time.time() - t, "counts": getattr(train, "last_counts", {})}))
+    (out / f"{name}.json").write_text(json.dumps({"seconds": time.time() - t, "counts": result.counts}))
 
 
 def read_log(path: Path, runs: int, episodes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
