@@ -26,3 +26,4 @@ train:                # the default is a short run (minutes); the paper's experi
   max_actions: 2000   # episode cap
   flat_baseline: true
   resume: false       # continue from the checkpoints in `out`
+  option_init: replay # option policies: replay (the paper's 10 passes), lstsq, lstsq+replay, none

@@ -92,7 +92,7 @@ def learning_curves(cfg: DictConfig, tree: SkillTree, trajectories, out: Path) -
     t = cfg.train
     save_demo_actions(trajectories, out)
     names = ["cst", "flat"] if t.flat_baseline else ["cst"]
-    jobs = [(n, cfg.layout, str(out), t.runs, t.episodes, cfg.seed, t.max_actions, t.get("resume", False))
+    jobs = [(n, cfg.layout, str(out), t.runs, t.episodes, cfg.seed, t.max_actions, t.resume, t.option_init)
             for n in names]
     print(f"[4/4] training {' and '.join(names)} agents: {t.runs} runs x {t.episodes} episodes "
           f"(cap {t.max_actions} actions)")
