@@ -104,3 +104,22 @@ def test_refine_moves_the_initiation_set_toward_successes_and_failures():
     p1 = opts.groups[0].initiation.prob(mid, run0, opt0)
     opts.refine(mid.repeat(5, 1), torch.zeros(5, dtype=torch.bool), run0.repeat(5), opt0.repeat(5))
     assert opts.groups[0].initiation.prob(mid, run0, opt0) < p1
+
+
+def test_imitation_makes_the_demonstrated_actions_greedy_and_keeps_the_shared_part():
+    # a demonstration that switches action at x = 0.5: action 2 left of it, action 0 right of it
+    obs = torch.linspace(0.02, 0.98, 40, dtype=torch.float64).unsqueeze(-1)
+    actions = torch.where(obs[:, 0] < 0.5, 2, 0)
+    opts = OptionSet(3, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3, dtype=torch.float64)
+    opts.options = [Option(0, -1, 0, 0, 50, ((0, 0, 39),))]
+    w = torch.randn(1, opts.groups[0].q.num_features, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    opts.init_least_squares([w[0]])
+    run, opt = torch.full((40,), 2), torch.zeros(40, dtype=torch.long)
+    before = opts.q_values(obs, run, opt).clone()
+    opts.init_imitation([obs], [actions], margin=50.0, ridge=1e-6)
+    q = opts.q_values(obs, run, opt)
+    assert torch.equal(q.argmax(1), actions)
+    # the added part is margin * (a ridge fit of the one-hot actions): it sums to ~margin at every
+    # demonstrated state (the one-hot rows sum to 1 and the constant is a feature)
+    assert torch.allclose((q - before).sum(1), torch.full((40,), 50.0, dtype=torch.float64), atol=1e-3)
+

@@ -22,13 +22,26 @@ Every tree node becomes an option ``o``:
   would be the only ones pushed *below* the untried actions' zero initial values by replay). A
   root's target is the goal, whose reward the domain already pays, so it gets nothing extra.
   Steps that reach the target are terminal (no bootstrap); a time-out bootstraps.
-* **Initialisation** (``init=``): ``"replay"`` (the paper's choice): ``replay_passes`` (10) passes
-  of experience replay of the option's demonstrated segments, each a forward sweep over the
-  segments' ``(s, a, r, s')`` transitions with Q-learning updates, the segment's last transition
-  terminal (with the termination reward); all options' transitions at the same offset go in one
-  batched update. ``"lstsq"``: ``Q(s, a) = V(s)`` for all ``a`` with ``V`` the least-squares value
-  fit of the node's merge statistics (``SufficientStats.weights``; needs ``tree.merge_order`` equal
-  to the option order). ``"lstsq+replay"``: the fit, then replay. ``"none"``: zeros.
+* **Initialisation** (``init=``): a ``"+"``-joined sequence of steps, applied in order, or
+  ``"none"`` (zeros):
+
+  - ``"replay"`` (the paper's choice): ``replay_passes`` (10) passes of experience replay of the
+    option's demonstrated segments, each a forward sweep over the segments' ``(s, a, r, s')``
+    transitions with Q-learning updates, the segment's last transition terminal (with the
+    termination reward); all options' transitions at the same offset go in one batched update.
+  - ``"lstsq"`` (the paper's alternative): ``Q(s, a) = V(s)`` for all ``a`` with ``V`` the
+    least-squares value fit of the node's merge statistics (``SufficientStats.weights``; needs
+    ``tree.merge_order`` equal to the option order).
+  - ``"imitation"`` (a deviation, not in the paper): adds ``imitation_margin * P(a | s)`` to
+    ``Q(s, a)``, with ``P`` a ridge regression of the one-hot demonstrated actions on the
+    option's features at its segments' states (penalty ``imitation_ridge`` times the mean
+    squared feature norm). The demonstrated action becomes the greedy one where the regression
+    separates them; the shared part of ``Q`` is untouched, so TD learning takes over from there.
+    Replay alone cannot do this: it only ever updates the demonstrated action, and with the
+    domain's negative step rewards it pushes that action *below* its untried neighbours (measured,
+    ``benchmarks/RESULTS.md``, PinBall learning).
+
+  ``"lstsq+imitation"`` is the default of the PinBall experiment (``configs/pinball.yaml``).
 
 All options of a tree are ONE batched structure, :class:`OptionSet`: options are grouped by
 abstraction (PinBall: one group); each group holds one :class:`~cst_torchrl.learners.LinearQ`
@@ -141,13 +154,15 @@ class OptionSet(nn.Module):
     @classmethod
     def from_tree(cls, tree, num_runs: int, *, actions: Optional[Sequence[Tensor]] = None,
                   rewards: Optional[Sequence[Tensor]] = None, init: str = "replay", replay_passes: int = 10,
-                  min_step_cap: int = 50, max_step_cap: int = 500, generator: Optional[torch.Generator] = None,
-                  **kw) -> "OptionSet":
+                  imitation_margin: float = 1000.0, imitation_ridge: float = 1e-4, min_step_cap: int = 50,
+                  max_step_cap: int = 500, generator: Optional[torch.Generator] = None, **kw) -> "OptionSet":
         """Options of every node of ``tree`` (a ``SkillTree``; option ``k`` = node ``k``).
 
         ``actions[k] [T_k]`` and ``rewards[k] [T_k]`` are the demonstrations behind
-        ``tree.observations[k]`` (needed by ``init="replay"``). The initiation sets are fit on the
-        nodes' member states (pseudo-negatives from ``generator``). ``kw`` go to the constructor.
+        ``tree.observations[k]`` (needed by the ``replay`` and ``imitation`` steps of ``init``;
+        ``imitation_margin`` and ``imitation_ridge`` are that step's, see the module docstring).
+        The initiation sets are fit on the nodes' member states (pseudo-negatives from
+        ``generator``). ``kw`` go to the constructor.
         """
         models = tree.models
         used = sorted({n.model for n in tree.nodes})
@@ -162,16 +177,21 @@ class OptionSet(nn.Module):
                    [o.step_cap for o in opts], options=opts, **kw)
         self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
         self.fit_initiation([tree.member_states(n.id) for n in tree.nodes], generator=generator)
-        if init in ("lstsq", "lstsq+replay"):
-            if tree.merge_order != self.order:
-                raise ValueError(f"init='lstsq' needs the tree's merge order ({tree.merge_order}) = option order ({self.order})")
-            self.init_least_squares([n.stats.weights(tree.prior) for n in tree.nodes])
-        if init in ("replay", "lstsq+replay"):
-            if actions is None or rewards is None:
-                raise ValueError("init='replay' needs the demonstrations' actions and rewards")
-            self.replay(tree.observations, actions, rewards, passes=replay_passes)
-        elif init not in ("lstsq", "none"):
-            raise ValueError(f"init must be 'replay', 'lstsq', 'lstsq+replay' or 'none', got {init!r}")
+        steps = [] if init == "none" else init.split("+")
+        if init != "none" and any(st not in ("lstsq", "imitation", "replay") for st in steps):
+            raise ValueError(f"init must be 'none' or '+'-joined steps of lstsq, imitation, replay; got {init!r}")
+        for st in steps:
+            if st == "lstsq":
+                if tree.merge_order != self.order:
+                    raise ValueError(f"init 'lstsq' needs the tree's merge order ({tree.merge_order}) = option order "
+                                     f"({self.order})")
+                self.init_least_squares([n.stats.weights(tree.prior) for n in tree.nodes])
+            elif actions is None or (st == "replay" and rewards is None):
+                raise ValueError(f"init {st!r} needs the demonstrations' actions" + (" and rewards" if st == "replay" else ""))
+            elif st == "imitation":
+                self.init_imitation(tree.observations, actions, margin=imitation_margin, ridge=imitation_ridge)
+            else:
+                self.replay(tree.observations, actions, rewards, passes=replay_passes)
         return self
 
     @torch.no_grad()
@@ -193,6 +213,25 @@ class OptionSet(nn.Module):
             for j, o in enumerate(self._members[k].tolist()):
                 grp.q.init_from_value(value_weights[o].reshape(1, -1).expand(self.num_runs, -1),
                                       torch.arange(self.num_runs), j)
+
+    @torch.no_grad()
+    def init_imitation(self, observations: Sequence[Tensor], actions: Sequence[Tensor], margin: float = 1000.0,
+                       ridge: float = 1e-4) -> None:
+        """Add ``margin * P_o(a | s)`` to every run's ``Q_o`` (module docstring): ``P_o`` is the ridge
+        regression of the one-hot demonstrated actions ``actions[k] [T_k]`` on ``phi_o`` at the
+        states ``observations[k] [T_k, D]`` of option ``o``'s segments."""
+        from cst_torchrl.learners.ridge import ridge as ridge_fit
+
+        if not self.options:
+            raise ValueError("init_imitation needs the options' segments (build with from_tree)")
+        for o in self.options:
+            grp = self.groups[o.group]
+            x = torch.cat([observations[k][st:en + 1] for k, st, en in o.segments]).double()
+            a = torch.cat([torch.as_tensor(actions[k]).reshape(-1)[st:en + 1] for k, st, en in o.segments]).long()
+            phi = grp.basis(grp.abstraction(x))
+            lam = float(ridge) * float((phi * phi).sum(-1).mean())
+            w = ridge_fit(phi, torch.nn.functional.one_hot(a, self.num_actions).double(), lam)  # [m, A]
+            grp.q.weight[:, o.local] += float(margin) * w.T.to(grp.q.weight)
 
     @torch.no_grad()
     def replay(self, observations: Sequence[Tensor], actions: Sequence[Tensor], rewards: Sequence[Tensor],
