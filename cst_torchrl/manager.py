@@ -164,6 +164,20 @@ class OptionManager(TensorDictModuleBase):
         return self.q.sarsa_update(self.features(start_obs), choice, reward, self.features(next_obs), next_choice,
                                    terminal, run, zero, duration=duration)
 
+    @torch.no_grad()
+    def replay(self, start_obs: Tensor, choice: Tensor, reward: Tensor, duration: Tensor, next_obs: Tensor,
+               next_choice: Tensor, terminal: Tensor, passes: int = 10) -> None:
+        """Experience replay of ``n`` demonstrated choices for every run: ``passes`` sweeps of
+        :meth:`smdp_update`, one transition at a time in the given order (arguments as there,
+        ``[n]`` / ``[n, D]``). E.g. a demonstration as the chain of options of its segments
+        (:meth:`CSTAgent.demonstrated_choices <cst_torchrl.agents.CSTAgent.demonstrated_choices>`)."""
+        run = torch.arange(self.num_runs)
+        for _ in range(int(passes)):
+            for i in range(start_obs.shape[0]):
+                rep = lambda v: v[i].expand(self.num_runs, *v.shape[1:])  # noqa: E731
+                self.smdp_update(rep(start_obs), rep(choice), rep(reward), rep(duration), rep(next_obs),
+                                 rep(next_choice), rep(terminal), run)
+
     # ------------------------------------------------------------------ TensorDict face
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         bs = tensordict.batch_size

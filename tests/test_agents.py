@@ -98,3 +98,28 @@ def test_flat_sarsa_improves_on_a_tiny_layout():
                 max_episode_steps=800, progress=False).returns
     first, last = ret[:, :5].mean(), ret[:, -5:].mean()
     assert last > first + 2000, (first, last)
+
+
+def test_from_tree_rejects_an_unknown_init_step():
+    from cst_torchrl.skills.option import OptionSet
+
+    tree, acts, rews = small_tree()
+    with pytest.raises(ValueError, match="lstsq, imitation, replay"):
+        OptionSet.from_tree(tree, 1, actions=[acts], rewards=[rews], init="lstsq+cloning")
+    with pytest.raises(ValueError, match="needs the demonstrations' actions"):
+        OptionSet.from_tree(tree, 1, init="imitation")
+
+
+def test_manager_replay_learns_the_demonstrations_returns_of_their_option_chains():
+    tree, acts, rews = small_tree()
+    agent = CSTAgent(tree, FULL, [acts], [rews], manager_order=2, option_order=3, init="none", manager_replay=3000)
+    s0, choice, G, k, s1, c1, term = agent.demonstrated_choices()
+    # the chain: option 1 (steps 0-29, target: option 0) then the root (steps 30-59, ends the demo)
+    assert choice.tolist() == [5 + 1, 5 + 0] and c1.tolist() == [5, 5] and term.tolist() == [False, True]
+    assert k.tolist() == [30, 30] and torch.allclose(G, torch.stack([rews[:30].sum(), rews[30:].sum()]).double())
+    manager = agent.build(2, torch.Generator().manual_seed(0))
+    q = manager.q.q_values(manager.features(s0), torch.tensor([1, 1]), torch.zeros(2, dtype=torch.long))
+    # converged replay = the Monte-Carlo returns from each segment start (gamma = 1), in every run
+    mc = torch.stack([rews.sum(), rews[30:].sum()]).to(q.dtype)
+    assert torch.allclose(q.gather(1, choice.unsqueeze(1)).squeeze(1), mc, rtol=1e-3)
+    assert (q[:, :5] == 0).all()  # primitives untouched
