@@ -26,4 +26,9 @@ train:                # the default is a short run (minutes); the paper's experi
   max_actions: 2000   # episode cap
   flat_baseline: true
   resume: false       # continue from the checkpoints in `out`
-  option_init: replay # option policies: replay (the paper's 10 passes), lstsq, lstsq+replay, none
+  cst:                # the CST agent (deviations from the paper are marked; README "Deviations")
+    option_init: lstsq+imitation  # '+'-joined steps of lstsq, imitation, replay (the paper: replay), or none
+    imitation_margin: 1000.0      # deviation: Q_o += margin * P(demonstrated action | s), a ridge fit
+    manager_replay: 100           # deviation: passes of replay of the demonstrations' option chains into
+                                  #   the manager (0: none, the paper)
+    initiation_negatives: 1.0     # uniform pseudo-negatives per positive in the initiation sets' first fit

@@ -1,9 +1,12 @@
 """CST agents (from a skill tree) against flat Sarsa agents in PinBall: the paper's Figure 4 setting.
 
 Every node of the tree is an option (initiation classifier, termination = the parent's initiation
-set, Q-learning policy initialised by 10 passes of replay of its segments); the manager is SMDP
-Sarsa over an order-5 Fourier basis; episodes are capped at ``train.max_actions``. All runs of an
-agent step together through the batched physics; the agents train in parallel processes.
+set, Q-learning policy initialised as ``train.cst.option_init`` says: by default the least-squares
+value fit plus imitation of the demonstrated actions, the paper's 10 passes of replay on request);
+the manager is SMDP Sarsa over an order-5 Fourier basis, its values first replayed from the
+demonstrations' option chains (``train.cst.manager_replay``); episodes are capped at
+``train.max_actions``. All runs of an agent step together through the batched physics; the
+agents train in parallel processes.
 """
 
 from __future__ import annotations
@@ -50,9 +53,13 @@ def save_demo_actions(trajectories, out: Path) -> Path:
 
 
 def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed: int, cap: int, resume: bool,
-                init: str = "replay") -> None:
+                cst: dict | None = None) -> None:
     """Train ``runs`` agents of kind ``name`` ("cst" or "flat"); the CST agent reads the tree and
-    the demonstrations' actions and rewards saved in ``out`` (``skill_tree.pt``, ``demo_actions.pt``)."""
+    the demonstrations' actions and rewards saved in ``out`` (``skill_tree.pt``, ``demo_actions.pt``).
+
+    ``cst``: the CST agent's settings (``configs/pinball.yaml``, ``train.cst``): ``option_init``,
+    ``imitation_margin``, ``manager_replay``, ``initiation_negatives`` (pseudo-negatives per
+    positive of the initiation sets' first fit)."""
     torch.set_num_threads(1)
     from envs.pinball import PINBALL_ABSTRACTIONS
 
@@ -64,7 +71,12 @@ def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     if name == "cst":
         d = torch.load(out / "demo_actions.pt", weights_only=True)
-        agent = CSTAgent(SkillTree.load(out / "skill_tree.pt"), ab, d["actions"], d["rewards"], init=init)
+        c = dict(cst or {})
+        option_kw = dict(imitation_margin=float(c.get("imitation_margin", 1000.0)),
+                         initiation_kw=dict(negative_ratio=float(c.get("initiation_negatives", 1.0))))
+        agent = CSTAgent(SkillTree.load(out / "skill_tree.pt"), ab, d["actions"], d["rewards"],
+                         init=c.get("option_init", "replay"), manager_replay=int(c.get("manager_replay", 0)),
+                         option_kw=option_kw)
     else:
         agent = FlatAgent(ab)
     t = time.time()
@@ -92,8 +104,8 @@ def learning_curves(cfg: DictConfig, tree: SkillTree, trajectories, out: Path) -
     t = cfg.train
     save_demo_actions(trajectories, out)
     names = ["cst", "flat"] if t.flat_baseline else ["cst"]
-    jobs = [(n, cfg.layout, str(out), t.runs, t.episodes, cfg.seed, t.max_actions, t.resume, t.option_init)
-            for n in names]
+    cst = dict(t.cst) if "cst" in t else {}
+    jobs = [(n, cfg.layout, str(out), t.runs, t.episodes, cfg.seed, t.max_actions, t.resume, cst) for n in names]
     print(f"[4/4] training {' and '.join(names)} agents: {t.runs} runs x {t.episodes} episodes "
           f"(cap {t.max_actions} actions)")
     with mp.get_context("spawn").Pool(len(names)) as pool:
