@@ -22,8 +22,8 @@ segment:
 
 train:                # the default is a short run (minutes); the paper's experiment:
   runs: 4             #   train.runs=10 train.episodes=20 train.max_actions=10000 (about 30 min here)
-  episodes: 6         # independent agents (seeds) per method, run as one batch; episodes each
-  max_actions: 2000   # episode cap
+  episodes: 4         # independent agents (seeds) per method, run as one batch; episodes each
+  max_actions: 10000  # episode cap (the paper's; with a shorter cap few episodes of either agent end)
   flat_baseline: true
   resume: false       # continue from the checkpoints in `out`
   cst:                # the CST agent (deviations from the paper are marked; README "Deviations")
