@@ -174,9 +174,9 @@ class OptionManager(TensorDictModuleBase):
         run = torch.arange(self.num_runs)
         for _ in range(int(passes)):
             for i in range(start_obs.shape[0]):
-                rep = lambda v: v[i].expand(self.num_runs, *v.shape[1:])  # noqa: E731
-                self.smdp_update(rep(start_obs), rep(choice), rep(reward), rep(duration), rep(next_obs),
-                                 rep(next_choice), rep(terminal), run)
+                sel = torch.full((self.num_runs,), i)  # transition i, once for every run
+                self.smdp_update(start_obs[sel], choice[sel], reward[sel], duration[sel], next_obs[sel],
+                                 next_choice[sel], terminal[sel], run)
 
     # ------------------------------------------------------------------ TensorDict face
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
