@@ -1,5 +1,6 @@
 """Options: termination = the parent's initiation set, replay initialisation, refinement."""
 
+import pytest
 import torch
 
 from cst_torchrl.basis import Abstraction, FourierBasis
@@ -46,6 +47,14 @@ def test_available_needs_own_set_and_not_the_target():
     av = opts.available(x, torch.zeros(2, dtype=torch.long))
     # x = 0.2: option 1 (its set, target not yet reached); x = 0.7: option 0 only
     assert av.tolist() == [[False, True], [True, False]]
+
+
+def test_update_inside_only_learns_from_the_options_own_initiation_set():
+    x = torch.tensor([[0.2], [0.7], [0.2], [0.7]])
+    run, option = torch.zeros(4, dtype=torch.long), torch.tensor([0, 0, 1, 1])
+    assert two_options().learns_at(x, run, option).all()  # default: every executing step
+    # option 0's set is x >= 0.5, option 1's x <= 0.5
+    assert two_options(update_inside_only=True).learns_at(x, run, option).tolist() == [False, True, True, False]
 
 
 def chain_demo():
@@ -123,3 +132,48 @@ def test_imitation_makes_the_demonstrated_actions_greedy_and_keeps_the_shared_pa
     # demonstrated state (the one-hot rows sum to 1 and the constant is a feature)
     assert torch.allclose((q - before).sum(1), torch.full((40,), 50.0, dtype=torch.float64), atol=1e-3)
 
+
+
+def test_first_fit_negatives_exclude_the_given_states_and_keep_the_positives():
+    # a segment's states on [0.2, 0.5]; the next skill's demonstrated states on [0.55, 0.7]
+    pos = torch.linspace(0.2, 0.5, 30).unsqueeze(-1)
+    nxt = torch.linspace(0.55, 0.7, 30).unsqueeze(-1)
+    idx = torch.zeros(30, dtype=torch.long)
+    probs = {}
+    for given in (False, True):
+        opts = OptionSet(1, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3,
+                         initiation_kw=dict(negative_ratio=0.1))
+        opts.fit_initiation([pos], generator=torch.Generator().manual_seed(0), negatives=[nxt] if given else None)
+        ini = opts.groups[0].initiation
+        u, y = ini.data(0, 0)
+        # stored: the 30 positives, the given negatives, ceil(0.1 * 30) = 3 uniform pseudo-negatives
+        assert int(y.sum()) == 30 and y.numel() == 30 + 3 + (30 if given else 0)
+        probs[given] = (ini.prob(pos, idx, idx), ini.prob(nxt, idx, idx))
+    # the broad envelope of positives and few pseudo-negatives reaches into the next skill's states;
+    # with them as negatives, none of them is inside and every positive still is
+    assert (probs[False][1] >= 0.5).any()
+    assert (probs[True][1] < 0.5).all() and (probs[True][0] >= 0.5).all()
+
+
+def test_imitation_scope_extends_the_fit_to_children_and_the_subtree():
+    # a chain 2 -> 1 -> 0 (-> goal) along one demonstration: action 2, then 1, then 0
+    obs = torch.linspace(0.02, 0.98, 39, dtype=torch.float64).unsqueeze(-1)
+    actions = torch.cat([torch.full((13,), 2), torch.full((13,), 1), torch.full((13,), 0)])
+    segs = [((0, 26, 38),), ((0, 13, 25),), ((0, 0, 12),)]
+    run, zero = torch.zeros(39, dtype=torch.long), torch.zeros(39, dtype=torch.long)
+    greedy = {}
+    for scope in ("own", "children", "subtree"):
+        opts = OptionSet(1, [X], groups=[0, 0, 0], parents=[-1, 0, 1], step_caps=[50] * 3, num_actions=3,
+                         order=9, dtype=torch.float64)
+        opts.options = [Option(k, k - 1, 0, k, 50, segs[k]) for k in range(3)]
+        opts.init_imitation([obs], [actions], margin=50.0, ridge=1e-6, scope=scope)
+        greedy[scope] = opts.q_values(obs, run, zero).argmax(1)  # the root's greedy actions
+    # the root imitates the demonstration on its own states; on its child's with "children";
+    # on every state of its subtree with "subtree"
+    assert torch.equal(greedy["own"][26:], actions[26:])
+    assert torch.equal(greedy["children"][13:], actions[13:])
+    assert torch.equal(greedy["subtree"], actions)
+    opts = OptionSet(1, [X], groups=[0, 0, 0], parents=[-1, 0, 1], step_caps=[50] * 3, num_actions=3)
+    opts.options = [Option(k, k - 1, 0, k, 50, segs[k]) for k in range(3)]
+    with pytest.raises(ValueError, match="scope"):
+        opts.init_imitation([obs], [actions], scope="everything")

@@ -27,7 +27,7 @@ class CSTAgent:
         manager_order, option_order: Fourier orders (paper: 5 and 3).
         alpha, epsilon, gamma: of both levels (paper: 0.0005, 0.01, 1).
         option_kw: extra arguments of :meth:`OptionSet.from_tree` (e.g. ``termination_reward``,
-            ``max_step_cap``).
+            ``max_step_cap``; ``alpha`` here overrides the options' step size alone).
         manager_replay: passes of experience replay of the demonstrations, each replayed as the
             chain of options of its segments (:meth:`demonstrated_choices`), into the manager's
             values before learning, last segments first (0: none, the paper; a deviation, see
@@ -71,10 +71,10 @@ class CSTAgent:
         return tuple(torch.stack(c) for c in cols)
 
     def build(self, runs: int, generator: torch.Generator, envs_per_run: int = 1) -> OptionManager:
-        options = OptionSet.from_tree(
-            self.tree, runs, actions=self.actions, rewards=self.rewards, init=self.init, generator=generator,
-            num_actions=self.num_actions, order=self.option_order, alpha=self.alpha, gamma=self.gamma,
-            epsilon=self.epsilon, **self.option_kw)
+        kw = dict(num_actions=self.num_actions, order=self.option_order, alpha=self.alpha, gamma=self.gamma,
+                  epsilon=self.epsilon) | dict(self.option_kw)
+        options = OptionSet.from_tree(self.tree, runs, actions=self.actions, rewards=self.rewards, init=self.init,
+                                      generator=generator, **kw)
         manager = OptionManager(options, self.abstraction, runs, num_actions=self.num_actions,
                                 order=self.manager_order, alpha=self.alpha, gamma=self.gamma, epsilon=self.epsilon,
                                 envs_per_run=envs_per_run, generator=generator)

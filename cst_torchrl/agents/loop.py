@@ -12,8 +12,9 @@ Per step, for every active row (a run still short of its episodes):
    just completed, ``(s_0, c)`` with return ``G`` over ``k`` steps, gets the SMDP Sarsa update
    ``Q(s_0, c) += alpha (G + Q(s, c') - Q(s_0, c))``.
 2. The primitive action (the choice, or the option's epsilon-greedy action) is taken: ``s'``, ``r``.
-3. Executing options: Q-learning on ``(s, a, r, s')``, terminal where the target holds at ``s'``
-   (or the episode terminated); an execution that reached its target (success) or hit its step cap
+3. Executing options: Q-learning on ``(s, a, r, s')`` (only from inside the option's initiation
+   set with ``OptionSet.update_inside_only``), terminal where the target holds at ``s'`` (or the
+   episode terminated); an execution that reached its target (success) or hit its step cap
    (failure) adds its start state to the option's initiation data with that label.
 4. Episode end (goal, or ``max_episode_steps`` = 10,000 actions): the current choice gets a terminal
    update (goal) or one bootstrapped from ``c'`` chosen at ``s'`` (truncation); the episode's return,
@@ -311,8 +312,9 @@ def train(agent, env_or_step_fn, episodes: int, runs: int, seed: int = 0, log_pa
             rows = executing & active
             if bool(rows.any()):
                 i = rows.nonzero().squeeze(-1)
-                options.q_update(obs[i], action[i], reward[i], next_obs[i], term_success[i] | goal[i], run[i],
-                                 ostate.option[i])
+                u = i[options.learns_at(obs[i], run[i], ostate.option[i])]
+                options.q_update(obs[u], action[u], reward[u], next_obs[u], term_success[u] | goal[u], run[u],
+                                 ostate.option[u])
                 lab = rows & term_ended & ~(goal & ~term_success)
                 if bool(lab.any()):
                     j = lab.nonzero().squeeze(-1)

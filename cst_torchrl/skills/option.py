@@ -22,6 +22,11 @@ Every tree node becomes an option ``o``:
   would be the only ones pushed *below* the untried actions' zero initial values by replay). A
   root's target is the goal, whose reward the domain already pays, so it gets nothing extra.
   Steps that reach the target are terminal (no bootstrap); a time-out bootstraps.
+  With ``update_inside_only`` (a deviation, the PinBall default) an execution learns only from
+  the steps that start inside the option's own initiation set: an option that drifts off its
+  region keeps running toward its target, but its transitions there, with bootstraps from the
+  Fourier fit's arbitrary extrapolation, no longer move the (global) fit inside the region
+  (measured, ``benchmarks/RESULTS.md``, PinBall learning).
 * **Initialisation** (``init=``): a ``"+"``-joined sequence of steps, applied in order, or
   ``"none"`` (zeros):
 
@@ -106,6 +111,8 @@ class OptionSet(nn.Module):
         termination_reward: added on reaching the target for non-root options (module docstring).
         initiation_kw: extra arguments of :class:`InitiationClassifier` (defaults: order 2, lr 0.1,
             100 sweeps per point).
+        update_inside_only: the training loop's intra-option Q-learning skips the steps that start
+            outside the executing option's own initiation set (:meth:`learns_at`; module docstring).
         options: optional :class:`Option` descriptions (kept for reference).
 
     Buffers: ``parent [O]``, ``step_cap [O]``, ``group [O]``, ``local [O]`` (long); each group's
@@ -121,7 +128,8 @@ class OptionSet(nn.Module):
                  parents: Sequence[int], step_caps: Sequence[int], *, num_actions: int = 5, order: int = 3,
                  alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01,
                  termination_reward: float = 10000.0, initiation_kw: Optional[dict] = None,
-                 options: Optional[Sequence[Option]] = None, dtype: torch.dtype = torch.float32):
+                 update_inside_only: bool = False, options: Optional[Sequence[Option]] = None,
+                 dtype: torch.dtype = torch.float32):
         super().__init__()
         O = len(groups)
         if not (len(parents) == len(step_caps) == O) or O == 0:
@@ -130,6 +138,7 @@ class OptionSet(nn.Module):
             raise ValueError("OptionSet: a parent must be -1 or an option index")
         self.num_runs, self.num_options, self.num_actions = int(num_runs), O, int(num_actions)
         self.order, self.gamma, self.termination_reward = int(order), float(gamma), float(termination_reward)
+        self.update_inside_only = bool(update_inside_only)
         self.options = list(options) if options is not None else []
         g = torch.as_tensor(list(groups), dtype=torch.long)
         local = torch.zeros(O, dtype=torch.long)
@@ -154,8 +163,9 @@ class OptionSet(nn.Module):
     @classmethod
     def from_tree(cls, tree, num_runs: int, *, actions: Optional[Sequence[Tensor]] = None,
                   rewards: Optional[Sequence[Tensor]] = None, init: str = "replay", replay_passes: int = 10,
-                  imitation_margin: float = 1000.0, imitation_ridge: float = 1e-4, min_step_cap: int = 50,
-                  max_step_cap: int = 500, generator: Optional[torch.Generator] = None, **kw) -> "OptionSet":
+                  imitation_margin: float = 1000.0, imitation_ridge: float = 1e-4, imitation_scope: str = "own",
+                  demo_negatives: bool = False, min_step_cap: int = 50, max_step_cap: int = 500,
+                  generator: Optional[torch.Generator] = None, **kw) -> "OptionSet":
         """Options of every node of ``tree`` (a ``SkillTree``; option ``k`` = node ``k``).
 
         ``actions[k] [T_k]`` and ``rewards[k] [T_k]`` are the demonstrations behind
@@ -176,7 +186,14 @@ class OptionSet(nn.Module):
         self = cls(num_runs, [models[m].abstraction for m in used], [o.group for o in opts], [o.parent for o in opts],
                    [o.step_cap for o in opts], options=opts, **kw)
         self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
-        self.fit_initiation([tree.member_states(n.id) for n in tree.nodes], generator=generator)
+        negatives = None
+        if demo_negatives:
+            negatives = []
+            for n in tree.nodes:
+                mine = set(n.members)
+                negatives.append(torch.cat([tree.observations[k][c.start:c.end + 1] for k, ch in enumerate(tree.chains)
+                                            for j, c in enumerate(ch.segments) if (k, j) not in mine]))
+        self.fit_initiation([tree.member_states(n.id) for n in tree.nodes], generator=generator, negatives=negatives)
         steps = [] if init == "none" else init.split("+")
         if init != "none" and any(st not in ("lstsq", "imitation", "replay") for st in steps):
             raise ValueError(f"init must be 'none' or '+'-joined steps of lstsq, imitation, replay; got {init!r}")
@@ -189,22 +206,31 @@ class OptionSet(nn.Module):
             elif actions is None or (st == "replay" and rewards is None):
                 raise ValueError(f"init {st!r} needs the demonstrations' actions" + (" and rewards" if st == "replay" else ""))
             elif st == "imitation":
-                self.init_imitation(tree.observations, actions, margin=imitation_margin, ridge=imitation_ridge)
+                self.init_imitation(tree.observations, actions, margin=imitation_margin, ridge=imitation_ridge,
+                                    scope=imitation_scope)
             else:
                 self.replay(tree.observations, actions, rewards, passes=replay_passes)
         return self
 
     @torch.no_grad()
-    def fit_initiation(self, states: Sequence[Tensor], generator: Optional[torch.Generator] = None) -> None:
-        """First fit of every option's initiation set (all runs) on ``states[o] [n_o, D]``."""
+    def fit_initiation(self, states: Sequence[Tensor], generator: Optional[torch.Generator] = None,
+                       negatives: Optional[Sequence[Tensor]] = None) -> None:
+        """First fit of every option's initiation set (all runs) on the positives ``states[o] [n_o, D]``
+        and, if given, the negatives ``negatives[o] [n'_o, D]`` (besides the classifier's uniform
+        pseudo-negatives)."""
         for k, grp in enumerate(self.groups):
             mem = self._members[k].tolist()
             xs = [states[o] for o in mem]
+            ys = [torch.ones(s.shape[0], dtype=torch.bool) for s in xs]
+            if negatives is not None:
+                xs = [torch.cat([x, negatives[o].to(x)]) for x, o in zip(xs, mem)]
+                ys = [torch.cat([y, torch.zeros(negatives[o].shape[0], dtype=torch.bool)]) for y, o in zip(ys, mem)]
             x = torch.cat(xs).repeat(self.num_runs, 1)
+            y = torch.cat(ys).repeat(self.num_runs)
             n = torch.tensor([s.shape[0] for s in xs])
             opt = torch.repeat_interleave(torch.arange(len(mem)), n).repeat(self.num_runs)
             run = torch.arange(self.num_runs).repeat_interleave(int(n.sum()))
-            grp.initiation.fit(x, run, opt, generator=generator)
+            grp.initiation.fit(x, run, opt, labels=y, generator=generator)
 
     @torch.no_grad()
     def init_least_squares(self, value_weights: Sequence[Tensor]) -> None:
@@ -216,7 +242,7 @@ class OptionSet(nn.Module):
 
     @torch.no_grad()
     def init_imitation(self, observations: Sequence[Tensor], actions: Sequence[Tensor], margin: float = 1000.0,
-                       ridge: float = 1e-4) -> None:
+                       ridge: float = 1e-4, scope: str = "own") -> None:
         """Add ``margin * P_o(a | s)`` to every run's ``Q_o`` (module docstring): ``P_o`` is the ridge
         regression of the one-hot demonstrated actions ``actions[k] [T_k]`` on ``phi_o`` at the
         states ``observations[k] [T_k, D]`` of option ``o``'s segments."""
@@ -224,10 +250,18 @@ class OptionSet(nn.Module):
 
         if not self.options:
             raise ValueError("init_imitation needs the options' segments (build with from_tree)")
+        if scope not in ("own", "children", "subtree"):
+            raise ValueError(f"imitation scope must be 'own', 'children' or 'subtree', got {scope!r}")
+
+        def below(o: int, deep: bool) -> tuple:
+            kids = [c for c in self.options if c.parent == o]
+            return sum((c.segments + (below(c.id, deep) if deep else ()) for c in kids), ())
+
         for o in self.options:
             grp = self.groups[o.group]
-            x = torch.cat([observations[k][st:en + 1] for k, st, en in o.segments]).double()
-            a = torch.cat([torch.as_tensor(actions[k]).reshape(-1)[st:en + 1] for k, st, en in o.segments]).long()
+            segs = o.segments + (below(o.id, scope == "subtree") if scope != "own" else ())
+            x = torch.cat([observations[k][st:en + 1] for k, st, en in segs]).double()
+            a = torch.cat([torch.as_tensor(actions[k]).reshape(-1)[st:en + 1] for k, st, en in segs]).long()
             phi = grp.basis(grp.abstraction(x))
             lam = float(ridge) * float((phi * phi).sum(-1).mean())
             w = ridge_fit(phi, torch.nn.functional.one_hot(a, self.num_actions).double(), lam)  # [m, A]
@@ -316,6 +350,13 @@ class OptionSet(nn.Module):
         success = hold & (option >= 0)
         ended = success | ((option >= 0) & (steps >= self.step_cap[opt]))
         return ended, success
+
+    def learns_at(self, obs: Tensor, run: Tensor, option: Tensor) -> Tensor:
+        """Rows ``[B]`` whose step from ``obs`` updates the executing ``option [B]`` (>= 0): all of
+        them, or with ``update_inside_only`` those inside the option's own initiation set."""
+        if not self.update_inside_only:
+            return torch.ones_like(option, dtype=torch.bool)
+        return self.contains(obs, run).gather(1, option.clamp(min=0).unsqueeze(1)).squeeze(1)
 
     def q_values(self, obs: Tensor, run: Tensor, option: Tensor) -> Tensor:
         """``Q_o(obs, .)`` of each row's option: ``[B, A]``."""
