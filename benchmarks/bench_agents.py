@@ -26,11 +26,11 @@ def main():
     a = p.parse_args()
     torch.set_num_threads(1)
     from envs.pinball import PINBALL_ABSTRACTIONS
-    from cst_torchrl.agents import CSTAgent, FlatAgent, train
+    from cst_torchrl.agents import FlatAgent, train
     from cst_torchrl.basis import Abstraction
     from cst_torchrl.skills.tree import SkillTree
     from cst_torchrl.cli import load_config
-    from cst_torchrl.experiments.learning import pinball_stepper, save_demo_actions
+    from cst_torchrl.experiments.learning import cst_agent, pinball_stepper, save_demo_actions
     from cst_torchrl.experiments.pinball import build_tree, demonstrations
 
     out = Path(a.tree)
@@ -44,7 +44,8 @@ def main():
     step_fn, starts = stepper.step_fn, stepper.starts
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     d = torch.load(out / "demo_actions.pt", weights_only=True)
-    agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "skill_tree.pt"), ab, d["actions"], d["rewards"])}
+    cst = dict(load_config("pinball", []).train.cst)  # the experiment's CST settings
+    agents = {"flat": FlatAgent(ab), "cst": cst_agent(SkillTree.load(out / "skill_tree.pt"), d, cst)}
     s = starts[torch.zeros(a.runs, dtype=torch.long)]
     t = time.perf_counter()
     for _ in range(a.steps):

@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 
 from cst_torchrl.skills.tree import SkillTree
 
-__all__ = ["learning_curves", "pinball_stepper", "train_agent", "read_log", "save_demo_actions"]
+__all__ = ["cst_agent", "learning_curves", "pinball_stepper", "train_agent", "read_log", "save_demo_actions"]
 
 
 def pinball_stepper(layout: str):
@@ -52,33 +52,48 @@ def save_demo_actions(trajectories, out: Path) -> Path:
     return path
 
 
+def cst_agent(tree: SkillTree, demos: dict, cst: dict | None = None, **option_kw):
+    """The CST agent of the settings ``cst`` (``configs/pinball.yaml``, ``train.cst``; missing keys
+    take the paper's choices): ``option_init``, ``imitation_margin``, ``imitation_scope``,
+    ``update_inside_only``, ``manager_replay``, ``initiation_negatives`` (pseudo-negatives per
+    positive of the initiation sets' first fit), ``demo_negatives`` (the other nodes'
+    demonstrated states as negatives of that fit) and ``initiation_sweeps`` (its sweep cap).
+    ``demos``: the demonstrations' ``"actions"`` and ``"rewards"`` (:func:`save_demo_actions`);
+    ``option_kw``: further :meth:`OptionSet.from_tree` keywords (e.g. ``alpha``)."""
+    from envs.pinball import PINBALL_ABSTRACTIONS
+
+    from cst_torchrl.agents import CSTAgent
+    from cst_torchrl.basis import Abstraction
+
+    c = dict(cst or {})
+    kw = dict(imitation_margin=float(c.get("imitation_margin", 1000.0)),
+              imitation_scope=str(c.get("imitation_scope", "own")),
+              demo_negatives=bool(c.get("demo_negatives", False)),
+              update_inside_only=bool(c.get("update_inside_only", False)),
+              initiation_kw=dict(negative_ratio=float(c.get("initiation_negatives", 1.0)),
+                                 max_sweeps=int(c.get("initiation_sweeps", 1000)))) | option_kw
+    return CSTAgent(tree, Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), demos["actions"], demos["rewards"],
+                    init=c.get("option_init", "replay"), manager_replay=int(c.get("manager_replay", 0)), option_kw=kw)
+
+
 def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed: int, cap: int, resume: bool,
                 cst: dict | None = None) -> None:
-    """Train ``runs`` agents of kind ``name`` ("cst" or "flat"); the CST agent reads the tree and
-    the demonstrations' actions and rewards saved in ``out`` (``skill_tree.pt``, ``demo_actions.pt``).
-
-    ``cst``: the CST agent's settings (``configs/pinball.yaml``, ``train.cst``): ``option_init``,
-    ``imitation_margin``, ``manager_replay``, ``initiation_negatives`` (pseudo-negatives per
-    positive of the initiation sets' first fit)."""
+    """Train ``runs`` agents of kind ``name`` ("cst" or "flat"); the CST agent (:func:`cst_agent`
+    of the settings ``cst``) reads the tree and the demonstrations' actions and rewards saved in
+    ``out`` (``skill_tree.pt``, ``demo_actions.pt``)."""
     torch.set_num_threads(1)
     from envs.pinball import PINBALL_ABSTRACTIONS
 
-    from cst_torchrl.agents import CSTAgent, FlatAgent, train
+    from cst_torchrl.agents import FlatAgent, train
     from cst_torchrl.basis import Abstraction
 
     out = Path(out)
     stepper, _ = pinball_stepper(layout)
-    ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     if name == "cst":
-        d = torch.load(out / "demo_actions.pt", weights_only=True)
-        c = dict(cst or {})
-        option_kw = dict(imitation_margin=float(c.get("imitation_margin", 1000.0)),
-                         initiation_kw=dict(negative_ratio=float(c.get("initiation_negatives", 1.0))))
-        agent = CSTAgent(SkillTree.load(out / "skill_tree.pt"), ab, d["actions"], d["rewards"],
-                         init=c.get("option_init", "replay"), manager_replay=int(c.get("manager_replay", 0)),
-                         option_kw=option_kw)
+        agent = cst_agent(SkillTree.load(out / "skill_tree.pt"), torch.load(out / "demo_actions.pt", weights_only=True),
+                          cst)
     else:
-        agent = FlatAgent(ab)
+        agent = FlatAgent(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]))
     t = time.time()
     result = train(agent, stepper, episodes, runs, seed=seed, log_path=out / f"{name}.csv",
           checkpoint_path=out / f"{name}.ckpt", resume=resume, max_episode_steps=cap, progress=True)
