@@ -9,7 +9,8 @@ one process per variant (``--jobs`` at a time, one thread each).
         --demos outputs/pinball/demo_actions.pt --runs 20 --episodes 12
 
 (the two files ``make demo`` writes). Prints, per variant, the goal rate and the median steps of
-every episode, and the option counts (starts, successes, time-outs).
+every episode, and the option counts (starts, successes, time-outs); ``--out DIR`` keeps each
+variant's per-episode CSV (``DIR/<variant>.csv``, as the training loop writes it).
 """
 
 from __future__ import annotations
@@ -29,12 +30,14 @@ VARIANTS = {  # overrides of train.cst; "option_kw": further OptionSet.from_tree
     "learn-anywhere": dict(update_inside_only=False),
     "frozen-options": dict(option_kw=dict(alpha=0.0)),  # options never learn (a reference, not a setting)
     "demo-negatives": dict(demo_negatives=True, initiation_sweeps=5000, update_inside_only=False),
-    "margin-10000": dict(imitation_margin=10000.0, update_inside_only=False),
+    "margin-10000": dict(imitation_margin=10000.0),
+    "subtree-scope": dict(imitation_scope="subtree"),
+    "terminate-outside": dict(terminate_outside=True),
 }
 
 
 def run_variant(name: str, tree_path: str, demos_path: str, layout: str, runs: int, episodes: int, cap: int,
-                seed: int) -> tuple:
+                seed: int, out: str | None) -> tuple:
     torch.set_num_threads(1)
     from cst_torchrl.agents import train
     from cst_torchrl.cli import load_config
@@ -46,7 +49,8 @@ def run_variant(name: str, tree_path: str, demos_path: str, layout: str, runs: i
     agent = cst_agent(SkillTree.load(tree_path), torch.load(demos_path, weights_only=True), c, **option_kw)
     t = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        log = Path(tmp) / "log.csv"
+        log = Path(out or tmp) / f"{name}.csv"
+        log.parent.mkdir(parents=True, exist_ok=True)
         res = train(agent, pinball_stepper(layout)[0], episodes, runs, seed=seed, log_path=log, max_episode_steps=cap,
                     progress=False)
         _, steps, reached = read_log(log, runs, episodes)
@@ -64,12 +68,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--out", default=None, help="keep each variant's per-episode CSV here")
     a = p.parse_args()
     names = a.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; known: {list(VARIANTS)}")
-    jobs = [(n, a.tree, a.demos, a.layout, a.runs, a.episodes, a.cap, a.seed) for n in names]
+    jobs = [(n, a.tree, a.demos, a.layout, a.runs, a.episodes, a.cap, a.seed, a.out) for n in names]
     print(f"{a.runs} runs x {a.episodes} episodes, cap {a.cap}, seed {a.seed}; defaults: configs/pinball.yaml train.cst")
     with mp.get_context("spawn").Pool(a.jobs) as pool:
         for name, secs, counts, steps, reached in pool.starmap(run_variant, jobs):

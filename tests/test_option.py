@@ -57,6 +57,17 @@ def test_update_inside_only_learns_from_the_options_own_initiation_set():
     assert two_options(update_inside_only=True).learns_at(x, run, option).tolist() == [False, True, True, False]
 
 
+def test_terminate_outside_ends_an_execution_that_leaves_its_initiation_set_as_a_failure():
+    x = torch.tensor([[0.2], [0.7]])  # the root (option 0, set x >= 0.5) outside and inside its set
+    run, root, steps = torch.zeros(2, dtype=torch.long), torch.zeros(2, dtype=torch.long), torch.ones(2, dtype=torch.long)
+    ended, success = two_options().terminates(x, run, root, steps)
+    assert not ended.any() and not success.any()  # default: only the target or the step cap end it
+    ended, success = two_options(terminate_outside=True).terminates(x, run, root, steps)
+    assert ended.tolist() == [True, False] and not success.any()
+    ended, success = two_options(terminate_outside=True).terminates(x, run, root, steps, torch.tensor([True, True]))
+    assert ended.all() and success.all()  # reaching the target is a success wherever it happens
+
+
 def chain_demo():
     """A deterministic 1-D demonstration: x moves right by 0.05 a step with action 1 of 3."""
     obs = torch.linspace(0.05, 0.95, 19, dtype=torch.float64).unsqueeze(-1)

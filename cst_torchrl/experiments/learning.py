@@ -70,6 +70,7 @@ def cst_agent(tree: SkillTree, demos: dict, cst: dict | None = None, **option_kw
               imitation_scope=str(c.get("imitation_scope", "own")),
               demo_negatives=bool(c.get("demo_negatives", False)),
               update_inside_only=bool(c.get("update_inside_only", False)),
+              terminate_outside=bool(c.get("terminate_outside", False)),
               initiation_kw=dict(negative_ratio=float(c.get("initiation_negatives", 1.0)),
                                  max_sweeps=int(c.get("initiation_sweeps", 1000)))) | option_kw
     return CSTAgent(tree, Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), demos["actions"], demos["rewards"],

@@ -128,7 +128,8 @@ class OptionSet(nn.Module):
                  parents: Sequence[int], step_caps: Sequence[int], *, num_actions: int = 5, order: int = 3,
                  alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01,
                  termination_reward: float = 10000.0, initiation_kw: Optional[dict] = None,
-                 update_inside_only: bool = False, options: Optional[Sequence[Option]] = None,
+                 update_inside_only: bool = False, terminate_outside: bool = False,
+                 options: Optional[Sequence[Option]] = None,
                  dtype: torch.dtype = torch.float32):
         super().__init__()
         O = len(groups)
@@ -138,7 +139,7 @@ class OptionSet(nn.Module):
             raise ValueError("OptionSet: a parent must be -1 or an option index")
         self.num_runs, self.num_options, self.num_actions = int(num_runs), O, int(num_actions)
         self.order, self.gamma, self.termination_reward = int(order), float(gamma), float(termination_reward)
-        self.update_inside_only = bool(update_inside_only)
+        self.update_inside_only, self.terminate_outside = bool(update_inside_only), bool(terminate_outside)
         self.options = list(options) if options is not None else []
         g = torch.as_tensor(list(groups), dtype=torch.long)
         local = torch.zeros(O, dtype=torch.long)
@@ -346,9 +347,12 @@ class OptionSet(nn.Module):
         """For rows executing ``option [B]`` (>= 0) after ``steps [B]`` steps, now at ``obs``:
         ``(ended, success)`` with ``success`` = target reached, ``ended`` = success or time-out."""
         opt = option.clamp(min=0)
-        hold = self.target_holds(obs, run, goal).gather(1, opt.unsqueeze(1)).squeeze(1)
+        inside = self.contains(obs, run)
+        hold = self.target_holds(obs, run, goal, inside=inside).gather(1, opt.unsqueeze(1)).squeeze(1)
         success = hold & (option >= 0)
         ended = success | ((option >= 0) & (steps >= self.step_cap[opt]))
+        if self.terminate_outside:
+            ended = ended | ((option >= 0) & ~inside.gather(1, opt.unsqueeze(1)).squeeze(1))
         return ended, success
 
     def learns_at(self, obs: Tensor, run: Tensor, option: Tensor) -> Tensor:
