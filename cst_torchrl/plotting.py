@@ -59,14 +59,15 @@ def plot_segmentation(target: torch.Tensor, chain: SkillChain, *, ax=None, title
 
 
 def plot_learning_curves(curves: dict[str, np.ndarray], *, path: str | Path, ylabel: str = "return",
-                         xlabel: str = "episode", title: str | None = None):
-    """Mean and interquartile band of each ``[runs, episodes]`` array, one line per name."""
+                         xlabel: str = "episode", title: str | None = None, band: bool = True):
+    """Mean and (``band``) interquartile band of each ``[runs, episodes]`` array, one line per name."""
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for name, c in curves.items():
         c = np.asarray(c, dtype=float)
         x = np.arange(1, c.shape[1] + 1)
         ax.plot(x, c.mean(0), lw=1.8, label=f"{name} ({c.shape[0]} runs)")
-        ax.fill_between(x, np.percentile(c, 25, 0), np.percentile(c, 75, 0), alpha=0.25)
+        if band:
+            ax.fill_between(x, np.percentile(c, 25, 0), np.percentile(c, 75, 0), alpha=0.25)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if title:

@@ -25,6 +25,7 @@ def test_pipeline_stages_on_a_small_layout(tmp_path):
         assert len(rows) == 1 + 2 * 2
         assert summary["learning"][agent]["mean_steps"] <= 40
     assert (tmp_path / "learning_curves.png").stat().st_size > 10_000
+    assert (tmp_path / "goal_rate.png").stat().st_size > 10_000
     assert len(summary["demonstrations"]) == 3  # one per start of the layout
     assert (tmp_path / "figure3.png").stat().st_size > 10_000
     from cst_torchrl.skills.tree import SkillTree

@@ -126,11 +126,11 @@ def learning_curves(cfg: DictConfig, tree: SkillTree, trajectories, out: Path) -
           f"(cap {t.max_actions} actions)")
     with mp.get_context("spawn").Pool(len(names)) as pool:
         pool.starmap(train_agent, jobs)
-    curves, rows, summary = {}, [], {}
+    curves, goals, rows, summary = {}, {}, [], {}
     late = slice(min(9, t.episodes - 1), None)  # episode 10 (1-based) on, or the last one of a short run
     for n in names:
         ret, steps, goal = read_log(out / f"{n}.csv", t.runs, t.episodes)
-        curves[n] = ret
+        curves[n], goals[n] = ret, goal.astype(float)
         rows += [[n, r, e, ret[r, e], steps[r, e], int(goal[r, e])] for r in range(t.runs) for e in range(t.episodes)]
         per_run = ret[:, late].mean(1)
         summary[n] = {"goal_rate_late": float(goal[:, late].mean()), "mean_return_late": float(per_run.mean()),
@@ -142,6 +142,9 @@ def learning_curves(cfg: DictConfig, tree: SkillTree, trajectories, out: Path) -
         w = csv.writer(f)
         w.writerow(["agent", "run", "episode", "return", "steps", "reached_goal"])
         w.writerows(rows)
-    plot_learning_curves(curves, path=out / "learning_curves.png", title=f"PinBall ({cfg.layout}): CST vs flat Sarsa")
-    print(f"  wrote {out / 'learning_curves.png'}")
+    title = f"PinBall ({cfg.layout}): CST vs flat Sarsa"
+    plot_learning_curves(curves, path=out / "learning_curves.png", title=title)
+    plot_learning_curves(goals, path=out / "goal_rate.png", ylabel="runs reaching the goal (fraction)", title=title,
+                         band=False)
+    print(f"  wrote {out / 'learning_curves.png'} and {out / 'goal_rate.png'}")
     return summary
