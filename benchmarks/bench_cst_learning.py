@@ -57,6 +57,10 @@ def run_variant(name: str, tree_path: str, demos_path: str, layout: str, runs: i
     return name, time.perf_counter() - t, res.counts, steps, reached
 
 
+def _run(job: tuple) -> tuple:
+    return run_variant(*job)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tree", default="outputs/pinball/skill_tree.pt")
@@ -77,14 +81,14 @@ def main() -> None:
     jobs = [(n, a.tree, a.demos, a.layout, a.runs, a.episodes, a.cap, a.seed, a.out) for n in names]
     print(f"{a.runs} runs x {a.episodes} episodes, cap {a.cap}, seed {a.seed}; defaults: configs/pinball.yaml train.cst")
     with mp.get_context("spawn").Pool(a.jobs) as pool:
-        for name, secs, counts, steps, reached in pool.starmap(run_variant, jobs):
+        for name, secs, counts, steps, reached in pool.imap_unordered(_run, jobs):  # each as it ends
             late = slice(min(9, a.episodes - 1), None)
             print(f"\n{name} ({VARIANTS[name]}): {secs:.0f} s; goal rate from episode {late.start + 1}: "
                   f"{reached[:, late].mean():.2f}")
             print("  goal rate    ", " ".join(f"{v:.2f}" for v in reached.mean(0)))
             print("  median steps ", " ".join(f"{int(v)}" for v in np.median(steps, 0)))
             print("  option starts", counts["option_starts"], "successes", counts["option_successes"],
-                  "time-outs", counts["option_timeouts"])
+                  "time-outs", counts["option_timeouts"], flush=True)
 
 
 if __name__ == "__main__":
