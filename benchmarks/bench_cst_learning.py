@@ -26,13 +26,14 @@ import torch
 
 VARIANTS = {  # overrides of train.cst; "option_kw": further OptionSet.from_tree keywords
     "default": {},
-    "own-scope": dict(imitation_scope="own", update_inside_only=False),  # the defaults of the last stop
-    "learn-anywhere": dict(update_inside_only=False),
+    "margin-1000": dict(imitation_margin=1000.0),
+    "learn-anywhere": dict(imitation_margin=1000.0, update_inside_only=False),
+    "last-stop": dict(imitation_margin=1000.0, update_inside_only=False, imitation_scope="own"),  # last defaults
+    "subtree-scope": dict(imitation_margin=1000.0, imitation_scope="subtree"),
+    "terminate-outside": dict(imitation_margin=1000.0, terminate_outside=True),
+    "demo-negatives": dict(imitation_margin=1000.0, update_inside_only=False, demo_negatives=True,
+                           initiation_sweeps=5000),
     "frozen-options": dict(option_kw=dict(alpha=0.0)),  # options never learn (a reference, not a setting)
-    "demo-negatives": dict(demo_negatives=True, initiation_sweeps=5000, update_inside_only=False),
-    "margin-10000": dict(imitation_margin=10000.0),
-    "subtree-scope": dict(imitation_scope="subtree"),
-    "terminate-outside": dict(terminate_outside=True),
 }
 
 

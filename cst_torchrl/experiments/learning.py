@@ -55,7 +55,7 @@ def save_demo_actions(trajectories, out: Path) -> Path:
 def cst_agent(tree: SkillTree, demos: dict, cst: dict | None = None, **option_kw):
     """The CST agent of the settings ``cst`` (``configs/pinball.yaml``, ``train.cst``; missing keys
     take the paper's choices): ``option_init``, ``imitation_margin``, ``imitation_scope``,
-    ``update_inside_only``, ``manager_replay``, ``initiation_negatives`` (pseudo-negatives per
+    ``update_inside_only``, ``terminate_outside``, ``manager_replay``, ``initiation_negatives`` (pseudo-negatives per
     positive of the initiation sets' first fit), ``demo_negatives`` (the other nodes'
     demonstrated states as negatives of that fit) and ``initiation_sweeps`` (its sweep cap).
     ``demos``: the demonstrations' ``"actions"`` and ``"rewards"`` (:func:`save_demo_actions`);
