@@ -28,10 +28,11 @@ train:                # the default is a short run (minutes); the paper's experi
   resume: false       # continue from the checkpoints in `out`
   cst:                # the CST agent (deviations from the paper are marked; README "Deviations")
     option_init: lstsq+imitation  # '+'-joined steps of lstsq, imitation, replay (the paper: replay), or none
-    imitation_margin: 1000.0      # deviation: Q_o += margin * P(demonstrated action | s), a ridge fit
+    imitation_margin: 10000.0     # deviation: Q_o += margin * P(demonstrated action | s), a ridge fit
     imitation_scope: children     #   over the option's segments (own), plus its children's (children),
                                   #   or its whole subtree's (subtree)
     update_inside_only: true      # deviation: an option learns only from steps inside its initiation set
+    terminate_outside: false      # end an execution that leaves the option's initiation set (a failure)
     manager_replay: 100           # deviation: passes of replay of the demonstrations' option chains into
                                   #   the manager (0: none, the paper)
     initiation_negatives: 1.0     # uniform pseudo-negatives per positive in the initiation sets' first fit
