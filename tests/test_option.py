@@ -144,7 +144,6 @@ def test_imitation_makes_the_demonstrated_actions_greedy_and_keeps_the_shared_pa
     assert torch.allclose((q - before).sum(1), torch.full((40,), 50.0, dtype=torch.float64), atol=1e-3)
 
 
-
 def test_first_fit_negatives_exclude_the_given_states_and_keep_the_positives():
     # a segment's states on [0.2, 0.5]; the next skill's demonstrated states on [0.55, 0.7]
     pos = torch.linspace(0.2, 0.5, 30).unsqueeze(-1)

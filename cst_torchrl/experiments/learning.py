@@ -54,10 +54,11 @@ def save_demo_actions(trajectories, out: Path) -> Path:
 
 def cst_agent(tree: SkillTree, demos: dict, cst: dict | None = None, **option_kw):
     """The CST agent of the settings ``cst`` (``configs/pinball.yaml``, ``train.cst``; missing keys
-    take the paper's choices): ``option_init``, ``imitation_margin``, ``imitation_scope``,
-    ``update_inside_only``, ``terminate_outside``, ``manager_replay``, ``initiation_negatives`` (pseudo-negatives per
-    positive of the initiation sets' first fit), ``demo_negatives`` (the other nodes'
-    demonstrated states as negatives of that fit) and ``initiation_sweeps`` (its sweep cap).
+    take the library's defaults, unknown ones are refused by :meth:`OptionSet.from_tree`):
+    ``option_init``, ``manager_replay``, ``initiation_negatives`` (pseudo-negatives per positive of
+    the initiation sets' first fit), ``initiation_sweeps`` (its sweep cap), and ``from_tree``'s
+    own ``imitation_margin``, ``imitation_scope``, ``demo_negatives`` (the other nodes'
+    demonstrated states as negatives of that fit), ``update_inside_only``, ``terminate_outside``.
     ``demos``: the demonstrations' ``"actions"`` and ``"rewards"`` (:func:`save_demo_actions`);
     ``option_kw``: further :meth:`OptionSet.from_tree` keywords (e.g. ``alpha``)."""
     from envs.pinball import PINBALL_ABSTRACTIONS
@@ -66,15 +67,12 @@ def cst_agent(tree: SkillTree, demos: dict, cst: dict | None = None, **option_kw
     from cst_torchrl.basis import Abstraction
 
     c = dict(cst or {})
-    kw = dict(imitation_margin=float(c.get("imitation_margin", 1000.0)),
-              imitation_scope=str(c.get("imitation_scope", "own")),
-              demo_negatives=bool(c.get("demo_negatives", False)),
-              update_inside_only=bool(c.get("update_inside_only", False)),
-              terminate_outside=bool(c.get("terminate_outside", False)),
-              initiation_kw=dict(negative_ratio=float(c.get("initiation_negatives", 1.0)),
-                                 max_sweeps=int(c.get("initiation_sweeps", 1000)))) | option_kw
+    init, replay = c.pop("option_init", "replay"), int(c.pop("manager_replay", 0))
+    renamed = (("initiation_negatives", "negative_ratio"), ("initiation_sweeps", "max_sweeps"))
+    initiation_kw = {key: c.pop(name) for name, key in renamed if name in c}
+    kw = c | ({"initiation_kw": initiation_kw} if initiation_kw else {}) | option_kw  # the rest: from_tree's names
     return CSTAgent(tree, Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), demos["actions"], demos["rewards"],
-                    init=c.get("option_init", "replay"), manager_replay=int(c.get("manager_replay", 0)), option_kw=kw)
+                    init=init, manager_replay=replay, option_kw=kw)
 
 
 def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed: int, cap: int, resume: bool,

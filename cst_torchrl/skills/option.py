@@ -187,14 +187,10 @@ class OptionSet(nn.Module):
         self = cls(num_runs, [models[m].abstraction for m in used], [o.group for o in opts], [o.parent for o in opts],
                    [o.step_cap for o in opts], options=opts, **kw)
         self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
-        negatives = None
-        if demo_negatives:
-            negatives = []
-            for n in tree.nodes:
-                mine = set(n.members)
-                negatives.append(torch.cat([tree.observations[k][c.start:c.end + 1] for k, ch in enumerate(tree.chains)
-                                            for j, c in enumerate(ch.segments) if (k, j) not in mine]))
-        self.fit_initiation([tree.member_states(n.id) for n in tree.nodes], generator=generator, negatives=negatives)
+        states = [tree.member_states(n.id) for n in tree.nodes]
+        negatives = [torch.cat([x for m, x in enumerate(states) if m != o]) for o in range(len(states))] \
+            if demo_negatives else None  # every demonstrated state belongs to exactly one node
+        self.fit_initiation(states, generator=generator, negatives=negatives)
         steps = [] if init == "none" else init.split("+")
         if init != "none" and any(st not in ("lstsq", "imitation", "replay") for st in steps):
             raise ValueError(f"init must be 'none' or '+'-joined steps of lstsq, imitation, replay; got {init!r}")
