@@ -7,7 +7,7 @@ import torch
 
 from envs.pinball.demonstrator import demonstrate, distance_field, replay
 from envs.pinball.io import DemonstrationSet, trajectory_to_npz
-from envs.pinball.layout import load_layout, parse_layout
+from envs.pinball.layout import LAYOUT_DIR, load_layout, parse_layout
 from envs.pinball.render import BALL, OBSTACLE, PALETTE, TARGET, episode_frames, render_frame, save_gif
 
 KEYS = ["observation", "action", "reward", ("next", "observation"), ("next", "reward"), ("next", "done"),
@@ -43,7 +43,8 @@ def test_distance_field_goes_around_obstacles():
     field = distance_field(load_layout("pinball_box"), 64)
     assert field.shape == (64, 64) and field[13, 57] == 0  # target (0.9, 0.2)
     assert np.isfinite(field).all() and field[32, 32] > field[25, 32] + 1  # inside the box costs more
-    wall = parse_layout("ball 0.02\ntarget 0.9 0.5 0.04\nstart 0.3 0.5\npolygon 0.5 0.1 0.52 0.1 0.52 1 0.5 1\n")
+    walls = "".join(line + "\n" for line in (LAYOUT_DIR / "pinball_empty.cfg").read_text().splitlines() if line.startswith("polygon"))
+    wall = parse_layout("ball 0.02\ntarget 0.9 0.5 0.04\nstart 0.3 0.5\npolygon 0.5 0.1 0.52 0.1 0.52 1 0.5 1\n" + walls)
     field = distance_field(wall, 64)
     row, col = int(0.5 * 64), int(0.3 * 64)  # the way to the target goes round the wall's top end
     euclid = np.hypot((col + 0.5) / 64 - 0.9, (row + 0.5) / 64 - 0.5)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from envs.pinball import PinBallEnv
-from envs.pinball.layout import load_layout, parse_layout
+from envs.pinball.layout import Layout, load_layout
 from envs.pinball.physics import Geometry, pinball_step
 
 _spec = importlib.util.spec_from_file_location("bench_pinball", Path(__file__).parents[1] / "benchmarks" / "bench_pinball.py")
@@ -23,8 +23,10 @@ NONE, ACC_X, DEC_Y = 4, 0, 3
 
 
 def make_layout(*polygons, target="0.9 0.9 0.01"):
-    text = f"ball {R}\ntarget {target}\nstart 0.5 0.5\n" + "".join(f"polygon {p}\n" for p in polygons)
-    return parse_layout(text, source="test.cfg")
+    """A raw ``Layout`` (no walls, so no parser checks): polygons as "x1 y1 x2 y2 ..." strings."""
+    tx, ty, tr = map(float, target.split())
+    polys = tuple(tuple(zip(v[0::2], v[1::2])) for v in ([float(w) for w in p.split()] for p in polygons))
+    return Layout("test", ball_radius=R, target=(tx, ty), target_radius=tr, starts=((0.5, 0.5),), polygons=polys)
 
 
 def both(layout, state, action=NONE):
