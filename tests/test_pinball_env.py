@@ -8,6 +8,7 @@ from gymnasium.utils.env_checker import check_env
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 
+import envs
 import envs.pinball as pinball
 from envs.pinball import PINBALL_ABSTRACTIONS, PinBallEnv
 
@@ -105,18 +106,51 @@ def test_terminated_balls_stay_put():
 
 def test_gymnasium_ids():
     assert "PinBall-v0" in pinball.GYM_IDS and "PinBall-hard-single-v0" in pinball.GYM_IDS
-    assert len(pinball.GYM_IDS) == 8
+    assert len(pinball.GYM_IDS) == 8 and pinball.GYM_IDS == envs.GYM_IDS
     for env_id in ("PinBall-v0", "PinBall-box-v0"):
         env = gymnasium.make(env_id)
+        assert env.spec.max_episode_steps == 10_000
         check_env(env.unwrapped, skip_render_check=False)
         obs, _ = env.reset(seed=0)
         assert isinstance(obs, np.ndarray) and obs.shape == (4,) and obs.dtype == np.float32
         obs, reward, terminated, truncated, _ = env.step(0)
         assert reward == -5.0 and not terminated and not truncated and obs[2] > 0
-    env = gymnasium.make("PinBall-hard-single-v0", max_steps=2, render_mode="rgb_array")
+        with pytest.raises(ValueError, match="0..4"):
+            env.step(5)
+    env = gymnasium.make("PinBall-hard-single-v0", max_episode_steps=2, render_mode="rgb_array")
     env.reset(seed=0)
     assert env.step(4)[3] is False and env.step(4)[3] is True
     assert env.render().shape == (400, 400, 3)
+
+
+def test_gymnasium_env_matches_batched_env():
+    """Same seed, same start, same actions: the gymnasium env and ``PinBallEnv`` agree exactly."""
+    genv, env = gymnasium.make("PinBall-v0").unwrapped, PinBallEnv(dtype=F64)
+    rng = np.random.default_rng(0)
+    for seed in range(4):
+        obs, _ = genv.reset(seed=seed)
+        env.set_seed(seed)
+        td = env.reset()
+        assert obs.tolist() == td["observation"].float().tolist()
+        for a in rng.integers(0, 5, 300):
+            obs, reward, terminated, _, _ = genv.step(a)
+            nxt = env.step(td.set("action", torch.tensor(a)))["next"]
+            assert obs.tolist() == nxt["observation"].float().tolist() and reward == nxt["reward"].item()
+            assert terminated == nxt["terminated"].item()
+            if terminated:
+                break
+            td = nxt.exclude("reward", "done")
+
+
+def test_random_episode_ends_at_the_cap():
+    env = gymnasium.make("PinBall-empty-v0", max_episode_steps=50)
+    env.reset(seed=1)
+    env.action_space.seed(1)
+    for t in range(1, 51):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            break
+    assert t == 50 and truncated and not terminated
 
 
 def test_step_from_bare_state_and_action():

@@ -1,5 +1,6 @@
-"""PinBall dynamics: hand-computed cases (each checked on the batched physics and on the scalar
-reference) and the batched env against the scalar reference on long random runs."""
+"""PinBall dynamics: hand-computed cases (each checked on the kernel and on the scalar reference),
+the kernel against the scalar reference on long random runs on every shipped layout, and the
+benchmark's torch-op baseline, the rollout kernel and the env against the kernel."""
 
 import importlib.util
 import math
@@ -10,8 +11,8 @@ import pytest
 import torch
 
 from envs.pinball import PinBallEnv
-from envs.pinball.layout import Layout, load_layout
-from envs.pinball.physics import Geometry, pinball_step
+from envs.pinball.layout import Layout, layout_names, load_layout
+from envs.pinball.physics import Geometry, pinball_rollout, pinball_step
 
 _spec = importlib.util.spec_from_file_location("bench_pinball", Path(__file__).parents[1] / "benchmarks" / "bench_pinball.py")
 bench_pinball = importlib.util.module_from_spec(_spec)
@@ -138,25 +139,105 @@ def test_inactive_balls_do_not_move():
     assert not torch.equal(out[0], state[0]) and reward[0] == -5
 
 
-@pytest.mark.parametrize("start", [0, 1])
-def test_env_matches_scalar_reference_on_random_runs(start):
-    lay = load_layout("pinball_hard_multi")
-    ref = ScalarPinBall(lay)
-    env = PinBallEnv(lay, dtype=torch.float64)
-    s = (*lay.starts[start], 0.0, 0.0)
-    td = env.reset_to(torch.tensor(s, dtype=torch.float64))
-    rng = random.Random(start)
+def _free_flight(v, a):
+    """The velocity an action gives without a collision: impulse, clip, drag."""
+    impulse = (0.2 * (a == 0) - 0.2 * (a == 2), 0.2 * (a == 1) - 0.2 * (a == 3))
+    return tuple(min(max(v[k] + impulse[k], -1.0), 1.0) * 0.995 for k in (0, 1))
+
+
+@pytest.mark.parametrize("name", layout_names())
+def test_kernel_matches_scalar_reference_on_every_layout(name):
+    """Three balls from each start of every shipped layout, 1,500 random actions each, stepped
+    together through the kernel: every state component within 1e-12 of the scalar reference at
+    every step, rewards and goals equal, finished balls left in place."""
+    lay = load_layout(name)
+    ref, geom = ScalarPinBall(lay), Geometry(lay)
+    ref_states = [(*start, 0.0, 0.0) for start in lay.starts for _ in range(3)]
+    n, rng = len(ref_states), random.Random(name)
+    state, active = torch.tensor(ref_states, dtype=torch.float64), torch.ones(n, dtype=torch.bool)
     bounces = 0
-    for _ in range(500):
-        a = rng.randrange(5)
-        s_new, reward, goal = ref.step(s, a)
-        td = env.step(td.set("action", torch.tensor(a)))
-        assert max(abs(p - q) for p, q in zip(s_new, td["next", "state"].tolist())) < 1e-9
-        assert td["next", "reward"].item() == reward and td["next", "terminated"].item() == goal
-        free = [min(max(s[2 + k] + (1 - 2 * (a // 2)) * (a % 2 == k) * 0.2 * (a < 4), -1), 1) * 0.995 for k in (0, 1)]
-        bounces += s_new[2:] != pytest.approx(free) and s_new[2:] != (0.0, 0.0)
-        s = s_new
-        if goal:
-            break
-        td = td["next"].exclude("reward", "done", "terminated", "truncated")
-    assert bounces > 5  # the run exercised collisions
+    for _ in range(1500):
+        actions = [rng.randrange(5) for _ in range(n)]
+        prev = state
+        state, goal, reward = pinball_step(geom, state, torch.tensor(actions), active)
+        for i, a in enumerate(actions):
+            if not active[i]:
+                assert torch.equal(state[i], prev[i]) and reward[i] == 0 and not goal[i]
+                continue
+            s_new, r_ref, g_ref = ref.step(ref_states[i], a)
+            assert max(abs(p - q) for p, q in zip(s_new, state[i].tolist())) <= 1e-12
+            assert (reward[i].item(), goal[i].item()) == (r_ref, g_ref)
+            bounces += not g_ref and s_new[2:] != pytest.approx(_free_flight(ref_states[i][2:], a)) and s_new[2:] != (0.0, 0.0)
+            ref_states[i] = s_new
+        active &= ~goal
+    assert bounces > 20  # the runs exercised collisions
+
+
+def test_tensor_baseline_equals_kernel():
+    """The benchmark's torch-op baseline (the physics before the kernel) gives the kernel's numbers exactly."""
+    geom, tensor = Geometry(load_layout("pinball_hard_multi")), bench_pinball.TensorPinBall("pinball_hard_multi")
+    gen = torch.Generator().manual_seed(0)
+    s = torch.tensor([[0.055, 0.95, 0, 0], [0.945, 0.95, 0, 0]], dtype=torch.float64).repeat(32, 1)
+    k, active = s.clone(), torch.rand(64, generator=gen) < 0.9
+    for _ in range(300):
+        a = torch.randint(5, (64,), generator=gen)
+        s, goal_t, reward_t = tensor.step(s, a, active)
+        k, goal_k, reward_k = pinball_step(geom, k, a, active)
+        assert torch.equal(s, k) and torch.equal(goal_t, goal_k) and torch.equal(reward_t, reward_k)
+
+
+def test_rollout_equals_stepping():
+    geom = Geometry(load_layout("pinball_simple_single"))
+    gen = torch.Generator().manual_seed(1)
+    start = torch.tensor([[0.2, 0.9, 0.0, 0.0], [0.5, 0.2, 0.5, -0.5], [0.8, 0.2, 0.0, 0.0]], dtype=torch.float64)
+    actions = torch.randint(5, (3, 400), generator=gen)
+    actions[1], actions[2, :5] = 3, 0  # ball 1 thrusts into the bottom wall, ball 2 toward the target (0.9, 0.2)
+    final, reached_at = pinball_rollout(geom, start, actions)
+    s, active, first = start, torch.ones(3, dtype=torch.bool), torch.full((3,), -1)
+    for t in range(400):
+        s, goal, _ = pinball_step(geom, s, actions[:, t], active)
+        first = torch.where(goal & (first < 0), t, first)
+        active &= ~goal
+    assert torch.equal(final, s) and torch.equal(reached_at, first) and reached_at[2] >= 0 > reached_at[1]
+
+
+def test_actions_outside_the_five_are_refused():
+    geom = Geometry(load_layout("pinball_empty"))
+    with pytest.raises(ValueError, match="0..4"):
+        pinball_step(geom, torch.tensor([[0.5, 0.5, 0.0, 0.0]], dtype=torch.float64), torch.tensor([5]))
+    with pytest.raises(ValueError, match="0..4"):
+        pinball_step(geom, torch.tensor([[0.5, 0.5, 0.0, 0.0]], dtype=torch.float64), torch.tensor([-1]))
+
+
+def test_env_matches_scalar_reference_unbatched():
+    """``PinBallEnv`` (one ball, TorchRL stepping) against the scalar reference, from both starts."""
+    lay = load_layout("pinball_hard_multi")
+    ref, env = ScalarPinBall(lay), PinBallEnv(lay, dtype=torch.float64)
+    for start in (0, 1):
+        s = (*lay.starts[start], 0.0, 0.0)
+        td = env.reset_to(torch.tensor(s, dtype=torch.float64))
+        rng = random.Random(start)
+        for _ in range(300):
+            a = rng.randrange(5)
+            s, reward, goal = ref.step(s, a)
+            td = env.step(td.set("action", torch.tensor(a)))
+            assert max(abs(p - q) for p, q in zip(s, td["next", "state"].tolist())) <= 1e-12
+            assert td["next", "reward"].item() == reward and td["next", "terminated"].item() == goal
+            if goal:
+                break
+            td = td["next"].exclude("reward", "done", "terminated", "truncated")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_env_on_cuda_matches_cpu():
+    gen = torch.Generator().manual_seed(0)
+    actions = torch.randint(5, (50, 8), generator=gen)
+    out = []
+    for device in ("cpu", "cuda"):
+        env = PinBallEnv(batch_size=(8,), dtype=torch.float64, device=device, seed=0)
+        td = env.reset()
+        for a in actions:
+            td = env.step(td.set("action", a.to(device)))["next"].exclude("reward", "done")
+        assert td["state"].device.type == device
+        out.append(td["state"].cpu())
+    assert torch.equal(*out)

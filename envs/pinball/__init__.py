@@ -1,20 +1,21 @@
 """PinBall (Konidaris 2009) as a batched TorchRL environment, with rendering and demonstrations.
 
-Modules: ``layout`` (the .cfg parser), ``physics`` (batched float64 dynamics), ``env``
+Modules: ``layout`` (the .cfg parser and its checks), ``kernel`` (the compiled float64 dynamics),
+``physics`` (the kernel for torch tensors), ``env``
 (``PinBallEnv``), ``gym_env`` (gymnasium ids), ``render`` (frames, GIFs), ``demonstrator`` (CEM
 planner), ``io`` (demonstration sets on disk), ``teleop`` (pygame keyboard recorder, lazy import).
-Importing this package registers the gymnasium ids (``PinBall-v0`` and one per shipped layout).
+The gymnasium ids (``PinBall-v0`` and one per shipped layout) are registered on ``import envs``.
 """
 
+from .. import GYM_IDS
 from .demonstrator import CEMPlanner, demonstrate, replay
 from .env import PINBALL_ABSTRACTIONS, PinBallEnv
-from .gym_env import PinBallGymEnv, register_all
+from .gym_env import PinBallGymEnv
 from .io import DemonstrationSet, trajectory_to_npz
 from .layout import Layout, LayoutError, layout_names, load_layout, parse_layout
-from .physics import Geometry, pinball_step
+from .physics import Geometry, pinball_rollout, pinball_step
 from .render import episode_frames, render_frame, save_gif
 
-GYM_IDS = register_all()
 
 __all__ = [
     "CEMPlanner",
@@ -31,6 +32,7 @@ __all__ = [
     "layout_names",
     "load_layout",
     "parse_layout",
+    "pinball_rollout",
     "pinball_step",
     "render_frame",
     "replay",

@@ -19,36 +19,10 @@ from torchrl.envs.utils import step_mdp
 
 from .env import PinBallEnv
 from .io import DemonstrationSet, as_trajectory
-from .layout import Layout, load_layout
-from .physics import Geometry, pinball_step
+from .layout import Layout, edge_distance, inside_polygons, load_layout
+from .physics import Geometry, pinball_rollout, pinball_step
 
 BLOCKED_COST = 50.0
-
-
-def _segment_distance(px, py, layout: Layout) -> np.ndarray:
-    """Distance of points ``[N]`` to the nearest polygon edge, ``[N]``."""
-    best = np.full(px.shape, np.inf)
-    for poly in layout.polygons:
-        a = np.asarray(poly)
-        b = np.roll(a, -1, axis=0)
-        d = b - a
-        t = (((px[:, None] - a[:, 0]) * d[:, 0] + (py[:, None] - a[:, 1]) * d[:, 1]) / (d * d).sum(1)).clip(0, 1)
-        qx, qy = a[:, 0] + t * d[:, 0], a[:, 1] + t * d[:, 1]
-        best = np.minimum(best, np.hypot(px[:, None] - qx, py[:, None] - qy).min(1))
-    return best
-
-
-def _inside(px, py, layout: Layout) -> np.ndarray:
-    """Even-odd point-in-polygon test against every polygon, ``[N]`` bool."""
-    inside = np.zeros(px.shape, dtype=bool)
-    for poly in layout.polygons:
-        a = np.asarray(poly)
-        b = np.roll(a, -1, axis=0)
-        crosses = (a[:, 1] > py[:, None]) != (b[:, 1] > py[:, None])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xs = a[:, 0] + (py[:, None] - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-        inside |= (crosses & (px[:, None] < xs)).sum(1) % 2 == 1
-    return inside
 
 
 @lru_cache(maxsize=8)
@@ -58,7 +32,8 @@ def distance_field(layout: Layout, cells: int = 128, inflate: float = 0.8) -> np
     c = (np.arange(cells) + 0.5) / cells
     px, py = np.meshgrid(c, c)
     px, py = px.ravel(), py.ravel()
-    blocked = _inside(px, py, layout) | (_segment_distance(px, py, layout) < inflate * layout.ball_radius)
+    polygons = layout.polygons
+    blocked = inside_polygons(px, py, polygons) | (edge_distance(px, py, polygons) < inflate * layout.ball_radius)
     (tx, ty), tr = layout.target, layout.target_radius
     dist = np.full(cells * cells, np.inf)
     heap = []
@@ -130,15 +105,8 @@ class CEMPlanner:
         or ``t / H - 1`` (negative) when the goal is reached at step ``t`` of ``H``."""
         e, m, _ = plans.shape
         actions = plans.reshape(e * m, -1).repeat_interleave(self.hold, dim=1)
-        st = state.repeat_interleave(m, dim=0)
-        active = torch.ones(e * m, dtype=torch.bool)
-        reached_at = torch.full((e * m,), float("nan"), dtype=torch.float64)
-        horizon = actions.shape[1]
-        for t in range(horizon):
-            st, goal, _ = pinball_step(self.geometry, st, actions[:, t], active)
-            reached_at = torch.where(goal, float(t), reached_at)
-            active = active & ~goal
-        cost = torch.where(active, _lookup(self.field, st[:, :2]), reached_at / horizon - 1.0)
+        final, reached_at = pinball_rollout(self.geometry, state.repeat_interleave(m, dim=0), actions)
+        cost = torch.where(reached_at < 0, _lookup(self.field, final[:, :2]), reached_at / actions.shape[1] - 1.0)
         return cost.reshape(e, m)
 
     def solve(self, starts: torch.Tensor, generator: torch.Generator) -> list[list[int]]:

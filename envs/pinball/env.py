@@ -20,18 +20,27 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from . import kernel
 from .layout import Layout, load_layout
-from .physics import Geometry, pinball_step
+from .physics import Geometry, _numpy
 
 #: The abstractions this domain publishes for CST: observation columns and their nominal bounds.
 PINBALL_ABSTRACTIONS = [dict(name="full", columns=[0, 1, 2, 3], low=[0.0, 0.0, -1.0, -1.0], high=[1.0, 1.0, 1.0, 1.0])]
 #: A reflection can rotate a clipped velocity (|v| <= sqrt 2), so a component can reach sqrt 2.
 VMAX = 1.4142136
+_NONE_BOOL, _NONE_INT = np.zeros(0, dtype=np.bool_), np.zeros(0, dtype=np.int64)  # the kernel's "not given"
+
+
+def _flat(t: torch.Tensor, dtype: torch.dtype, shape) -> np.ndarray:
+    """``t`` as a host numpy array in ``dtype`` of ``shape`` (the kernel's ``[N]`` or ``[N, 4]``)."""
+    a = _numpy(t, dtype)
+    return a if a.shape == shape else a.reshape(shape)
 
 
 class PinBallEnv(EnvBase):
@@ -59,10 +68,13 @@ class PinBallEnv(EnvBase):
     ):
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self.layout = load_layout(layout)
-        self.geometry = Geometry(self.layout, self.device)
+        self.geometry = Geometry(self.layout)
         self.max_steps = max_steps
+        if dtype not in (torch.float16, torch.float32, torch.float64):
+            raise ValueError(f"PinBallEnv: dtype must be float16, float32 or float64, got {dtype}")
         self.dtype = dtype
-        self._starts = torch.tensor(self.layout.starts, dtype=torch.float64, device=self.device)
+        self._np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+        self._starts = torch.tensor(self.layout.starts, dtype=torch.float64)
         self._generator = torch.Generator()
         self._generator.seed() if seed is None else self._generator.manual_seed(seed)
         self._make_specs()
@@ -97,43 +109,40 @@ class PinBallEnv(EnvBase):
         else:
             self._generator.manual_seed(seed)
 
-    def _out(self, state, step_count, terminated, truncated, reward=None) -> TensorDict:
+    def _out(self, state, step_count, terminated, truncated, done, reward=None) -> TensorDict:
+        """The output TensorDict of the kernel's numpy arrays ``[N, 4]`` and ``[N, 1]``."""
         bs = self.batch_size
-        out = TensorDict(
-            observation=state.to(self.dtype).reshape(*bs, 4),
-            state=state.reshape(*bs, 4),
-            step_count=step_count.reshape(*bs, 1),
-            terminated=terminated.reshape(*bs, 1),
-            truncated=truncated.reshape(*bs, 1),
-            done=(terminated | truncated).reshape(*bs, 1),
-            batch_size=bs,
-            device=self.device,
-        )
+        arrays = dict(observation=state.astype(self._np_dtype), state=state, step_count=step_count,
+                      terminated=terminated, truncated=truncated, done=done)
         if reward is not None:
-            out.set("reward", reward.to(self.dtype).reshape(*bs, 1))
-        return out
+            arrays["reward"] = reward.astype(self._np_dtype)
+        if len(bs) != 1:  # [N, k] is (*bs, k) already for a 1-d batch
+            arrays = {key: a.reshape(*bs, a.shape[-1]) for key, a in arrays.items()}
+        td = TensorDict({key: torch.from_numpy(a) for key, a in arrays.items()}, batch_size=bs)
+        return td if self.device.type == "cpu" else td.to(self.device)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDict:
         n = math.prod(self.batch_size)
-        pick = torch.randint(len(self.layout.starts), (n,), generator=self._generator).to(self.device)
+        pick = torch.randint(len(self.layout.starts), (n,), generator=self._generator)
         state = torch.cat([self._starts[pick], self._starts.new_zeros(n, 2)], -1)
         if kwargs.get("set_state") and tensordict is not None and "state" in tensordict.keys():
-            state = tensordict.get("state").to(device=self.device, dtype=torch.float64).reshape(n, 4).clone()
-        false = torch.zeros(n, dtype=torch.bool, device=self.device)
-        return self._out(state, torch.zeros(n, dtype=torch.int64, device=self.device), false, false)
+            state = tensordict.get("state").to(device="cpu", dtype=torch.float64).reshape(n, 4).clone()
+        flags = (np.zeros((n, 1), dtype=np.bool_) for _ in range(3))
+        return self._out(state.numpy(), np.zeros((n, 1), dtype=np.int64), *flags)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         n = math.prod(self.batch_size)
-        state = tensordict.get("state").reshape(n, 4).to(torch.float64)
-        action = tensordict.get("action").reshape(n).long()
-        was_done = tensordict.get("terminated", None)
-        active = ~was_done.reshape(n) if was_done is not None else torch.ones(n, dtype=torch.bool, device=self.device)
-        state, goal, reward = pinball_step(self.geometry, state, action, active)
-        count = tensordict.get("step_count", None)
-        step_count = (count.reshape(n) if count is not None else torch.zeros_like(action)) + active.long()
-        terminated = goal | ~active
-        truncated = ~terminated & (step_count >= self.max_steps) if self.max_steps is not None else torch.zeros_like(goal)
-        return self._out(state, step_count, terminated, truncated, reward)
+        get = tensordict.get
+        was_done, count = get("terminated", None), get("step_count", None)
+        out = kernel.env_step(
+            *self.geometry.arrays,
+            _flat(get("state"), torch.float64, (n, 4)),
+            _flat(get("action"), torch.int64, (n,)),
+            _NONE_BOOL if was_done is None else _flat(was_done, torch.bool, (n,)),
+            _NONE_INT if count is None else _flat(count, torch.int64, (n,)),
+            -1 if self.max_steps is None else self.max_steps,
+        )
+        return self._out(*out)
 
     def reset_to(self, state: torch.Tensor) -> TensorDictBase:
         """Reset every ball to ``state`` ``(*batch_size, 4)`` (velocity included)."""

@@ -1,7 +1,8 @@
-"""Gymnasium face of PinBall: one ball, numpy observations, over the same ``PinBallEnv``.
+"""Gymnasium face of PinBall: one ball in Python floats and numpy, stepped by the compiled kernel.
 
-Registered on ``import envs.pinball``: ``PinBall-v0`` (pinball_hard_multi) and one id per shipped
-layout, ``PinBall-<layout with dashes>-v0`` (e.g. ``PinBall-hard-single-v0``, ``PinBall-box-v0``).
+The ids (``PinBall-v0`` and one per shipped layout) are registered on ``import envs``
+(``envs.registration``), truncated at 10,000 actions. Starts are drawn as ``PinBallEnv`` draws them
+(a ``torch.Generator`` seeded by ``reset(seed=...)``), so both envs start alike for one seed.
 """
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from .env import VMAX, PinBallEnv
-from .layout import layout_names
+from .env import VMAX
+from .kernel import N_ACTIONS, kernel_arrays, step_one
+from .layout import Layout, load_layout
 
 
 class PinBallGymEnv(gymnasium.Env):
@@ -20,48 +22,33 @@ class PinBallGymEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    def __init__(self, layout: str = "pinball_hard_multi", max_steps: int | None = None, render_mode: str | None = None):
-        self._env = PinBallEnv(layout, batch_size=(), max_steps=max_steps, dtype=torch.float32)
+    def __init__(self, layout: str | Layout = "pinball_hard_multi", render_mode: str | None = None):
+        self.layout = load_layout(layout)
         self.render_mode = render_mode
-        high = np.array([1.0, 1.0, VMAX, VMAX], dtype=np.float32)
-        self.observation_space = spaces.Box(np.array([0, 0, -VMAX, -VMAX], dtype=np.float32), high, dtype=np.float32)
-        self.action_space = spaces.Discrete(5)
-        self._td = None
+        self.observation_space = spaces.Box(np.array([0, 0, -VMAX, -VMAX], dtype=np.float32),
+                                            np.array([1, 1, VMAX, VMAX], dtype=np.float32), dtype=np.float32)
+        self.action_space = spaces.Discrete(N_ACTIONS)
+        self._arrays = kernel_arrays(self.layout)
+        self._generator = torch.Generator()
+        self._generator.seed()
+        self._state = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None:
-            self._env.set_seed(seed)
-        self._td = self._env.reset()
-        return self._td["observation"].numpy().copy(), {}
+            self._generator.manual_seed(seed)
+        k = int(torch.randint(len(self.layout.starts), (1,), generator=self._generator))
+        self._state = (*self.layout.starts[k], 0.0, 0.0)
+        return np.array(self._state, dtype=np.float32), {}
 
     def step(self, action):
-        self._td.set("action", torch.as_tensor(int(action)))
-        nxt = self._env.step(self._td)["next"]
-        self._td = nxt.exclude("reward", "done")
-        return (
-            nxt["observation"].numpy().copy(),
-            float(nxt["reward"]),
-            bool(nxt["terminated"]),
-            bool(nxt["truncated"]),
-            {},
-        )
+        if self._state is None:
+            raise RuntimeError("PinBallGymEnv.step before reset")
+        x, y, vx, vy, goal, reward = step_one(*self._arrays, *self._state, int(action))
+        self._state = (x, y, vx, vy)
+        return np.array(self._state, dtype=np.float32), reward, goal, False, {}
 
     def render(self):
         from .render import render_frame
 
-        return render_frame(self._env.layout, self._td["state"].numpy())
-
-
-def gym_id(layout: str) -> str:
-    """``pinball_hard_single`` -> ``PinBall-hard-single-v0``."""
-    return "PinBall-" + layout.removeprefix("pinball_").replace("_", "-") + "-v0"
-
-
-def register_all() -> list[str]:
-    """Register ``PinBall-v0`` and one id per shipped layout (idempotent); returns the ids."""
-    ids = {"PinBall-v0": "pinball_hard_multi"} | {gym_id(name): name for name in layout_names()}
-    for env_id, layout in ids.items():
-        if env_id not in gymnasium.registry:
-            gymnasium.register(env_id, entry_point=PinBallGymEnv, kwargs={"layout": layout})
-    return list(ids)
+        return render_frame(self.layout, np.array(self._state))
