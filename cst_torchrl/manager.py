@@ -1,4 +1,4 @@
-"""``OptionManager``: the CST agent's overall-task policy as a TorchRL module (ALGORITHM.md section 6).
+"""``OptionManager``: the CST agent's overall-task policy as a TorchRL module (docs/algorithm.md, "The overall task").
 
 Per environment the manager chooses an *extended action* ("choice"): one of the ``A`` primitive
 actions (``0..A-1``) or an option (``A + o``) whose initiation set holds at the current state (and

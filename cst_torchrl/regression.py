@@ -9,7 +9,7 @@ Model of one segment of ``n`` points with ``m`` features ``phi`` and target ``y`
                   - ((n+v)/2) log(Y + u) + lnGamma((n+v)/2) - lnGamma(v/2)
 
 The paper writes ``s2`` as ``delta`` with ``D = delta^-1 I``; its PinBall value ``delta = 1e-4`` is
-read here as a ridge of ``1e-4`` on ``A``, i.e. ``weight_var = s2 = 1e4`` (ALGORITHM.md section 3).
+read here as a ridge of ``1e-4`` on ``A``, i.e. ``weight_var = s2 = 1e4`` (docs/algorithm.md, "Segment evidence").
 
 Return target (paper Figure 9): ``R_i`` is the discounted return from step ``i`` to the segment's
 end, updated incrementally from rewards with the traces ``z``, ``c``, ``e``. A direct target

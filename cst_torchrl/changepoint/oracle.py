@@ -1,6 +1,6 @@
 """Exact offline MAP segmentation by dynamic programming: the test oracle, and a choice for short data.
 
-With a geometric length prior the MAP segmentation is an optimal partition (ALGORITHM.md section 1):
+With a geometric length prior the MAP segmentation is an optimal partition (docs/algorithm.md, "Exact oracle"):
 ``MAP_t = max_{j < t, q} MAP_j + log g(t - j) + log pi(q) + log P(j, t, q)``, the last segment scored
 with ``log(1 - G(l - 1))`` instead of ``log g(l)``. ``O(T^2 |Q|)`` evidences, each a Cholesky.
 """

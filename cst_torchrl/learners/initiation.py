@@ -3,7 +3,7 @@
 The paper (section 4.1): "Initiation sets were learned using logistic regression using 2nd order
 polynomial features with learning rate eta = 0.1 and 100 sweeps per new data point." An option's
 initiation set is first fit on the states of its segments and later refined from the successes
-and failures of its executions (ALGORITHM.md section 6).
+and failures of its executions (docs/algorithm.md, "Options and learning").
 
 One :class:`InitiationClassifier` holds the classifiers of ``R`` runs x ``O`` options over ONE
 abstraction (options with different abstractions use one classifier object per abstraction):

@@ -8,7 +8,7 @@ tensor ``weight [R, O, A, m]``::
 
 Evaluation never gathers a per-transition ``[B, A, m]`` weight matrix in the common layouts: it
 multiplies the features by all options' weights at once and gathers the wanted option's ``A``
-values afterwards (TORCHRL.md: about 12 times faster at B = 1024, m = 256).
+values afterwards (docs/torchrl.md, "Per-option weights": about 12 times faster at B = 1024, m = 256).
 
 TD updates (all batched over ``B`` transitions, each with its own run and option)::
 

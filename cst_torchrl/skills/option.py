@@ -1,4 +1,4 @@
-"""Options built from a skill tree (paper sections 3 and 4.1; ALGORITHM.md section 6).
+"""Options built from a skill tree (paper sections 3 and 4.1; docs/algorithm.md, "Options and learning").
 
 Every tree node becomes an option ``o``:
 
