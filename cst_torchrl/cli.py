@@ -1,15 +1,19 @@
 """The ``cst-torchrl`` command.
 
-``cst-torchrl segment DATA --models MODELS.yaml [options]`` segments trajectories and writes their
+``cst-torchrl segment DATA --models MODELS [options]`` segments trajectories and writes their
 chains as JSON (and, with ``--plot``, a figure). ``DATA`` is
 
 * an ``.npz`` file with ``observation [T, d]`` and ``reward [T]`` (or ``target [T]`` for direct
-  regression), optionally ``motor [T]``; with ``episode_start [n + 1]`` it holds ``n`` trajectories
-  back to back (rows ``episode_start[k]:episode_start[k+1]``), as ``envs.pinball`` exports them;
-* or a directory with a saved TensorDict (``td.memmap(dir)``) of one trajectory ``[T]`` with
-  ``observation`` and ``reward`` or ``("next", "reward")`` (and optionally ``motor``).
+  regression), optionally ``motor [T]``. Several trajectories back to back are marked by
+  ``episode_start`` (offsets ``[n + 1]`` from 0 to ``T``, as ``envs.pinball`` exports them, start
+  indices ``[n]``, or a bool flag ``[T]`` of first steps), ``is_init [T]`` (first steps) or
+  ``done [T]`` (last steps);
+* or a directory with a saved TensorDict (``td.memmap(dir)``) ``[T]`` or ``[B, T]`` with
+  ``observation`` and ``reward`` or ``("next", "reward")`` (and optionally ``motor``), each row a
+  trajectory (split further at ``is_init`` / ``("next", "done")``), or a folder of such
+  directories (a ``DemonstrationSet.save`` folder).
 
-``MODELS.yaml``::
+``MODELS`` is a YAML file, or the name of a shipped set (``pinball``, ``ubot``)::
 
     models:
       - name: full            # label in the output
@@ -29,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +54,11 @@ def load_models(path: str | Path) -> list[Model]:
     """Models from a YAML file (see the module docstring)."""
     import yaml
 
+    if not Path(path).exists() and str(path).isidentifier():  # a shipped model set, by name
+        shipped = {p.stem: p for p in (default_config_dir() / "models").glob("*.yaml")}
+        if path not in shipped:
+            raise InputError(f"{path}: no such models file, nor a shipped set ({', '.join(sorted(shipped))})")
+        path = shipped[path]
     try:
         spec = yaml.safe_load(Path(path).read_text())
     except FileNotFoundError:
@@ -84,34 +94,112 @@ def _as_tensor(x, name: str, source: str) -> torch.Tensor:
         raise InputError(f"{source}: array '{name}' is not numeric") from None
 
 
+_DATA = ("observation", "reward", "target", "motor")
+_BOUNDARIES = ("episode_start", "is_init", "done")
+
+
+def _npz_arrays(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except Exception as e:  # noqa: BLE001 - any failure to read is the user's input problem
+        raise InputError(f"{path}: not a readable .npz file ({type(e).__name__})") from None
+
+
+def _load_memmap(path: Path):
+    from tensordict import TensorDict
+
+    try:
+        return TensorDict.load_memmap(path)
+    except Exception as e:  # noqa: BLE001
+        raise InputError(f"{path}: not a saved TensorDict ({type(e).__name__}: {e})") from None
+
+
+def _tensordict_arrays(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of the saved TensorDict ``[T]`` or ``[B, T]`` in ``path``, or of those in its
+    subdirectories (name order; a ``DemonstrationSet.save`` folder), every row a trajectory and all
+    rows back to back: ``observation [N, d]``, ``reward [N]`` (or ``("next", "reward")``),
+    ``target``, ``motor``, and as boundaries ``episode_start [N]`` (the rows' first steps),
+    ``is_init [N]`` and ``done [N]`` (from ``("next", "done")``)."""
+    try:
+        tds = [_load_memmap(path)]
+    except InputError:
+        subdirs = sorted(p for p in path.iterdir() if p.is_dir())
+        if not subdirs:
+            raise
+        tds = [_load_memmap(p) for p in subdirs]
+    parts = []
+    for td in tds:
+        if td.batch_dims not in (1, 2):
+            raise InputError(f"{path}: expected TensorDicts [T] or [B, T], got batch size {tuple(td.batch_size)}")
+        T = td.shape[-1]
+        flat = td.reshape(-1)
+        keys = set(flat.keys(True))
+        a = {k: flat.get(k) for k in (*_DATA, "is_init") if k in keys}
+        if "reward" not in a and ("next", "reward") in keys:
+            a["reward"] = flat.get(("next", "reward"))
+        if ("next", "done") in keys:
+            a["done"] = flat.get(("next", "done"))
+        a["episode_start"] = np.arange(flat.numel()) % max(T, 1) == 0
+        parts.append({k: np.asarray(v) for k, v in a.items()})
+    keys = set().union(*parts)
+    partial = sorted(k for k in keys if any(k not in a for a in parts))
+    if partial:
+        raise InputError(f"{path}: '{partial[0]}' is in some of the saved TensorDicts only")
+    return {k: np.concatenate([a[k] for a in parts]) for k in keys}
+
+
+def _flag(x: np.ndarray, T: int) -> np.ndarray | None:
+    """``x`` as a per-step bool flag ``[T]`` if it is one (bool or 0/1 values, ``[T]`` or ``[T, 1]``)."""
+    return x.reshape(T).astype(bool) if x.shape in ((T,), (T, 1)) and np.isin(x, (0, 1)).all() else None
+
+
+def _summary(x: np.ndarray) -> str:
+    return f"{np.array2string(x.ravel(), threshold=8)} (shape {x.shape})"
+
+
+def _trajectory_starts(boundaries: dict[str, np.ndarray], T: int, source: str) -> np.ndarray:
+    """The first steps of the trajectories, ``[n]`` rising from 0, from the boundary arrays given
+    (a trajectory starts at each boundary any of them marks, and at step 0):
+
+    * ``episode_start``: offsets ``[n + 1]`` from 0 to ``T``, start indices ``[n]`` from 0, or a
+      per-step flag ``[T]`` (bool, or 0/1 with the first step 1) true at each first step;
+    * ``is_init``: a per-step flag ``[T]`` (bool or 0/1) true at each first step (TorchRL's);
+    * ``done``: a per-step flag ``[T]`` true at each last step (TorchRL's ``("next", "done")``).
+    """
+    starts = [np.zeros(1, dtype=np.int64)]
+    for key, x in boundaries.items():
+        x = np.asarray(x)
+        if x.dtype.kind == "f" and np.array_equal(x, np.round(x)):
+            x = x.astype(np.int64)
+        as_flag = key != "episode_start" or x.dtype == bool or (x.size > 0 and x.flat[0] == 1)
+        flag = _flag(x, T) if as_flag else None
+        rising = x.ndim == 1 and x.dtype.kind in "iu" and x.size > 0 and x[0] == 0 and (np.diff(x) > 0).all()
+        if flag is not None:
+            starts.append(np.flatnonzero(flag[:-1]) + 1 if key == "done" else np.flatnonzero(flag))
+        elif key == "episode_start" and rising and x[-1] <= T:  # offsets (ending at T), start indices (below T)
+            starts.append(x[:-1] if x[-1] == T else x)
+        elif key == "episode_start":
+            raise InputError(
+                f"{source}: 'episode_start' must be offsets [n + 1] rising from 0 to T = {T}, start indices "
+                f"[n] rising from 0 below T, or a bool flag [T] of the first steps; got {_summary(x)}"
+            )
+        else:
+            raise InputError(f"{source}: '{key}' must be a bool or 0/1 flag [T] = [{T}], got {_summary(x)}")
+    return np.unique(np.concatenate(starts))
+
+
 def load_trajectories(path: str | Path) -> list[dict[str, torch.Tensor]]:
     """``[{observation [T, d], reward or target [T], motor [T]?}, ...]`` from an npz or a TensorDict dir."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
-    if path.is_dir():
-        from tensordict import TensorDict
-
-        try:
-            td = TensorDict.load_memmap(path)
-        except Exception as e:  # noqa: BLE001 - any failure to read is the user's input problem
-            raise InputError(f"{path}: not a saved TensorDict ({type(e).__name__}: {e})") from None
-        arrays = {k: td.get(k) for k in ("observation", "reward", "target", "motor") if k in td.keys()}
-        if "reward" not in arrays and ("next", "reward") in td.keys(True):
-            arrays["reward"] = td.get(("next", "reward"))
-        starts = None
-    else:
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                arrays = {k: f[k] for k in f.files}
-        except Exception as e:  # noqa: BLE001
-            raise InputError(f"{path}: not a readable .npz file ({type(e).__name__})") from None
-        starts = arrays.pop("episode_start", None)
+    arrays = _tensordict_arrays(path) if path.is_dir() else _npz_arrays(path)
     if "observation" not in arrays:
         raise InputError(f"{path}: missing array 'observation' [T, d]")
     if "reward" not in arrays and "target" not in arrays:
         raise InputError(f"{path}: missing array 'reward' [T] (or 'target' [T] for direct regression)")
-    t = {k: _as_tensor(v, k, str(path)) for k, v in arrays.items() if k in ("observation", "reward", "target", "motor")}
+    t = {k: _as_tensor(v, k, str(path)) for k, v in arrays.items() if k in _DATA}
     obs = t["observation"]
     if obs.ndim != 2:
         raise InputError(f"{path}: 'observation' must be [T, d], got shape {tuple(obs.shape)}")
@@ -120,13 +208,9 @@ def load_trajectories(path: str | Path) -> list[dict[str, torch.Tensor]]:
             t[k] = t[k].reshape(t[k].shape[0], -1)[:, 0] if t[k].ndim == 2 and t[k].shape[-1] == 1 else t[k]
             if t[k].shape != obs.shape[:1]:
                 raise InputError(f"{path}: '{k}' must be [T] = [{obs.shape[0]}], got shape {tuple(t[k].shape)}")
-    if starts is None:
-        starts = np.array([0, obs.shape[0]])
-    starts = np.asarray(starts, dtype=np.int64)
-    if starts.ndim != 1 or starts[0] != 0 or starts[-1] != obs.shape[0] or (np.diff(starts) < 0).any():
-        raise InputError(f"{path}: 'episode_start' must rise from 0 to T = {obs.shape[0]}")
+    starts = _trajectory_starts({k: arrays[k] for k in _BOUNDARIES if k in arrays}, obs.shape[0], str(path))
     out = []
-    for k, (a, b) in enumerate(zip(starts[:-1], starts[1:])):
+    for k, (a, b) in enumerate(zip(starts, [*starts[1:], obs.shape[0]])):
         if b == a:
             raise InputError(f"{path}: trajectory {k} is empty")
         traj = {key: v[a:b] for key, v in t.items()}
@@ -139,7 +223,26 @@ def load_trajectories(path: str | Path) -> list[dict[str, torch.Tensor]]:
     return out
 
 
+def _check_output(option: str, path: str | None) -> None:
+    """Refuse an output path that cannot be written, before any work is done."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{option} {path}: is a directory")
+    if not p.parent.is_dir():
+        raise InputError(f"{option} {path}: no such directory {p.parent}")
+
+
 def _segment(args: argparse.Namespace) -> int:
+    _check_output("--out", args.out)
+    _check_output("--plot", args.plot)
+    if args.plot:
+        from matplotlib.backend_bases import FigureCanvasBase
+
+        ext = Path(args.plot).suffix.lower().lstrip(".")
+        if ext and ext not in FigureCanvasBase.get_supported_filetypes():
+            raise InputError(f"--plot {args.plot}: unknown figure format '.{ext}' (png, pdf, svg, ...)")
     models = load_models(args.models)
     trajs = load_trajectories(args.data)
     d = trajs[0]["observation"].shape[1]
@@ -179,8 +282,8 @@ def _segment(args: argparse.Namespace) -> int:
 
 
 def default_config_dir() -> Path:
-    """``configs/`` beside the package (an editable or source checkout)."""
-    return Path(__file__).resolve().parents[1] / "configs"
+    """The configs installed with the package (``cst_torchrl.configs``: the repository's ``configs/``)."""
+    return Path(str(resources.files("cst_torchrl.configs")))
 
 
 def load_config(name: str, overrides: list[str], config_dir: str | None = None):
@@ -212,7 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
     s = sub.add_parser("segment", help="segment trajectories into skill chains (online MAP changepoints)")
     s.add_argument("data", help=".npz file or saved-TensorDict directory")
-    s.add_argument("--models", required=True, help="YAML file of models (abstraction + basis)")
+    s.add_argument("--models", required=True,
+                   help="YAML file of models (abstraction + basis), or a shipped set's name: pinball, ubot")
     s.add_argument("--out", help="write the chain(s) as JSON here (default: standard output)")
     s.add_argument("--plot", help="write a figure of the (first) trajectory's segmentation (PNG)")
     s.add_argument("--expected-length", type=float, default=100.0, help="k, mean skill length in steps")
@@ -226,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_segment)
     p = sub.add_parser("pinball", help="the paper's PinBall pipeline: demonstrations, skill tree, Figure 3, learning")
     p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/pinball.yaml, e.g. train.runs=4 seed=1")
-    p.add_argument("--config-dir", help="directory holding pinball.yaml (default: the repository's configs/)")
+    p.add_argument("--config-dir", help="directory holding pinball.yaml (default: the installed configs/)")
     p.set_defaults(func=_pinball)
     return ap
 

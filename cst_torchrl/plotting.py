@@ -6,20 +6,18 @@ from pathlib import Path
 from typing import Sequence
 
 import matplotlib
+import numpy as np
+import torch
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from cst_torchrl.skills.chain import SkillChain  # noqa: E402
+from cst_torchrl.skills.chain import SkillChain
 
 __all__ = ["model_colors", "plot_segmentation", "plot_learning_curves"]
 
 
 def model_colors(names: Sequence[str]) -> dict[str, tuple]:
     """A stable colour per model name (tab10, in first-seen order)."""
-    cmap = plt.get_cmap("tab10")
+    cmap = matplotlib.colormaps["tab10"]
     out: dict[str, tuple] = {}
     for n in names:
         out.setdefault(n, cmap(len(out) % 10))
@@ -34,8 +32,12 @@ def plot_segmentation(target: torch.Tensor, chain: SkillChain, *, ax=None, title
     """
     y = torch.as_tensor(target).detach().cpu().double().numpy()
     own = ax is None
-    if own:
-        fig, ax = plt.subplots(figsize=(8, 3.2))
+    if own and path is None:  # a figure to show: pyplot's, in the user's backend
+        import matplotlib.pyplot as plt
+
+        ax = plt.figure(figsize=(8, 3.2)).subplots()
+    elif own:  # written to a file: no pyplot, no backend
+        ax = Figure(figsize=(8, 3.2)).subplots()
     labels = chain.model_names
     colors = model_colors(labels)
     seen = set()
@@ -54,14 +56,14 @@ def plot_segmentation(target: torch.Tensor, chain: SkillChain, *, ax=None, title
     if own and path is not None:
         ax.figure.tight_layout()
         ax.figure.savefig(path, dpi=120)
-        plt.close(ax.figure)
     return ax
 
 
 def plot_learning_curves(curves: dict[str, np.ndarray], *, path: str | Path, ylabel: str = "return",
                          xlabel: str = "episode", title: str | None = None, band: bool = True):
     """Mean and (``band``) interquartile band of each ``[runs, episodes]`` array, one line per name."""
-    fig, ax = plt.subplots(figsize=(6, 3.6))
+    fig = Figure(figsize=(6, 3.6))
+    ax = fig.subplots()
     for name, c in curves.items():
         c = np.asarray(c, dtype=float)
         x = np.arange(1, c.shape[1] + 1)
@@ -75,4 +77,3 @@ def plot_learning_curves(curves: dict[str, np.ndarray], *, path: str | Path, yla
     ax.legend(frameon=False, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)

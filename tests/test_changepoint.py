@@ -1,6 +1,7 @@
 """The online MAP detector against the exact DP oracle, SOR's guarantees, and paper-style data."""
 
 import math
+import warnings
 
 import pytest
 import torch
@@ -221,6 +222,29 @@ def test_bad_input_is_refused_clearly(kwargs, match):
     det = ChangepointDetector([LINEAR])
     with pytest.raises(ValueError, match=match):
         det.segment(**kwargs)
+
+
+def test_torchrl_reward_shape_and_padding_without_lengths():
+    """``reward [T, 1]`` / ``[B, T, 1]`` is TorchRL's; a batch whose rows end as padding does
+    (repeated observation, zero reward) and comes without ``lengths`` draws a warning."""
+    x, y = figure2(0, n=(20, 20, 20))
+    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=20)
+
+    def g():
+        return torch.Generator().manual_seed(0)
+
+    plain = starts_models(det.segment(x, target=y, generator=g()))
+    assert starts_models(det.segment(x, target=y[:, None], generator=g())) == plain
+    batched = det.segment(torch.stack([x, x]), target=torch.stack([y, y])[..., None], generator=g())
+    assert starts_models(batched[0]) == plain
+    X = torch.stack([x, torch.nn.functional.pad(x[:40], (0, 0, 0, 20))])
+    Y = torch.stack([y, torch.nn.functional.pad(y[:40], (0, 20))])
+    with pytest.warns(UserWarning, match=r"row\(s\) \[1\].*lengths"):
+        det.segment(X, target=Y)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        det.segment(X, target=Y, lengths=torch.tensor([60, 40]))
+        det.segment(torch.stack([x, x]), target=torch.stack([y, y]))
 
 
 def test_parameter_validation():

@@ -93,3 +93,96 @@ def test_missing_files_are_named(tmp_path, capsys):
     np.savez(tmp_path / "ok.npz", observation=np.zeros((5, 2)), reward=np.zeros(5))
     assert main(["segment", str(tmp_path / "ok.npz"), "--models", str(tmp_path / "nomodels.yaml")]) == 2
     assert "no such models file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option, target, message", [
+    ("--out", "missing/chain.json", "--out .*missing/chain.json: no such directory"),
+    ("--plot", "missing/fig.png", "--plot .*missing/fig.png: no such directory"),
+    ("--plot", "fig.xyz", "unknown figure format '.xyz'"),
+    ("--out", ".", "is a directory"),
+])
+def test_unwritable_outputs_are_refused_before_any_work(data, capsys, option, target, message):
+    d, _, _ = data
+    assert main(["segment", str(d / "d.npz"), "--models", str(d / "models.yaml"), option, str(d / target)]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.strip().splitlines()) == 1
+    assert __import__("re").search(message, err)
+
+
+T5 = dict(observation=np.zeros((5, 2)), reward=np.zeros(5))
+
+
+@pytest.mark.parametrize("boundaries", [
+    dict(episode_start=np.array([0, 3, 5])),                       # offsets [n + 1]
+    dict(episode_start=np.array([0, 3])),                          # start indices [n]
+    dict(episode_start=np.array([1, 0, 0, 1, 0], dtype=bool)),     # per-step flag
+    dict(episode_start=np.array([1, 0, 0, 1, 0])),                 # 0/1 flag
+    dict(is_init=np.array([[1], [0], [0], [1], [0]], dtype=bool)),  # TorchRL's is_init [T, 1]
+    dict(is_init=np.array([0, 0, 0, 1, 0])),                       # step 0 always starts one
+    dict(done=np.array([0, 0, 1, 0, 1], dtype=bool)),              # TorchRL's ("next", "done")
+    dict(episode_start=np.array([0, 3]), done=np.array([0, 0, 1, 0, 0])),  # several: their union
+])
+def test_trajectory_boundaries_in_their_common_forms(tmp_path, boundaries):
+    from cst_torchrl.cli import load_trajectories
+
+    np.savez(tmp_path / "set.npz", **T5, **boundaries)
+    assert [len(t["observation"]) for t in load_trajectories(tmp_path / "set.npz")] == [3, 2]
+
+
+@pytest.mark.parametrize("boundaries, message", [
+    (dict(episode_start=np.array([0, 3, 3, 5])), "'episode_start' must be offsets .* start indices .* flag \\[T\\]"),
+    (dict(episode_start=np.array([1, 3])), "'episode_start' must be offsets"),
+    (dict(episode_start=np.array([0, 3, 6])), "'episode_start' must be offsets"),
+    (dict(done=np.array([0, 2, 0, 0, 0])), "'done' must be a bool or 0/1 flag \\[T\\] = \\[5\\]"),
+    (dict(is_init=np.ones(4, dtype=bool)), "'is_init' must be a bool or 0/1 flag"),
+])
+def test_bad_boundaries_name_the_expected_forms(tmp_path, capsys, boundaries, message):
+    (tmp_path / "m.yaml").write_text(MODELS)
+    np.savez(tmp_path / "bad.npz", **T5, **boundaries)
+    assert main(["segment", str(tmp_path / "bad.npz"), "--models", str(tmp_path / "m.yaml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and __import__("re").search(message, err[0])
+
+
+def test_saved_demonstration_sets_and_batched_rollouts_are_sets_of_trajectories(data, capsys):
+    from tensordict import TensorDict
+
+    from envs.pinball.io import DemonstrationSet
+
+    d, x, y = data
+    models = ["--models", str(d / "models.yaml")]
+
+    def rollout(*shape, done_at=()):
+        done = torch.zeros(*shape, 1, dtype=torch.bool)
+        done[..., list(done_at), :] = True
+        obs, rew = torch.tensor(x).expand(*shape, 2), torch.tensor(y)[:, None].expand(*shape, 1)
+        return TensorDict({"observation": obs, ("next", "reward"): rew, ("next", "done"): done}, batch_size=shape)
+
+    def segmented(path):
+        assert main(["segment", str(path), *models, "--out", str(d / "o.json")]) == 0
+        doc = json.loads((d / "o.json").read_text())
+        return [t["length"] for t in doc["trajectories"]]
+
+    DemonstrationSet("none", "test", 0, [rollout(90, done_at=[89]), rollout(90)[:60]]).save(d / "set")
+    assert segmented(d / "set") == [90, 60]
+    rollout(2, 90).memmap(d / "batch")
+    assert segmented(d / "batch") == [90, 90]
+    rollout(2, 90, done_at=[29]).memmap(d / "reset")  # an episode ends inside each row
+    assert segmented(d / "reset") == [30, 60, 30, 60]
+
+
+def test_configs_ship_with_the_package(data, capsys):
+    tomllib = pytest.importorskip("tomllib")
+    from pathlib import Path
+
+    from setuptools import find_packages
+
+    from cst_torchrl.cli import default_config_dir
+
+    root = Path(__file__).resolve().parents[1]
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    assert set(find_packages(str(root), include=["cst_torchrl*", "envs*"])) <= listed  # none left behind
+    assert (default_config_dir() / "pinball.yaml").read_text() == (root / "configs" / "pinball.yaml").read_text()
+    d, _, _ = data
+    assert main(["segment", str(d / "d.npz"), "--models", "pinball"]) == 2  # the shipped model set, by name
+    assert "unknown column 2" in capsys.readouterr().err

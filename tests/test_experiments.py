@@ -1,6 +1,8 @@
 """The PinBall pipeline's configuration and its stages on a cheap layout."""
 
 import json
+import subprocess
+import sys
 
 import pytest
 
@@ -15,11 +17,15 @@ def test_config_overrides_and_bad_keys(capsys):
 
 
 def test_pipeline_stages_on_a_small_layout(tmp_path):
-    from cst_torchrl.experiments.pinball import run
-
-    cfg = load_config("pinball", ["layout=pinball_simple_multi", f"out={tmp_path}", "segment.expected_length=40",
-                                  "train.runs=2", "train.episodes=2", "train.max_actions=40"])
-    summary = run(cfg)
+    """The command end to end, in a process of its own: its exit is clean too (no leaked semaphore)."""
+    run = subprocess.run(
+        [sys.executable, "-m", "cst_torchrl.cli", "pinball", "layout=pinball_simple_multi", f"out={tmp_path}",
+         "segment.expected_length=40", "train.runs=2", "train.episodes=2", "train.max_actions=40"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert run.returncode == 0, run.stderr
+    assert "leaked" not in run.stderr and "Traceback" not in run.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
     for agent in ("cst", "flat"):  # both agents trained, logged and summarised
         rows = (tmp_path / f"{agent}.csv").read_text().strip().splitlines()
         assert len(rows) == 1 + 2 * 2
@@ -32,7 +38,7 @@ def test_pipeline_stages_on_a_small_layout(tmp_path):
 
     tree = SkillTree.load(tmp_path / "skill_tree.pt")
     assert len(tree) == summary["skills"] and tree.assignment == summary["assignment"]
-    assert json.loads((tmp_path / "summary.json").read_text())["roots"] == len(tree.roots)
+    assert summary["roots"] == len(tree.roots)
 
 
 def test_recorded_demonstrations_of_another_layout_are_refused(tmp_path):

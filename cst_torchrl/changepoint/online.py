@@ -5,7 +5,7 @@ for each particle its segment start ``j``, model ``q``, ``logMAP_j`` and the suf
 of its segment as ``P^{-1}``, ``log|P|``, ``b``, the trace ``z``, ``S``, ``c``, ``e``; it advances
 whole blocks of steps between resamplings at once, exactly.
 
-Conventions (ALGORITHM.md section 1): data index ``i = 0..T-1``; after step ``t`` (``t = i + 1``) a
+Conventions (docs/algorithm.md, "Conventions"): data index ``i = 0..T-1``; after step ``t`` (``t = i + 1``) a
 particle with start ``j`` covers data ``j..t-1``; ``logMAP_0 = 0``. Several models of different
 feature counts share the slots by zero-padding features to the largest ``m``: a zero feature adds
 ``log(1/s2)`` to ``log|P|`` which the ``-(m_max/2) log s2`` term cancels, so the evidence is exact.
@@ -13,6 +13,7 @@ feature counts share the slots by zero-padding features to the largest ``m``: a 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -132,13 +133,18 @@ class ChangepointDetector:
         y = reward if target is None else target
         gamma = self.gamma if target is None else 0.0
         single = observation.ndim == 2
+        if y.ndim == observation.ndim and y.shape[-1] == 1:  # TorchRL's reward [..., T, 1]
+            y = y.squeeze(-1)
         obs = (observation[None] if single else observation).to(self.dtype)
         y = (y[None] if single else y).to(self.dtype)
         B, T = obs.shape[:2]
-        if lengths is None:
+        full = lengths is None
+        if full:
             lengths = torch.full((B,), T, dtype=torch.long, device=obs.device)
         lengths = torch.as_tensor(lengths, dtype=torch.long, device=obs.device)
         check_trajectories(obs, y, lengths)
+        if full and not single:
+            _warn_if_padded(obs, y)
         if motor is not None:
             motor = torch.as_tensor(motor, device=obs.device).long()
             motor = motor[None] if single else motor
@@ -227,6 +233,23 @@ class ChangepointDetector:
             segments.append(Segment(start, end - 1, q, model.name, float(stats.log_evidence(self.prior)),
                                     stats, merge))
         return SkillChain(segments, obs.shape[0], log_prob)
+
+
+def _warn_if_padded(obs: Tensor, y: Tensor) -> None:
+    """Warn when a row of a batch ``[B, T, D]`` / ``[B, T]`` given without ``lengths`` ends as padding
+    does: its last two observations equal and its last two rewards (targets) zero. Every row is
+    taken as ``T`` steps long."""
+    if obs.shape[1] < 2:
+        return
+    padded = (obs[:, -1] == obs[:, -2]).all(-1) & (y[:, -2:] == 0).all(-1)
+    if padded.any():
+        rows = torch.nonzero(padded).flatten().tolist()
+        warnings.warn(
+            f"ChangepointDetector.segment: row(s) {rows[:5]}{' ...' if len(rows) > 5 else ''} of the batch end in "
+            f"a repeated observation with zero reward, as padding does; without lengths every row is taken as "
+            f"T = {obs.shape[1]} steps long (pass lengths=[B] for padded trajectories)",
+            UserWarning, stacklevel=3,
+        )
 
 
 def _backtrack(bp: Tensor, length: int) -> list[tuple[int, int]]:

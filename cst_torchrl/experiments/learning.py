@@ -124,6 +124,8 @@ def learning_curves(cfg: DictConfig, tree: SkillTree, trajectories, out: Path) -
           f"(cap {t.max_actions} actions)")
     with mp.get_context("spawn").Pool(len(names)) as pool:
         pool.starmap(train_agent, jobs)
+        pool.close()  # workers exit on their own and release their semaphores (tqdm's lock): the
+        pool.join()   # `with` alone terminates them, and the resource tracker reports a leak at exit
     curves, goals, rows, summary = {}, {}, [], {}
     late = slice(min(9, t.episodes - 1), None)  # episode 10 (1-based) on, or the last one of a short run
     for n in names:

@@ -59,7 +59,7 @@ def build_tree(cfg: DictConfig, trajectories) -> SkillTree:
 def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:
     """The paper's Figure 3: (a) the layout, (b, c) two segmented demonstrations, (d) the merged
     assignment (both demonstrations coloured by skill-tree node)."""
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from envs.pinball.render import render_frame
 
@@ -75,14 +75,14 @@ def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:
     drawn = (second != background).any(-1)
     merged[drawn] = second[drawn]
     panels.append((f"(d) merged: {len(tree)} skills", merged))
-    fig, axes = plt.subplots(1, 4, figsize=(14, 3.9))
+    fig = Figure(figsize=(14, 3.9))
+    axes = fig.subplots(1, 4)
     for ax, (title, img) in zip(axes, panels):
         ax.imshow(img)
         ax.set_title(title, fontsize=9)
         ax.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def run(cfg: DictConfig) -> dict:

@@ -1,16 +1,15 @@
 """Top-view rendering of the world, robots and demonstration paths (matplotlib, Agg backend)."""
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
+from PIL import Image
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from PIL import Image  # noqa: E402
-
-from .robot import RobotParams, hand_to_world  # noqa: E402
-from .world import World  # noqa: E402
+from .robot import RobotParams, hand_to_world
+from .world import World
 
 __all__ = ["SKILL_COLORS", "render", "save_png"]
 
@@ -35,7 +34,9 @@ def render(
     path: [T, 2 or 3] base positions, coloured by ``labels`` [T] (skill 0..5) if given.
     Returns an RGB image, uint8 [H, W, 3].
     """
-    fig, ax = plt.subplots(figsize=(6.4, 5.0), dpi=dpi)
+    fig = Figure(figsize=(6.4, 5.0), dpi=dpi)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.subplots()
     for seg in world.static_walls().numpy():
         ax.plot(seg[:, 0], seg[:, 1], color="black", lw=3)
     door = world.door_segment(torch.tensor(float(door_angle))).numpy()
@@ -58,7 +59,7 @@ def render(
             ax.legend(loc="lower left", fontsize=7, markerscale=3, title="skill")
     if pose is not None:
         x, y, h = (float(v) for v in pose)
-        ax.add_patch(plt.Circle((x, y), robot.radius, color="steelblue", alpha=0.6))
+        ax.add_patch(Circle((x, y), robot.radius, color="steelblue", alpha=0.6))
         ax.arrow(x, y, 0.4 * np.cos(h), 0.4 * np.sin(h), width=0.03, color="navy")
         if hand is not None:
             hw = hand_to_world(pose.view(1, 3).float(), hand.view(1, 3).float())[0].numpy()
@@ -72,10 +73,8 @@ def render(
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    fig.canvas.draw()
-    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    plt.close(fig)
-    return img
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 def save_png(image: np.ndarray, path: str) -> None:
