@@ -47,6 +47,7 @@ def main():
     cst = dict(load_config("pinball", []).train.cst)  # the experiment's CST settings
     agents = {"flat": FlatAgent(ab), "cst": cst_agent(SkillTree.load(out / "skill_tree.pt"), d, cst)}
     s = starts[torch.zeros(a.runs, dtype=torch.long)]
+    step_fn(s, torch.zeros(a.runs, dtype=torch.long))  # the kernel's first call (loads its compiled code) is not timed
     t = time.perf_counter()
     for _ in range(a.steps):
         s, _, _ = step_fn(s, torch.randint(0, 5, (a.runs,)))

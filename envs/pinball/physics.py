@@ -46,8 +46,7 @@ def pinball_step(
         ``(next_state [N, 4] float64, goal [N] bool, reward [N] float64)`` on ``state``'s device.
     """
     alive = _ALL_ACTIVE if active is None else _numpy(active, torch.bool)
-    out = kernel.step_batch(*geom.arrays, _numpy(state, torch.float64), _numpy(action, torch.int64), alive)
-    return _tensors(out, state.device)
+    return _tensors(kernel.step_batch(*geom.arrays, _numpy(state, torch.float64), _numpy(action, torch.int64), alive), state)
 
 
 def pinball_rollout(geom: Geometry, state: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -56,7 +55,7 @@ def pinball_rollout(geom: Geometry, state: torch.Tensor, actions: torch.Tensor) 
     Returns ``(final_state [N, 4] float64, reached_at [N] int64)``: the index of the action that
     reached the goal, ``-1`` where none did.
     """
-    return _tensors(kernel.rollout(*geom.arrays, _numpy(state, torch.float64), _numpy(actions, torch.int64)), state.device)
+    return _tensors(kernel.rollout(*geom.arrays, _numpy(state, torch.float64), _numpy(actions, torch.int64)), state)
 
 
 def _numpy(t: torch.Tensor, dtype: torch.dtype) -> np.ndarray:
@@ -66,6 +65,8 @@ def _numpy(t: torch.Tensor, dtype: torch.dtype) -> np.ndarray:
     return t.numpy()
 
 
-def _tensors(arrays, device: torch.device) -> tuple[torch.Tensor, ...]:
-    out = tuple(torch.from_numpy(a) for a in arrays)
-    return out if device.type == "cpu" else tuple(t.to(device) for t in out)
+def _tensors(arrays, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The kernel's output arrays as tensors on ``like``'s device (zero-copy on the CPU)."""
+    if like.is_cpu:
+        return tuple(map(torch.from_numpy, arrays))
+    return tuple(torch.from_numpy(a).to(like.device) for a in arrays)
