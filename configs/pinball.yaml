@@ -8,15 +8,16 @@ demos:
   per_start: 1      # demonstrations per start state (the paper: one pair, one per start)
 
 segment:
-  expected_length: 100   # k
-  num_kept: 30           # M (the paper prints M and N swapped)
-  max_particles: 50      # N
-  order: 1               # Fourier order of the segmentation models (16 features in 4-D)
+  preset: pinball        # configs/models/pinball.yaml: the models, detector settings and prior (k = 100,
+                         #   M = 30, N = 50, s2 = 1e8, u = 100); the null keys below take the preset's values
+  expected_length: null  # k
+  num_kept: null         # M
+  max_particles: null    # N
+  gamma: null
+  weight_var: null       # evidence prior
+  u: null
+  v: null
   merge_order: 3         # the learner's basis, used for merging
-  gamma: 1.0
-  weight_var: 1.0e8      # prior weight variance (paper's delta read as a ridge; broad enough for the goal's 1e4)
-  u: 100.0               # noise prior InvGamma(v/2, u/2), chosen for PinBall's return scale
-  v: 1.0
   alignment_variance: 0.25   # 0.5^2 isotropic Gaussians at the first demonstration's changepoints; 0: none
   overlap: 0.05              # merge overlap test: closest states within this distance in [0,1]^4
 

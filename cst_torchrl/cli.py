@@ -13,17 +13,10 @@ chains as JSON (and, with ``--plot``, a figure). ``DATA`` is
   trajectory (split further at ``is_init`` / ``("next", "done")``), or a folder of such
   directories (a ``DemonstrationSet.save`` folder).
 
-``MODELS`` is a YAML file, or the name of a shipped set (``pinball``, ``ubot``)::
-
-    models:
-      - name: full            # label in the output
-        columns: [0, 1, 2, 3] # observation columns of the abstraction
-        low: [0, 0, -1, -1]   # their bounds (scaled to [0, 1])
-        high: [1, 1, 1, 1]
-        basis: fourier        # or polynomial
-        order: 1
-        prior: 1.0            # optional
-        motor: null           # optional motor abstraction
+``MODELS`` is a preset (:mod:`cst_torchrl.presets`): a YAML file of models, optionally with the
+detector settings and the evidence prior that go with them, or the name of a shipped one
+(``pinball``, ``ubot``). The options ``--expected-length``, ``-M``, ``-N``, ``--gamma``,
+``--weight-var``, ``--u``, ``--v`` override the preset's values.
 
 Malformed input gets one error line naming the problem and exit status 2.
 """
@@ -39,52 +32,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cst_torchrl.basis import Abstraction, Model, make_basis
-from cst_torchrl.changepoint import ChangepointDetector
-from cst_torchrl.regression import EvidencePrior
+from cst_torchrl.presets import load_preset
 
-__all__ = ["main", "load_models", "load_trajectories"]
+__all__ = ["main", "load_trajectories"]
 
 
 class InputError(ValueError):
     """Bad user input: reported as one line, exit status 2."""
-
-
-def load_models(path: str | Path) -> list[Model]:
-    """Models from a YAML file (see the module docstring)."""
-    import yaml
-
-    if not Path(path).exists() and str(path).isidentifier():  # a shipped model set, by name
-        shipped = {p.stem: p for p in (default_config_dir() / "models").glob("*.yaml")}
-        if path not in shipped:
-            raise InputError(f"{path}: no such models file, nor a shipped set ({', '.join(sorted(shipped))})")
-        path = shipped[path]
-    try:
-        spec = yaml.safe_load(Path(path).read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such models file") from None
-    except yaml.YAMLError as e:
-        raise InputError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-    if not isinstance(spec, dict) or not isinstance(spec.get("models"), list) or not spec["models"]:
-        raise InputError(f"{path}: expected a top-level 'models:' list with at least one model")
-    models = []
-    for k, m in enumerate(spec["models"]):
-        where = f"{path}: model {k + 1}"
-        if not isinstance(m, dict):
-            raise InputError(f"{where}: expected a mapping")
-        missing = [f for f in ("name", "columns", "low", "high") if f not in m]
-        if missing:
-            raise InputError(f"{where}: missing {', '.join(missing)}")
-        unknown = set(m) - {"name", "columns", "low", "high", "basis", "order", "prior", "motor"}
-        if unknown:
-            raise InputError(f"{where}: unknown field(s) {', '.join(sorted(unknown))}")
-        try:
-            ab = Abstraction(str(m["name"]), tuple(m["columns"]), tuple(m["low"]), tuple(m["high"]), m.get("motor"))
-            basis = make_basis(m.get("basis", "fourier"), ab.dim, int(m.get("order", 1)))
-            models.append(Model(ab, basis, float(m.get("prior", 1.0))))
-        except (TypeError, ValueError) as e:
-            raise InputError(f"{where}: {e}") from None
-    return models
 
 
 def _as_tensor(x, name: str, source: str) -> torch.Tensor:
@@ -243,17 +197,16 @@ def _segment(args: argparse.Namespace) -> int:
         ext = Path(args.plot).suffix.lower().lstrip(".")
         if ext and ext not in FigureCanvasBase.get_supported_filetypes():
             raise InputError(f"--plot {args.plot}: unknown figure format '.{ext}' (png, pdf, svg, ...)")
-    models = load_models(args.models)
+    preset = load_preset(args.models).with_prior(weight_var=args.weight_var, u=args.u, v=args.v)
+    models = preset.models
     trajs = load_trajectories(args.data)
     d = trajs[0]["observation"].shape[1]
     for m in models:
         bad = [c for c in m.abstraction.columns if c >= d]
         if bad:
             raise InputError(f"model '{m.name}': unknown column {bad[0]} (the observation has {d} columns)")
-    detector = ChangepointDetector(
-        models, expected_length=args.expected_length, num_kept=args.num_kept, max_particles=args.max_particles,
-        gamma=args.gamma, prior=EvidencePrior(args.weight_var, args.u, args.v),
-    )
+    detector = preset.detector(expected_length=args.expected_length, num_kept=args.num_kept,
+                               max_particles=args.max_particles, gamma=args.gamma)
     gen = torch.Generator().manual_seed(args.seed)
     chains = []
     for traj in trajs:
@@ -272,7 +225,7 @@ def _segment(args: argparse.Namespace) -> int:
 
         traj, chain = trajs[0], chains[0]
         y = traj.get("target") if "reward" not in traj else torch.cat(
-            [discounted_returns(traj["reward"][s.start : s.end + 1], args.gamma) for s in chain])
+            [discounted_returns(traj["reward"][s.start : s.end + 1], detector.gamma) for s in chain])
         plot_segmentation(y, chain, path=args.plot, ylabel="target" if "reward" not in traj else "return to segment end",
                           title=f"{Path(args.data).name}: {len(chain)} segments")
     for k, c in enumerate(chains):
@@ -316,16 +269,18 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("segment", help="segment trajectories into skill chains (online MAP changepoints)")
     s.add_argument("data", help=".npz file or saved-TensorDict directory")
     s.add_argument("--models", required=True,
-                   help="YAML file of models (abstraction + basis), or a shipped set's name: pinball, ubot")
+                   help="a preset: YAML file of models (and optionally detector settings and prior), or a "
+                        "shipped preset's name: pinball, ubot")
     s.add_argument("--out", help="write the chain(s) as JSON here (default: standard output)")
     s.add_argument("--plot", help="write a figure of the (first) trajectory's segmentation (PNG)")
-    s.add_argument("--expected-length", type=float, default=100.0, help="k, mean skill length in steps")
-    s.add_argument("--num-kept", "-M", type=int, default=30, help="M, particles kept by resampling")
-    s.add_argument("--max-particles", "-N", type=int, default=50, help="N, count that triggers resampling")
-    s.add_argument("--gamma", type=float, default=1.0, help="discount of the return target")
-    s.add_argument("--weight-var", type=float, default=1e4, help="prior weight variance s2 (paper's 1/delta)")
-    s.add_argument("--u", type=float, default=1.0, help="noise prior InvGamma(v/2, u/2): u")
-    s.add_argument("--v", type=float, default=1.0, help="noise prior InvGamma(v/2, u/2): v")
+    # the detector settings and the prior default to the preset's (else the library's, shown)
+    s.add_argument("--expected-length", type=float, help="k, mean skill length in steps (100)")
+    s.add_argument("--num-kept", "-M", type=int, help="M, particles kept by resampling (30)")
+    s.add_argument("--max-particles", "-N", type=int, help="N, count that triggers resampling (50)")
+    s.add_argument("--gamma", type=float, help="discount of the return target (1)")
+    s.add_argument("--weight-var", type=float, help="prior weight variance s2, the paper's delta read as a ridge (1e4)")
+    s.add_argument("--u", type=float, help="noise prior InvGamma(v/2, u/2): u (1)")
+    s.add_argument("--v", type=float, help="noise prior InvGamma(v/2, u/2): v (1)")
     s.add_argument("--seed", type=int, default=0, help="seed of the resampling draws")
     s.set_defaults(func=_segment)
     p = sub.add_parser("pinball", help="the paper's PinBall pipeline: demonstrations, skill tree, Figure 3, learning")

@@ -49,6 +49,7 @@ time reproduces :func:`cst_torchrl.skills.tree.segment_aligned`.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Literal, Sequence
 
 import torch
@@ -60,6 +61,7 @@ from torchrl.envs.transforms import Transform
 
 from cst_torchrl.basis import Abstraction
 from cst_torchrl.changepoint import AlignmentBias, ChangepointDetector
+from cst_torchrl.presets import load_preset
 from cst_torchrl.skills.chain import SkillChain
 from cst_torchrl.skills.tree import SkillTree
 
@@ -77,8 +79,10 @@ class CSTTransform(Transform):
     label every step with its skill (see the module docstring for the write path and its rules).
 
     Args:
-        detector: the :class:`ChangepointDetector`; it must carry ``merge_order`` (the learner's
-            basis order used to merge chains), or ``merge_order`` is given here.
+        detector: the :class:`ChangepointDetector`, or a preset (a shipped name such as
+            ``"pinball"`` or a YAML path, :mod:`cst_torchrl.presets`) to build it from; it must
+            carry ``merge_order`` (the learner's basis order used to merge chains), or
+            ``merge_order`` is given here.
         observation_key: the observation per step (``[..., T, D]``).
         reward_key: the reward per step (``[..., T]`` or ``[..., T, 1]``); the regression target is
             the detector's discounted return.
@@ -98,7 +102,7 @@ class CSTTransform(Transform):
 
     def __init__(
         self,
-        detector: ChangepointDetector,
+        detector: ChangepointDetector | str | Path,
         *,
         observation_key: NestedKey = "observation",
         reward_key: NestedKey = ("next", "reward"),
@@ -117,8 +121,10 @@ class CSTTransform(Transform):
         alignment_abstraction: Abstraction | None = None,
         incomplete: Literal["raise", "segment", "skip"] = "raise",
     ) -> None:
+        if isinstance(detector, (str, Path)):
+            detector = load_preset(detector).detector()
         if not isinstance(detector, ChangepointDetector):
-            raise TypeError(f"CSTTransform needs a ChangepointDetector, got {type(detector).__name__}")
+            raise TypeError(f"CSTTransform needs a ChangepointDetector or a preset, got {type(detector).__name__}")
         if merge_order is not None and detector.merge_order not in (None, merge_order):
             raise ValueError(f"merge_order={merge_order} but the detector's is {detector.merge_order}")
         if merge_order is not None and detector.merge_order is None:

@@ -23,12 +23,7 @@ import torch
 from cst_torchrl.basis import Abstraction, Model, PolynomialBasis
 from cst_torchrl.changepoint import ChangepointDetector
 from cst_torchrl.plotting import plot_segmentation
-from cst_torchrl.regression import EvidencePrior
-
-# PinBall's return target spans -10^3..10^4 (the goal pays 10^4): a weight prior broad enough for
-# that constant (s2 = 1e8) and a noise floor u = 100 (returns move by 1-5 a step). Guessed, see README.
-PINBALL_PRIOR = EvidencePrior(weight_var=1e8, u=100.0, v=1.0)
-UBOT_PRIOR = EvidencePrior(weight_var=1e4, u=100.0, v=1.0)
+from cst_torchrl.presets import load_preset
 
 
 def chain_line(chain) -> str:
@@ -51,14 +46,13 @@ def figure2(out: Path) -> dict:
 
 
 def pinball(out: Path, seed: int) -> list[dict]:
-    from envs.pinball import PINBALL_ABSTRACTIONS, demonstrate
+    from envs.pinball import demonstrate
     from envs.pinball.render import render_frame
 
     t0 = time.perf_counter()
     demos = demonstrate("pinball_hard_multi", n_per_start=1, seed=seed, dtype=torch.float64)
     print(f"PinBall: {len(demos)} demonstrations planned in {time.perf_counter() - t0:.0f} s")
-    model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), 1)
-    det = ChangepointDetector([model], expected_length=100, num_kept=30, max_particles=50, prior=PINBALL_PRIOR)
+    det = load_preset("pinball").detector()  # configs/models/pinball.yaml: models, k, M, N and prior
     chains, frames = [], []
     for k, td in enumerate(demos.trajectories):
         obs, r = td["observation"], td["next", "reward"].squeeze(-1)
@@ -73,12 +67,11 @@ def pinball(out: Path, seed: int) -> list[dict]:
 
 
 def ubot(out: Path, seed: int, n: int) -> list[dict]:
-    from envs.ubot import ABSTRACTIONS, SKILLS, generate_demonstrations
+    from envs.ubot import SKILLS, generate_demonstrations
     from envs.ubot.render import render, save_png
 
     demos = generate_demonstrations(n, seed=seed)
-    models = [Model.fourier(Abstraction.from_dict(a), 1) for a in ABSTRACTIONS]
-    det = ChangepointDetector(models, expected_length=50, num_kept=60, max_particles=120, prior=UBOT_PRIOR)
+    det = load_preset("ubot").detector()  # configs/models/ubot.yaml: the six abstractions, k, M, N and prior
     out_chains = []
     print(f"uBot: {n} demonstrations, six abstractions (true chain: " +
           ", ".join(f"{s}" for s in SKILLS) + ")")

@@ -18,20 +18,11 @@ from pathlib import Path
 
 import torch
 
-from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl.changepoint import ChangepointDetector
-from cst_torchrl.regression import EvidencePrior
+from cst_torchrl.presets import load_preset
 from cst_torchrl.skills.tree import SkillTree, segment_aligned
 
-# see examples/demo.py for the reading of the paper's parameters
-PRIOR = EvidencePrior(weight_var=1e8, u=100.0, v=1.0)
 BIAS_VARIANCE = 0.5**2
-
-
-def pinball_detector(abstraction: Abstraction) -> ChangepointDetector:
-    """The paper's PinBall segmentation: k = 100, M = 30, N = 50, order-1 Fourier; merge with order 3."""
-    return ChangepointDetector([Model.fourier(abstraction, 1)], expected_length=100, num_kept=30,
-                               max_particles=50, prior=PRIOR, merge_order=3)
 
 
 def merge_pair(det: ChangepointDetector, obs: list, rew: list, aligned: bool, seed: int) -> tuple[SkillTree, list]:
@@ -40,11 +31,11 @@ def merge_pair(det: ChangepointDetector, obs: list, rew: list, aligned: bool, se
         chains = segment_aligned(det, obs, rew, variance=BIAS_VARIANCE, generator=gen)
     else:
         chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
-    return SkillTree.from_chains(chains, obs, det.models, merge_order=3, prior=PRIOR), chains
+    return SkillTree.from_chains(chains, obs, det.models, merge_order=3, prior=det.prior), chains
 
 
 def main() -> None:
-    from envs.pinball import PINBALL_ABSTRACTIONS, demonstrate
+    from envs.pinball import demonstrate
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=5)
@@ -53,7 +44,7 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    det = pinball_detector(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]))
+    det = load_preset("pinball").detector(merge_order=3)  # the PinBall preset; merge with the learner's order 3
     rows, merged = [], {True: 0, False: 0}
     for p in range(args.pairs):
         t0 = time.perf_counter()

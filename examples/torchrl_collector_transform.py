@@ -23,11 +23,8 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs.utils import RandomPolicy
 
-from cst_torchrl.basis import Abstraction, Model
-from cst_torchrl.changepoint import ChangepointDetector
-from cst_torchrl.regression import EvidencePrior
 from cst_torchrl.transform import CSTTransform
-from envs.pinball import PINBALL_ABSTRACTIONS, PinBallEnv, demonstrate
+from envs.pinball import PinBallEnv, demonstrate
 
 
 def main(argv=None) -> None:
@@ -41,11 +38,8 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     torch.manual_seed(args.seed)
 
-    model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), 1)
-    detector = ChangepointDetector([model], expected_length=100, num_kept=30, max_particles=50,
-                                   prior=EvidencePrior(weight_var=1e8, u=100.0, v=1.0), merge_order=3)
     transform = CSTTransform(
-        detector, generator=torch.Generator().manual_seed(args.seed),
+        "pinball", merge_order=3, generator=torch.Generator().manual_seed(args.seed),
         done_key=("next", "done") if args.merge_truncated else ("next", "terminated"),
         incomplete="raise" if args.merge_truncated else "skip",
     )

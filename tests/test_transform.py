@@ -10,6 +10,7 @@ from torchrl.envs.utils import RandomPolicy
 
 from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl.changepoint import AlignmentBias, ChangepointDetector
+from cst_torchrl.presets import load_preset
 from cst_torchrl.regression import EvidencePrior
 from cst_torchrl.skills.tree import SkillTree
 from cst_torchrl.transform import CSTTransform
@@ -25,9 +26,7 @@ def detector(**kw):
 
 
 def pinball_detector():
-    model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), 1)
-    return ChangepointDetector([model], expected_length=100, num_kept=30, max_particles=50,
-                               prior=EvidencePrior(weight_var=1e8, u=100.0, v=1.0), merge_order=3)
+    return load_preset("pinball").detector(merge_order=3)
 
 
 def trajectory(seed, T):

@@ -1,4 +1,11 @@
-# uBot: the six sensorimotor abstractions (envs.ubot.ABSTRACTIONS), order-1 Fourier each.
+# uBot preset (cst_torchrl.presets): the six sensorimotor abstractions (envs.ubot.ABSTRACTIONS),
+# order-1 Fourier each, with the paper's detector settings (appendix B: k = 50, M = 60, N = 120).
+detector:
+  expected_length: 50
+  num_kept: 60
+  max_particles: 120
+  gamma: 1.0
+prior: {weight_var: 10000.0, u: 100.0, v: 1.0}
 models:
 - name: torso-purple
   columns:

@@ -16,9 +16,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig
 
-from cst_torchrl.basis import Abstraction, Model
-from cst_torchrl.changepoint import ChangepointDetector
-from cst_torchrl.regression import EvidencePrior
+from cst_torchrl.presets import load_preset
 from cst_torchrl.skills.tree import SkillTree, segment_aligned
 
 __all__ = ["run", "demonstrations", "build_tree", "figure3"]
@@ -38,14 +36,12 @@ def demonstrations(cfg: DictConfig):
 
 
 def build_tree(cfg: DictConfig, trajectories) -> SkillTree:
-    """Segment (aligned in order) and merge the demonstrations' chains into a tree."""
-    from envs.pinball import PINBALL_ABSTRACTIONS
-
+    """Segment (aligned in order) and merge the demonstrations' chains into a tree, with the
+    detector of ``segment.preset`` (its null keys: the preset's values)."""
     s = cfg.segment
-    prior = EvidencePrior(s.weight_var, s.u, s.v)
-    model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), s.order)
-    det = ChangepointDetector([model], expected_length=s.expected_length, num_kept=s.num_kept,
-                              max_particles=s.max_particles, gamma=s.gamma, prior=prior, merge_order=s.merge_order)
+    det = load_preset(s.preset).with_prior(weight_var=s.weight_var, u=s.u, v=s.v).detector(
+        expected_length=s.expected_length, num_kept=s.num_kept, max_particles=s.max_particles, gamma=s.gamma,
+        merge_order=s.merge_order)
     obs = [td["observation"].double() for td in trajectories]
     rew = [td["next", "reward"].squeeze(-1).double() for td in trajectories]
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -53,7 +49,7 @@ def build_tree(cfg: DictConfig, trajectories) -> SkillTree:
         chains = segment_aligned(det, obs, rew, variance=s.alignment_variance, generator=gen)
     else:
         chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
-    return SkillTree.from_chains(chains, obs, det.models, merge_order=s.merge_order, prior=prior, overlap=s.overlap)
+    return SkillTree.from_chains(chains, obs, det.models, merge_order=s.merge_order, prior=det.prior, overlap=s.overlap)
 
 
 def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:
