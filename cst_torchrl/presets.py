@@ -8,6 +8,7 @@ A preset is a YAML file (``configs/models/<domain>.yaml`` ships one per domain, 
       num_kept: 30          # M
       max_particles: 50     # N
       gamma: 1.0            # discount of the return target
+      exact_below: 1000     # the exact MAP (DP) for trajectories shorter than this
     prior: {weight_var: 1.0e8, u: 100.0, v: 1.0}   # optional: the evidence prior (EvidencePrior)
     models:
       - name: full            # label in the output
@@ -37,7 +38,7 @@ from cst_torchrl.regression import EvidencePrior
 
 __all__ = ["Preset", "PresetError", "load_preset", "shipped_presets"]
 
-_DETECTOR_KEYS = {"expected_length", "num_kept", "max_particles", "gamma"}
+_DETECTOR_KEYS = {"expected_length", "num_kept", "max_particles", "gamma", "exact_below"}
 _MODEL_KEYS = {"name", "columns", "low", "high", "basis", "order", "prior", "motor"}
 
 
@@ -97,7 +98,8 @@ def load_preset(source: str | Path) -> Preset:
     prior = _mapping(spec, "prior", {"weight_var", "u", "v"}, path)
     try:
         prior = EvidencePrior(**{k: float(v) for k, v in prior.items()})
-        detector = {k: (int(v) if k in ("num_kept", "max_particles") else float(v)) for k, v in detector.items()}
+        detector = {k: (int(v) if k in ("num_kept", "max_particles", "exact_below") else float(v))
+                    for k, v in detector.items()}
     except (TypeError, ValueError) as e:
         raise PresetError(f"{path}: {e}") from None
     models = tuple(_model(m, f"{path}: model {k + 1}") for k, m in enumerate(spec["models"]))

@@ -86,6 +86,85 @@ def test_online_without_resampling_is_the_exact_map(seed, lengths, gamma):
     assert chain.log_prob == pytest.approx(log_prob, abs=1e-6)
 
 
+def _brute_force_map(models, x, y, gamma, k, prior, motor=None, log_bias=None):
+    """The best segmentation over every partition of ``0..T-1`` and every model per segment."""
+    import itertools
+
+    from cst_torchrl.regression import SufficientStats
+
+    T, p, logpi = x.shape[0], 1.0 / k, math.log(1.0 / len(models))
+    best = (-math.inf, None)
+    for cuts in itertools.product([False, True], repeat=T - 1):
+        starts = [0] + [i + 1 for i, c in enumerate(cuts) if c]
+        bounds = list(zip(starts, starts[1:] + [T]))
+        if motor is not None and any(len(set(motor[a:b].tolist())) > 1 for a, b in bounds):
+            continue
+        for qs in itertools.product(range(len(models)), repeat=len(bounds)):
+            if motor is not None and any(models[q].abstraction.motor not in (None, int(motor[a])) for q, (a, _) in zip(qs, bounds)):
+                continue
+            total = 0.0
+            for n_seg, (q, (a, b)) in enumerate(zip(qs, bounds)):
+                phi = models[q].features(x[a:b])
+                stats = SufficientStats.from_rewards(phi, y[a:b], gamma)
+                last = n_seg == len(bounds) - 1
+                total += float(stats.log_evidence(prior)) + logpi + (b - a - 1) * math.log1p(-p) + (0 if last else math.log(p))
+                if a > 0 and log_bias is not None:
+                    total += float(log_bias[a - 1])
+            if total > best[0]:
+                best = (total, list(zip(starts, qs)))
+    return best
+
+
+@pytest.mark.parametrize("gamma", [0.0, 1.0, 0.9])
+@pytest.mark.parametrize("constrained", [False, True])
+def test_exact_map_equals_brute_force(gamma, constrained):
+    """The DP (prefix-sum statistics, motor constraint, alignment bias) against every segmentation."""
+    g = torch.Generator().manual_seed(int(gamma * 10) + constrained)
+    T = 8
+    x, y = torch.rand(T, 2, generator=g), torch.randn(T, generator=g) * 2
+    motor = torch.tensor([0, 0, 0, 1, 1, 0, 0, 0]) if constrained else None
+    models = [Model(Abstraction(f"x{i}", (i,), (0.0,), (1.0,), motor=i if constrained else None), PolynomialBasis(1, 1))
+              for i in range(2)] + ([Model(Abstraction("both", (0, 1), (0.0, 0.0), (1.0, 1.0)), PolynomialBasis(2, 1))]
+                                    if constrained else [])
+    log_bias = torch.randn(T, generator=g) if constrained else None
+    prior = EvidencePrior(1e2, 0.5, 1.0)
+    path, log_prob = exact_map_segmentation(models, x, y, gamma=gamma, expected_length=4, prior=prior,
+                                            motor=motor, log_bias=log_bias)
+    brute, brute_path = _brute_force_map(models, x, y, gamma, 4, prior, motor, log_bias)
+    assert log_prob == pytest.approx(brute, abs=1e-9) and path == brute_path
+
+
+def test_online_with_motor_and_alignment_without_resampling_is_the_exact_map():
+    x, y, col = per_column(4, n=(12, 10, 14))
+    models = [Model(Abstraction(f"x{i}", (i,), (0.0,), (1.0,), motor=i), PolynomialBasis(1, 1)) for i in range(2)]
+    models.append(Model(Abstraction("both", (0, 1), (0.0, 0.0), (1.0, 1.0)), PolynomialBasis(2, 1)))
+    bias = AlignmentBias(torch.tensor([[0.3, 0.6], [0.8, 0.2]]), 0.05, Abstraction("xy", (0, 1), (0.0, 0.0), (1.0, 1.0)))
+    T = x.shape[0]
+    det = ChangepointDetector(models, expected_length=12, num_kept=3 * T + 1, max_particles=3 * T + 3, gamma=0.9,
+                              prior=EvidencePrior(1e2, 0.1, 1.0))
+    chain = det.segment(x, y, motor=col, alignment=bias, generator=torch.Generator().manual_seed(0))
+    path, log_prob = exact_map_segmentation(models, x, y, gamma=0.9, expected_length=12, prior=det.prior, motor=col,
+                                            log_bias=bias.log_pdf(x))
+    assert starts_models(chain) == path and chain.log_prob == pytest.approx(log_prob, abs=1e-6)
+
+
+def test_exact_below_gives_short_rows_the_dp_and_leaves_long_rows_alone():
+    (x1, y1), (x2, y2) = figure2(0, n=(15, 15, 15), noise=0.3), figure2(1, n=(60, 60, 60), noise=0.3)
+    X = torch.stack([torch.nn.functional.pad(x1, (0, 0, 0, 135), value=0.5), x2])
+    Y = torch.stack([torch.nn.functional.pad(y1, (0, 135)), y2])
+    kw = dict(expected_length=30, num_kept=2, max_particles=4)
+    mixed = ChangepointDetector([LINEAR, QUADRATIC], exact_below=100, **kw).segment(
+        X, target=Y, lengths=torch.tensor([45, 180]), generator=torch.Generator().manual_seed(2))
+    online = ChangepointDetector([LINEAR, QUADRATIC], **kw).segment(
+        X, target=Y, lengths=torch.tensor([45, 180]), generator=torch.Generator().manual_seed(2))
+    path, log_prob = exact_map_segmentation([LINEAR, QUADRATIC], x1, y1, gamma=0.0, expected_length=30)
+    assert starts_models(mixed[0]) == path and mixed[0].log_prob == pytest.approx(log_prob, abs=1e-9)
+    assert starts_models(mixed[1]) == starts_models(online[1]) and mixed[1].log_prob == online[1].log_prob
+    assert [s.log_evidence for s in mixed[0]] == pytest.approx([s.log_evidence for s in
+                                                                 ChangepointDetector([LINEAR, QUADRATIC], exact_below=100, **kw)
+                                                                 .segment(x1, target=y1, generator=torch.Generator())])
+
+
 def test_segment_scores_add_up_to_the_chain_log_prob():
     x, y = figure2(0)
     det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40)

@@ -5,6 +5,7 @@ detector:
   num_kept: 60
   max_particles: 120
   gamma: 1.0
+  exact_below: 1000      # the exact MAP (DP) below 1,000 steps: demonstrations; the paper's M, N miss it (benchmarks/bench_map.py)
 prior: {weight_var: 10000.0, u: 100.0, v: 1.0}
 models:
 - name: torso-purple

@@ -23,6 +23,7 @@ from torch import Tensor
 from cst_torchrl.basis import FourierBasis, Model
 from cst_torchrl.changepoint.alignment import AlignmentBias
 from cst_torchrl.changepoint.blocks import BlockRecursion
+from cst_torchrl.changepoint.oracle import exact_map_segmentation
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.skills.chain import Segment, SkillChain
 
@@ -74,6 +75,10 @@ class ChangepointDetector:
             depend on it).
         max_block: longest block of steps advanced at once (see ``blocks.py``); memory grows with
             its square, speed with it up to ``N - M``.
+        exact_below: trajectories shorter than this many steps get the exact MAP segmentation
+            (the DP of :func:`exact_map_segmentation`, ``O(T^2)``) instead of the particle filter's;
+            ``0`` (the default): the particle filter for all, as the paper. The presets set it for
+            demonstrations, where the paper's particle counts miss the MAP (``docs/deviations.md``).
     """
 
     models: Sequence[Model]
@@ -86,6 +91,7 @@ class ChangepointDetector:
     dtype: torch.dtype = torch.float64
     batch_chunk: int = 64
     max_block: int = 24
+    exact_below: int = 0
 
     def __post_init__(self) -> None:
         self.models = list(self.models)
@@ -153,13 +159,20 @@ class ChangepointDetector:
         log_bias = self._log_bias(obs, alignment)
         valid = torch.arange(T, device=obs.device) < lengths[:, None]
         obs, y = obs * valid[..., None], y * valid  # padding is never read, but keep it finite
-        # trajectories longest first: the active ones are always a prefix of the batch
-        order = torch.argsort(lengths.cpu(), descending=True, stable=True).to(obs.device)
         allowed, switch = self._motor_masks(motor, B, T, obs.device)
         # one seed per trajectory: its resampling draws do not depend on the rest of the batch
         seeds = torch.randint(0, 2**62, (B,), generator=generator).to(obs.device)
         chains = [None] * B
-        for lo in range(0, B, self.batch_chunk):  # chunks of rows keep the working set in cache
+        for b in torch.nonzero(lengths < self.exact_below).flatten().tolist():
+            n = int(lengths[b])
+            path, log_prob = exact_map_segmentation(
+                self.models, obs[b, :n], y[b, :n], gamma=gamma, expected_length=self.expected_length, prior=self.prior,
+                motor=None if motor is None else motor[b, :n], log_bias=None if log_bias is None else log_bias[b, :n])
+            chains[b] = self._chain(obs[b, :n], y[b, :n], path, log_prob, gamma)
+        # the particle filter for the rest, longest first: the active ones are always a prefix of the batch
+        order = torch.argsort(lengths.cpu(), descending=True, stable=True).to(obs.device)
+        order = order[lengths[order] >= self.exact_below]
+        for lo in range(0, order.numel(), self.batch_chunk):  # chunks of rows keep the working set in cache
             rows = order[lo : lo + self.batch_chunk]
             Tc = int(lengths[rows[0]])
             rec = BlockRecursion(

@@ -1,8 +1,16 @@
-"""Exact offline MAP segmentation by dynamic programming: the test oracle, and a choice for short data.
+"""Exact offline MAP segmentation by dynamic programming: the test oracle, and the detector's exact mode.
 
 With a geometric length prior the MAP segmentation is an optimal partition (docs/algorithm.md, "Exact oracle"):
-``MAP_t = max_{j < t, q} MAP_j + log g(t - j) + log pi(q) + log P(j, t, q)``, the last segment scored
-with ``log(1 - G(l - 1))`` instead of ``log g(l)``. ``O(T^2 |Q|)`` evidences, each a Cholesky.
+``MAP_t = max_{j < t, q} MAP_j + b_j + log g(t - j) + log pi(q) + log P(j, t, q)``, the last segment
+scored with ``log(1 - G(l - 1))`` instead of ``log g(l)``, and ``b_j`` the alignment bias at the
+changepoint state ``x_{j-1}`` (``b_0 = 0``). With a motor abstraction per step, a segment may not
+span a switch and takes only the models of its motor abstraction, as the online detector does.
+
+Every segment's statistics come from prefix sums, so the evidence of all ``T (T + 1) / 2``
+segments is one batched Cholesky per model and chunk of ends. The return target of segment
+``[j, t)`` at step ``i`` is ``R_t(i) = S_i - gamma^(t - i) S_t`` with ``S`` the discounted return to
+the trajectory's end, so ``b = sum_i R_t(i) phi_i`` and ``sum_i R_t(i)^2`` are differences of
+(discounted) prefix sums.
 """
 
 from __future__ import annotations
@@ -18,54 +26,118 @@ from cst_torchrl.regression import EvidencePrior, SufficientStats, discounted_re
 __all__ = ["exact_map_segmentation", "segment_log_evidence_table"]
 
 
+def _prefix(x: Tensor) -> Tensor:
+    """``[T, ...] -> [T + 1, ...]``: sums over ``i < t``."""
+    return torch.cat([x.new_zeros((1, *x.shape[1:])), x.cumsum(0)])
+
+
+def _discounted_prefix(x: Tensor, gamma: float) -> Tensor:
+    """``D[t] = sum_{i < t} gamma^(t - i) x_i``, ``[T, ...] -> [T + 1, ...]`` (no powers formed)."""
+    out = [x.new_zeros(x.shape[1:])]
+    for i in range(x.shape[0]):
+        out.append(gamma * (out[-1] + x[i]))
+    return torch.stack(out)
+
+
 def segment_log_evidence_table(
-    models: list[Model], observation: Tensor, y: Tensor, gamma: float, prior: EvidencePrior
+    models: list[Model], observation: Tensor, y: Tensor, gamma: float, prior: EvidencePrior,
+    motor: Tensor | None = None, chunk: int = 32768,
 ) -> Tensor:
-    """``E[j, t, q] = log P(j, t, q)`` for data ``j..t-1``, ``[T+1, T+1, Q]`` (``-inf`` where ``t <= j``).
+    """``E[j, t, q] = log P(j, t, q)`` for data ``j..t-1``, ``[T+1, T+1, Q]`` (``-inf`` where ``t <= j``,
+    or where ``motor [T]`` switches inside ``j..t-1`` or differs from model ``q``'s).
 
     ``y`` are rewards (return target with discount ``gamma``; ``gamma = 0`` is a direct target).
+    ``chunk`` bounds the segments factorised at once.
     """
-    T = observation.shape[0]
-    E = torch.full((T + 1, T + 1, len(models)), -math.inf, dtype=observation.dtype)
+    T, dt, dev = observation.shape[0], observation.dtype, observation.device
+    S = torch.cat([discounted_returns(y, gamma), y.new_zeros(1)])  # [T + 1], S_T = 0
+    jj, tt = torch.triu_indices(T + 1, T + 1, offset=1, device=dev)  # every segment [j, t)
+    n = tt - jj
+    decay = torch.as_tensor(gamma, dtype=dt, device=dev) ** n  # gamma^(t - j)
+    PS2 = _prefix(S[:T] ** 2)
+    if gamma == 1.0:
+        DS, D1 = _prefix(S[:T]), torch.arange(T + 1, dtype=dt, device=dev)
+        c_cross, c_sq = DS[tt] - DS[jj], (D1[tt] - D1[jj])
+    else:
+        DS = _discounted_prefix(S[:T], gamma)
+        D1 = _discounted_prefix(torch.ones(T, dtype=dt, device=dev), gamma * gamma)
+        c_cross, c_sq = DS[tt] - decay * DS[jj], D1[tt] - decay * decay * D1[jj]
+    c = PS2[tt] - PS2[jj] - 2 * S[tt] * c_cross + S[tt] ** 2 * c_sq
+    E = torch.full((T + 1, T + 1, len(models)), -math.inf, dtype=dt, device=dev)
+    run_start = _run_starts(motor, T)
     for q, model in enumerate(models):
+        ok = torch.ones_like(jj, dtype=torch.bool)
+        if motor is not None:
+            ok = run_start[tt - 1] <= jj
+            if model.abstraction.motor is not None:
+                ok &= motor[jj] == model.abstraction.motor
         phi = model.features(observation)
-        for j in range(T):
-            # every segment starting at j: returns to each end t, statistics by prefix sums over t
-            # R[t - j - 1, i - j] = return at step i of the segment j..t-1 (zero past t - 1)
-            R = torch.stack([torch.cat([discounted_returns(y[j:t], gamma), y.new_zeros(T - t)])
-                             for t in range(j + 1, T + 1)])
-            p = phi[j:]
-            A = torch.cumsum(p.unsqueeze(-1) * p.unsqueeze(-2), 0)
-            stats = SufficientStats(A, R @ p, (R * R).sum(-1), torch.arange(1, T - j + 1))
-            E[j, j + 1 :, q] = stats.log_evidence(prior)
+        PA = _prefix(phi.unsqueeze(-1) * phi.unsqueeze(-2))
+        Pb = _prefix(S[:T, None] * phi)
+        Dphi = _prefix(phi) if gamma == 1.0 else _discounted_prefix(phi, gamma)
+        idx = torch.nonzero(ok).squeeze(-1)
+        for lo in range(0, idx.numel(), chunk):
+            k = idx[lo : lo + chunk]
+            j, t = jj[k], tt[k]
+            d = decay[k, None] if gamma != 1.0 else 1.0
+            b = Pb[t] - Pb[j] - S[t, None] * (Dphi[t] - d * Dphi[j])
+            stats = SufficientStats(PA[t] - PA[j], b, c[k], n[k])
+            E[j, t, q] = stats.log_evidence(prior)
     return E
+
+
+def _run_starts(motor: Tensor | None, T: int) -> Tensor | None:
+    """``[T]``: the first index of the motor run each step belongs to."""
+    if motor is None:
+        return None
+    if motor.shape != (T,):
+        raise ValueError(f"motor must be [T] = [{T}], got {tuple(motor.shape)}")
+    new = torch.ones(T, dtype=torch.bool, device=motor.device)
+    new[1:] = motor[1:] != motor[:-1]
+    return torch.cummax(torch.where(new, torch.arange(T, device=motor.device), 0), 0).values
 
 
 def exact_map_segmentation(
     models: list[Model], observation: Tensor, y: Tensor, *, gamma: float = 1.0,
     expected_length: float = 100.0, prior: EvidencePrior = EvidencePrior(),
+    motor: Tensor | None = None, log_bias: Tensor | None = None,
 ) -> tuple[list[tuple[int, int]], float]:
     """The MAP segmentation of one trajectory: ``[(start, model), ...]`` and its log-probability.
 
     Args:
         observation: ``[T, D]``; y: ``[T]`` rewards (or a direct target with ``gamma = 0``).
+        motor: ``[T]`` integer motor abstraction per step (see ``ChangepointDetector.segment``).
+        log_bias: ``[T]`` alignment log-pdf at each data index (``AlignmentBias.log_pdf``): a
+            segment starting at ``j > 0`` adds ``log_bias[j - 1]``, the pdf at the changepoint state.
     """
-    T = observation.shape[0]
+    T, dev = observation.shape[0], observation.device
     obs, y = observation.double(), y.double()
-    E = segment_log_evidence_table(models, obs, y, gamma, prior)
-    pri = torch.tensor([m.prior for m in models], dtype=torch.float64)
+    motor = None if motor is None else torch.as_tensor(motor, device=dev).long()
+    if motor is not None:
+        fits = torch.zeros(T, dtype=torch.bool, device=dev)
+        for m in models:
+            fits |= motor == m.abstraction.motor if m.abstraction.motor is not None else True
+        if not fits.all():
+            t = int(torch.nonzero(~fits)[0])
+            raise ValueError(f"no model fits motor abstraction {int(motor[t])} (step {t})")
+    E = segment_log_evidence_table(models, obs, y, gamma, prior, motor)
+    f64 = dict(dtype=torch.float64, device=dev)
+    pri = torch.tensor([m.prior for m in models], **f64)
     logpi = torch.log(pri / pri.sum())
     p = 1.0 / expected_length
-    l = torch.arange(T + 1, dtype=torch.float64)
+    l = torch.arange(T + 1, **f64)
     log_g = (l - 1) * math.log1p(-p) + math.log(p)  # log g(l)
     log_surv = (l - 1) * math.log1p(-p)  # log(1 - G(l - 1))
-    best = torch.full((T + 1,), -math.inf, dtype=torch.float64)
+    bias = torch.zeros(T + 1, **f64)
+    if log_bias is not None:
+        bias[1:] = torch.as_tensor(log_bias, **f64)
+    best = torch.full((T + 1,), -math.inf, **f64)
     best[0] = 0.0
     arg: list[tuple[int, int]] = [(0, 0)] * (T + 1)
     for t in range(1, T + 1):
-        lengths = t - torch.arange(t)
+        lengths = t - torch.arange(t, device=dev)
         prior_len = log_surv[lengths] if t == T else log_g[lengths]
-        scores = best[:t, None] + prior_len[:, None] + logpi[None] + E[:t, t]  # [t, Q]
+        scores = (best[:t] + bias[:t] + prior_len)[:, None] + logpi[None] + E[:t, t]  # [t, Q]
         flat = int(torch.argmax(scores))
         best[t] = scores.flatten()[flat]
         arg[t] = divmod(flat, len(models))
