@@ -24,8 +24,8 @@ from pathlib import Path
 import torch
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from reference_detector import reference_segment  # noqa: E402
+sys.path.insert(0, str(HERE.parent / "tests"))
+from reference_detector import reference_segment  # noqa: E402  (the plain per-particle reference, a test helper)
 
 from cst_torchrl.basis import Abstraction, Model  # noqa: E402
 from cst_torchrl.changepoint import ChangepointDetector  # noqa: E402

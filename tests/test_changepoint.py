@@ -12,6 +12,7 @@ from cst_torchrl.changepoint import (
     AlignmentBias, ChangepointDetector, exact_map_segmentation, sor_threshold, stratified_optimal_resample,
 )
 from cst_torchrl.regression import EvidencePrior
+from reference_detector import reference_segment
 
 
 pytestmark = pytest.mark.usefixtures("float64")  # these checks are about float64 arithmetic
@@ -333,20 +334,9 @@ def test_parameter_validation():
         ChangepointDetector([])
 
 
-def _reference():
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from reference_detector import reference_segment
-
-    return reference_segment
-
-
 @pytest.mark.parametrize("gamma, motor", [(1.0, False), (0.95, False), (0.0, True)])
 def test_resampling_detector_equals_the_plain_per_particle_reference(gamma, motor):
     """With frequent resampling (M=6, N=12) the block recursion makes the reference's every draw."""
-    reference_segment = _reference()
     g = torch.Generator().manual_seed(0)
     T = 240
     x = torch.rand(T, 2, generator=g)

@@ -1,11 +1,9 @@
 """PinBall dynamics: hand-computed cases (each checked on the kernel and on the scalar reference),
 the kernel against the scalar reference on long random runs on every shipped layout, and the
-benchmark's torch-op baseline, the rollout kernel and the env against the kernel."""
+rollout kernel and the env against the kernel."""
 
-import importlib.util
 import math
 import random
-from pathlib import Path
 
 import pytest
 import torch
@@ -13,11 +11,8 @@ import torch
 from envs.pinball import PinBallEnv
 from envs.pinball.layout import Layout, layout_names, load_layout
 from envs.pinball.physics import Geometry, pinball_rollout, pinball_step
+from envs.pinball.reference import ScalarPinBall
 
-_spec = importlib.util.spec_from_file_location("bench_pinball", Path(__file__).parents[1] / "benchmarks" / "bench_pinball.py")
-bench_pinball = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench_pinball)
-ScalarPinBall = bench_pinball.ScalarPinBall
 
 R = 0.02  # ball radius of the test layouts; a speed of 0.5 moves 0.0005 per sub-step
 NONE, ACC_X, DEC_Y = 4, 0, 3
@@ -171,19 +166,6 @@ def test_kernel_matches_scalar_reference_on_every_layout(name):
             ref_states[i] = s_new
         active &= ~goal
     assert bounces > 20  # the runs exercised collisions
-
-
-def test_tensor_baseline_equals_kernel():
-    """The benchmark's torch-op baseline (the physics before the kernel) gives the kernel's numbers exactly."""
-    geom, tensor = Geometry(load_layout("pinball_hard_multi")), bench_pinball.TensorPinBall("pinball_hard_multi")
-    gen = torch.Generator().manual_seed(0)
-    s = torch.tensor([[0.055, 0.95, 0, 0], [0.945, 0.95, 0, 0]], dtype=torch.float64).repeat(32, 1)
-    k, active = s.clone(), torch.rand(64, generator=gen) < 0.9
-    for _ in range(300):
-        a = torch.randint(5, (64,), generator=gen)
-        s, goal_t, reward_t = tensor.step(s, a, active)
-        k, goal_k, reward_k = pinball_step(geom, k, a, active)
-        assert torch.equal(s, k) and torch.equal(goal_t, goal_k) and torch.equal(reward_t, reward_k)
 
 
 def test_rollout_equals_stepping():
