@@ -78,7 +78,7 @@ def load_preset(source: str | Path) -> Preset:
     import yaml
 
     path = Path(source)
-    if not path.exists() and str(source).isidentifier():
+    if not path.is_file() and str(source).isidentifier():  # a name (even where a folder of that name exists)
         shipped = shipped_presets()
         if str(source) not in shipped:
             raise PresetError(f"{source}: no such models file, nor a shipped preset ({', '.join(shipped)})")

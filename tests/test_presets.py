@@ -22,6 +22,14 @@ def test_shipped_presets_carry_their_detector_and_prior():
     assert {m.abstraction.motor for m in ubot.models} == {0, 1}
 
 
+def test_a_name_is_a_shipped_preset_even_beside_a_folder_of_that_name(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "pinball").mkdir()  # e.g. an output folder `out=pinball`
+    assert load_preset("pinball").prior == EvidencePrior(1e8, 100.0, 1.0)
+    (tmp_path / "mine.yaml").write_text("models: [{name: a, columns: [0], low: [0], high: [1]}]\n")
+    assert [m.name for m in load_preset("mine.yaml").models] == ["a"]
+
+
 def test_overrides_replace_only_what_they_name():
     preset = load_preset("pinball")
     det = preset.with_prior(u=1.0, v=None).detector(num_kept=40, max_particles=None, merge_order=3)
