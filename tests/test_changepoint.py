@@ -135,6 +135,26 @@ def test_exact_map_equals_brute_force(gamma, constrained):
     assert log_prob == pytest.approx(brute, abs=1e-9) and path == brute_path
 
 
+@pytest.mark.parametrize("weight_var, u, tol", [(1e4, 100.0, 1e-7), (1e12, 1.0, 0.05)])
+def test_exact_map_scores_are_the_direct_ones_on_a_ubot_demonstration(weight_var, u, tol):
+    """The DP's prefix-sum statistics against each MAP segment scored from its own data. At the
+    preset's prior they agree to rounding; at s2 = 1e12 hundreds of segments (the robot at rest)
+    lose positive-definiteness to the prefix sums' rounding and are summed directly instead, and
+    the score keeps to the problem's conditioning (a few hundredths of a nat)."""
+    from cst_torchrl.presets import load_preset
+    from cst_torchrl.regression import SufficientStats
+    from envs.ubot import generate_demonstrations
+
+    models, d = list(load_preset("ubot").models), generate_demonstrations(1, seed=3)[0]
+    x, y, motor = d["observation"].double(), d["next", "reward"].reshape(-1).double(), d["motor"]
+    prior = EvidencePrior(weight_var, u, 1.0)
+    path, log_prob = exact_map_segmentation(models, x, y, gamma=1.0, expected_length=50, prior=prior, motor=motor)
+    ends, p = [j for j, _ in path[1:]] + [x.shape[0]], 1 / 50
+    direct = sum(float(SufficientStats.from_rewards(models[q].features(x[a:b]), y[a:b], 1.0).log_evidence(prior))
+                 + math.log(1 / len(models)) + (b - a - 1) * math.log1p(-p) for (a, q), b in zip(path, ends))
+    assert abs(log_prob - direct - (len(path) - 1) * math.log(p)) < tol
+
+
 def test_online_with_motor_and_alignment_without_resampling_is_the_exact_map():
     x, y, col = per_column(4, n=(12, 10, 14))
     models = [Model(Abstraction(f"x{i}", (i,), (0.0,), (1.0,), motor=i), PolynomialBasis(1, 1)) for i in range(2)]
