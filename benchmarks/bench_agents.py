@@ -5,7 +5,7 @@
 Each agent: ``train(...)`` on ``pinball_hard_multi`` with ``runs`` env rows (one per run), stopped
 after ``steps`` loop steps (``stop_after_steps``); the raw physics alone at the same batch is the
 floor. Needs a skill tree: built from one planner demonstration pair (about 20 s) unless
-``--tree DIR`` holds ``skill_tree.pt`` and ``demo_actions.pt`` (as `cst-torchrl pinball` writes them).
+``--tree DIR`` holds ``skill_tree.pt`` (as `cst-torchrl pinball` writes it).
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ def main():
     a = p.parse_args()
     torch.set_num_threads(1)
     from envs.pinball import PINBALL_ABSTRACTIONS
-    from cst_torchrl.agents import FlatAgent, train
+    from cst_torchrl.agents import CSTAgent, FlatAgent, train
     from cst_torchrl.basis import Abstraction
     from cst_torchrl.skills.tree import SkillTree
     from cst_torchrl.cli import load_config
-    from cst_torchrl.experiments.learning import cst_agent, pinball_stepper, save_demo_actions
+    from cst_torchrl.experiments.learning import pinball_stepper
     from cst_torchrl.experiments.pinball import build_tree, demonstrations
 
     out = Path(a.tree)
@@ -39,13 +39,10 @@ def main():
         cfg = load_config("pinball", [])
         ds = demonstrations(cfg)
         build_tree(cfg, ds.trajectories).save(out / "skill_tree.pt")
-        save_demo_actions(ds.trajectories, out)
     stepper, _ = pinball_stepper("pinball_hard_multi")
     step_fn, starts = stepper.step_fn, stepper.starts
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
-    d = torch.load(out / "demo_actions.pt", weights_only=True)
-    cst = dict(load_config("pinball", []).train.cst)  # the experiment's CST settings
-    agents = {"flat": FlatAgent(ab), "cst": cst_agent(SkillTree.load(out / "skill_tree.pt"), d, cst)}
+    agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "skill_tree.pt"), abstraction=ab)}
     s = starts[torch.zeros(a.runs, dtype=torch.long)]
     t = time.perf_counter()
     for _ in range(a.steps):

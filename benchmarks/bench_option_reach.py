@@ -1,13 +1,12 @@
 """How often each option of a PinBall skill tree reaches its target from its demonstrated segments'
-first states, under each option initialisation (``OptionSet.from_tree(init=...)``).
+first states, under each option initialisation (``OptionConfig.init``).
 
 Every option runs alone (epsilon-greedy, epsilon 0.01) from the exact first state of each of its
 segments, ``--balls`` times, until its target holds (success) or its step cap (failure).
 
-    .venv/bin/python benchmarks/bench_option_reach.py --tree outputs/pinball/skill_tree.pt \\
-        --demos outputs/pinball/demo_actions.pt
+    .venv/bin/python benchmarks/bench_option_reach.py --tree outputs/pinball/skill_tree.pt
 
-(the two files ``make demo`` writes). Prints one line per option, segment and initialisation.
+(the tree ``make demo`` writes, with the demonstrations' actions and rewards). Prints one line per option, segment and initialisation.
 """
 
 from __future__ import annotations
@@ -17,8 +16,14 @@ import argparse
 import torch
 
 from cst_torchrl.experiments.learning import pinball_stepper
-from cst_torchrl.skills.option import OptionSet
+from cst_torchrl.skills.option import OptionConfig, OptionSet
+from cst_torchrl.skills.option_init import Imitation, LeastSquares, Replay
 from cst_torchrl.skills.tree import SkillTree
+
+
+INITS = {"replay": lambda: [Replay()], "lstsq+imitation": lambda: [LeastSquares(), Imitation()],
+         "lstsq+imitation-own-1000": lambda: [LeastSquares(), Imitation(margin=1000.0, scope="own")],
+         "none": list}
 
 
 @torch.no_grad()
@@ -41,18 +46,16 @@ def reach(opts: OptionSet, step_fn, s: torch.Tensor, option: int, generator: tor
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tree", default="outputs/pinball/skill_tree.pt")
-    p.add_argument("--demos", default="outputs/pinball/demo_actions.pt")
     p.add_argument("--layout", default="pinball_hard_multi")
     p.add_argument("--balls", type=int, default=16)
-    p.add_argument("--inits", default="replay,lstsq+imitation,none")
+    p.add_argument("--inits", default="replay,lstsq+imitation,none", help="of " + ", ".join(INITS))
     a = p.parse_args()
     torch.set_num_threads(1)
-    tree, demos = SkillTree.load(a.tree), torch.load(a.demos, weights_only=True)
+    tree = SkillTree.load(a.tree)
     step_fn = pinball_stepper(a.layout)[0].step_fn
     for init in a.inits.split(","):
         g = torch.Generator().manual_seed(0)
-        opts = OptionSet.from_tree(tree, 1, actions=demos["actions"], rewards=demos["rewards"], init=init,
-                                   generator=g, dtype=torch.float64)
+        opts = OptionSet.from_tree(tree, 1, 5, OptionConfig(init=INITS[init]()), generator=g, dtype=torch.float64)
         for o in opts.options:
             for k, st, _ in o.segments:
                 s0 = tree.observations[k][st].double().expand(a.balls, -1).clone()

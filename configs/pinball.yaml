@@ -1,4 +1,13 @@
 # The paper's PinBall pipeline (section 4): `make demo`, or `cst-torchrl pinball [key=value ...]`.
+# Every key is typed by cst_torchrl.experiments.config.PinballConfig (an unknown key or a wrong type
+# is refused); the CST agent's settings (train.cst.manager, train.cst.options) default to the
+# library's measured winners (cst_torchrl.agents.CSTConfig; README "Deviations"), e.g.
+#   train.cst.manager.replay=0 train.cst.options.update_inside_only=false
+#   'train.cst.options.init=[{_target_: cst_torchrl.skills.option_init.Replay}]'   (the paper's)
+defaults:
+  - pinball_schema
+  - _self_
+
 layout: pinball_hard_multi
 seed: 0
 out: outputs/pinball
@@ -21,20 +30,8 @@ segment:
   overlap: 0.05              # merge overlap test: closest states within this distance in [0,1]^4
 
 train:                # the default is a short run (minutes); the paper's experiment:
-  runs: 4             #   train.runs=10 train.episodes=20 train.max_actions=10000 (about 30 min here)
+  runs: 4             #   train.runs=10 train.episodes=20
   episodes: 4         # independent agents (seeds) per method, run as one batch; episodes each
   max_actions: 10000  # episode cap (the paper's; with a shorter cap few episodes of either agent end)
   flat_baseline: true
   resume: false       # continue from the checkpoints in `out`
-  cst:                # the CST agent (deviations from the paper are marked; README "Deviations")
-    option_init: lstsq+imitation  # '+'-joined steps of lstsq, imitation, replay (the paper: replay), or none
-    imitation_margin: 10000.0     # deviation: Q_o += margin * P(demonstrated action | s), a ridge fit
-    imitation_scope: children     #   over the option's segments (own), plus its children's (children),
-                                  #   or its whole subtree's (subtree)
-    update_inside_only: true      # deviation: an option learns only from steps inside its initiation set
-    terminate_outside: false      # end an execution that leaves the option's initiation set (a failure)
-    manager_replay: 100           # deviation: passes of replay of the demonstrations' option chains into
-                                  #   the manager (0: none, the paper)
-    initiation_negatives: 1.0     # uniform pseudo-negatives per positive in the initiation sets' first fit
-    demo_negatives: false         # the other nodes' demonstrated states as negatives of that fit
-    initiation_sweeps: 1000       # sweep cap of one fit call (the first fit's bulk of points)

@@ -5,10 +5,11 @@ import csv
 import pytest
 import torch
 
-from cst_torchrl.agents import CSTAgent, FlatAgent, train
+from cst_torchrl.agents import CSTAgent, CSTConfig, FlatAgent, FlatConfig, ManagerConfig, OptionConfig, train
 from cst_torchrl.basis import Abstraction, FourierBasis, Model
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.skills import Segment, SkillChain
+from cst_torchrl.skills.option_init import Imitation, LeastSquares, Replay
 from cst_torchrl.skills.tree import SkillTree
 
 FULL = Abstraction("full", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0, 1.0))
@@ -41,18 +42,24 @@ def small_tree():
         segs.append(Segment(st, en, 0, "full", 0.0, SufficientStats.from_rewards(lo.features(x), r, 1.0),
                             SufficientStats.from_rewards(hi(FULL(x)), r, 1.0)))
     tree = SkillTree.from_chains([SkillChain(segs, 60, 0.0)], [obs], [lo], merge_order=3,
-                                 prior=EvidencePrior(1e8, 100.0, 1.0))
+                                 prior=EvidencePrior(1e8, 100.0, 1.0), actions=[acts], rewards=[rews])
     return tree, acts, rews
+
+
+def small_cst(manager_order=2, option_order=2, init=(), replay=0, **options):
+    """A CST agent on :func:`small_tree` (small bases and step caps, so that short runs exercise it)."""
+    tree, acts, rews = small_tree()
+    options = dict(min_step_cap=10, max_step_cap=20) | options
+    return CSTAgent(tree, CSTConfig(ManagerConfig(order=manager_order, replay=replay),
+                                    OptionConfig(init=list(init), order=option_order, **options)), FULL)
 
 
 @pytest.mark.parametrize("kind", ["flat", "cst"])
 def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, kind):
     if kind == "flat":
-        agent = FlatAgent(FULL, order=2)
+        agent = FlatAgent(FULL, FlatConfig(order=2))
     else:
-        tree, acts, rews = small_tree()
-        agent = CSTAgent(tree, FULL, [acts], [rews], manager_order=2, option_order=2,
-                         option_kw=dict(min_step_cap=10, max_step_cap=20))
+        agent = small_cst(init=[Replay()])
     kw = dict(episodes=3, runs=2, seed=3, max_episode_steps=60, progress=False)
     ref, man_ref, _ = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "ref.csv",
                             checkpoint_path=tmp_path / "ref.pt", **kw)
@@ -73,7 +80,7 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, kind):
 
 
 def test_a_checkpoint_of_another_configuration_is_refused(tmp_path):
-    agent = FlatAgent(FULL, order=1)
+    agent = FlatAgent(FULL, FlatConfig(order=1))
     kw = dict(episodes=1, seed=0, max_episode_steps=5, progress=False, checkpoint_path=tmp_path / "c.pt")
     train(agent, pinball("pinball_empty")[0], runs=1, **kw)
     with pytest.raises(ValueError, match="checkpoint of"):
@@ -81,8 +88,7 @@ def test_a_checkpoint_of_another_configuration_is_refused(tmp_path):
 
 
 def test_cst_loop_runs_options_and_refines_their_initiation_sets():
-    tree, acts, rews = small_tree()
-    agent = CSTAgent(tree, FULL, [acts], [rews], manager_order=2, option_kw=dict(min_step_cap=10, max_step_cap=20))
+    agent = small_cst(option_order=3, init=[Replay()], update_inside_only=False)
     ret, man, c = train(agent, pinball("pinball_empty")[0], episodes=2, runs=2, seed=0, max_episode_steps=150,
                         progress=False)
     assert sum(c["option_starts"]) > 0
@@ -94,30 +100,30 @@ def test_cst_loop_runs_options_and_refines_their_initiation_sets():
 def test_flat_sarsa_improves_on_a_tiny_layout():
     # pinball_empty (no obstacle), order 3, and ten times the paper's step size so that 20 episodes
     # show it (with alpha = 0.0005 flat Sarsa needs far more episodes: the point of the paper)
-    ret = train(FlatAgent(FULL, order=3, alpha=0.005), pinball("pinball_empty")[0], episodes=20, runs=8, seed=0,
+    ret = train(FlatAgent(FULL, FlatConfig(order=3, alpha=0.005)), pinball("pinball_empty")[0], episodes=20, runs=8, seed=0,
                 max_episode_steps=800, progress=False).returns
     first, last = ret[:, :5].mean(), ret[:, -5:].mean()
     assert last > first + 2000, (first, last)
 
 
-def test_from_tree_rejects_an_unknown_init_step():
-    from cst_torchrl.skills.option import OptionSet
-
-    tree, acts, rews = small_tree()
-    with pytest.raises(ValueError, match="lstsq, imitation, replay"):
-        OptionSet.from_tree(tree, 1, actions=[acts], rewards=[rews], init="lstsq+cloning")
-    with pytest.raises(ValueError, match="needs the demonstrations' actions"):
-        OptionSet.from_tree(tree, 1, init="imitation")
+def test_the_default_cst_agent_is_the_measured_one():
+    # the settings of the PinBall Figure-4 run (benchmarks/RESULTS.md): least squares + imitation over
+    # own and children's segments at margin 10,000, learning inside the initiation sets, 100 passes of
+    # manager replay
+    c = CSTConfig()
+    assert c.options.init == [LeastSquares(), Imitation(margin=10000.0, ridge=1e-4, scope="children")]
+    assert c.options.update_inside_only and c.manager.replay == 100
+    assert (c.manager.order, c.options.order, c.options.alpha, c.options.epsilon) == (5, 3, 0.0005, 0.01)
 
 
 def test_manager_replay_learns_the_demonstrations_returns_of_their_option_chains():
-    tree, acts, rews = small_tree()
-    agent = CSTAgent(tree, FULL, [acts], [rews], manager_order=2, option_order=3, init="none", manager_replay=3000)
-    s0, choice, G, k, s1, c1, term = agent.demonstrated_choices()
+    agent = small_cst(option_order=3, replay=3000)
+    rews = agent.tree.rewards[0]
+    s0, choice, G, k, s1, c1, term = agent.demonstrated_choices(5)
     # the chain: option 1 (steps 0-29, target: option 0) then the root (steps 30-59, ends the demo)
     assert choice.tolist() == [5 + 1, 5 + 0] and c1.tolist() == [5, 5] and term.tolist() == [False, True]
     assert k.tolist() == [30, 30] and torch.allclose(G, torch.stack([rews[:30].sum(), rews[30:].sum()]).double())
-    manager = agent.build(2, torch.Generator().manual_seed(0))
+    manager = agent.build(2, 5, torch.Generator().manual_seed(0))
     q = manager.q.q_values(manager.features(s0), torch.tensor([1, 1]), torch.zeros(2, dtype=torch.long))
     # converged replay = the Monte-Carlo returns from each segment start (gamma = 1), in every run
     mc = torch.stack([rews.sum(), rews[30:].sum()]).to(q.dtype)

@@ -16,6 +16,30 @@ def test_config_overrides_and_bad_keys(capsys):
     assert "Could not override" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("override, message", [
+    ("train.runs=abc", "train.runs=abc: Value 'abc' of type 'str' could not be converted to Integer"),
+    ("+train.foo=1", "unknown key train.foo"),
+    ("train.cst.options.init=[{_target_: cst_torchrl.skills.option_init.Cloning}]",
+     "init step 1: Error locating target 'cst_torchrl.skills.option_init.Cloning'"),
+    ("train.cst.options.init.1.scope=subtree", "Imitation scope must be 'own' or 'children'"),
+    ("train.cst.manager.replay=many", "could not be converted to Integer"),
+])
+def test_bad_settings_are_one_line_before_any_work(tmp_path, capsys, override, message):
+    assert main(["pinball", f"out={tmp_path / 'out'}", override]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_config_holds_the_library_types():
+    from cst_torchrl.agents import CSTConfig
+    from cst_torchrl.skills.option_init import Replay
+
+    cfg = load_config("pinball", ["train.cst.options.init=[{_target_: cst_torchrl.skills.option_init.Replay}]"])
+    assert isinstance(cfg.train.cst, CSTConfig) and cfg.train.cst.options.init == [Replay()]
+    assert load_config("pinball", []).train.cst == CSTConfig()  # no restated defaults
+
+
 def test_pipeline_stages_on_a_small_layout(tmp_path):
     """The command end to end, in a process of its own: its exit is clean too (no leaked semaphore)."""
     run = subprocess.run(

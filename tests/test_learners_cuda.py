@@ -11,20 +11,19 @@ cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @cuda
 def test_linear_q_on_cuda_matches_cpu():
     torch.manual_seed(0)
-    R, O, A, m, E = 3, 4, 5, 16, 8
-    phi, nphi = torch.rand(R, E, m, dtype=torch.float64), torch.rand(R, E, m, dtype=torch.float64)
-    opt, act, nact = torch.randint(O, (R, E)), torch.randint(A, (R, E)), torch.randint(A, (R, E))
-    rew, term = torch.randn(R, E, dtype=torch.float64), torch.rand(R, E) < 0.3
+    R, O, A, m, B = 3, 4, 5, 16, 24
+    phi, nphi = torch.rand(B, m, dtype=torch.float64), torch.rand(B, m, dtype=torch.float64)
+    run, opt, act, nact = torch.randint(R, (B,)), torch.randint(O, (B,)), torch.randint(A, (B,)), torch.randint(A, (B,))
+    rew, term = torch.randn(B, dtype=torch.float64), torch.rand(B) < 0.3
     out = []
     for dev in ("cpu", "cuda"):
         q = LinearQ(R, A, m, O, alpha=0.1, dtype=torch.float64, device=dev)
         to = lambda t: t.to(dev)
         for _ in range(3):
-            q.sarsa_update(to(phi), to(act), to(rew), to(nphi), to(nact), to(term), None, to(opt),
-                           duration=to(torch.full((R, E), 2)))
-            q.q_learning_update(to(phi), to(act), to(rew), to(nphi), to(term), None, to(opt))
-        a = q.act(to(phi), None, to(opt), generator=torch.Generator(device=dev).manual_seed(1))
-        assert a.device.type == dev
+            q.sarsa_update(to(phi), to(act), to(rew), to(nphi), to(nact), to(term), to(run), to(opt),
+                           duration=to(torch.full((B,), 2)))
+            q.q_learning_update(to(phi), to(act), to(rew), to(nphi), to(term), to(run), to(opt))
+        assert q.q_values(to(phi), to(run), to(opt)).device.type == dev
         out.append(q.weight.cpu())
     torch.testing.assert_close(out[0], out[1])
 

@@ -21,7 +21,7 @@ def test_sarsa_update_equals_hand_computation():
     # Q(s, a=0) = 1 + 1 - 3 = -1 ; Q(s', a'=1) = 0 + 0 + 2 = 2
     # target = 0.5 + 0.9 * 2 = 2.3 ; delta = 3.3
     delta = q.sarsa_update(phi, torch.tensor([0]), torch.tensor([0.5], dtype=torch.float64), nphi,
-                           torch.tensor([1]), run_idx=torch.tensor([0]))
+                           torch.tensor([1]), None, torch.tensor([0]))
     assert delta.item() == pytest.approx(3.3)
     expect0 = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64) + 0.5 * 3.3 * torch.tensor([1.0, 0.25, -0.25],
                                                                                              dtype=torch.float64)
@@ -36,16 +36,8 @@ def test_q_learning_update_uses_max_and_terminal_drops_bootstrap():
     nphi = torch.tensor([[1.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
     # max_a' Q(s') = max(0, 1, 4) = 4 ; row 1 terminal -> target = reward
     d = q.q_learning_update(phi, torch.tensor([0, 1]), torch.tensor([1.0, -2.0], dtype=torch.float64), nphi,
-                            torch.tensor([False, True]), run_idx=torch.tensor([0, 0]))
+                            torch.tensor([False, True]), torch.tensor([0, 0]))
     torch.testing.assert_close(d, torch.tensor([5.0, -3.0], dtype=torch.float64))
-    # a mask restricting s' to action 1 gives bootstrap 1
-    q2 = LinearQ(1, 3, 2, alpha=1.0, dtype=torch.float64)
-    q2.weight[0, 0] = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 4.0]], dtype=torch.float64)
-    d2 = q2.q_learning_update(phi[:1], torch.tensor([2]), torch.tensor([0.0], dtype=torch.float64), nphi[:1],
-                              run_idx=torch.tensor([0]), next_mask=torch.tensor([[False, True, False]]))
-    # Q(s, 2) = 0 (phi = e0, row 2's first weight 0): delta = 0 + 1 - 0
-    torch.testing.assert_close(d2, torch.tensor([1.0], dtype=torch.float64))
-    torch.testing.assert_close(q2.weight[0, 0, 2], torch.tensor([1.0, 4.0], dtype=torch.float64))
 
 
 def test_smdp_update_discounts_by_gamma_to_the_k():
@@ -59,7 +51,7 @@ def test_smdp_update_discounts_by_gamma_to_the_k():
     nphi = torch.tensor([[1.0, 2.0]], dtype=torch.float64)
     q_sa = 0.0  # 0.5 - 0.5
     boot = 2.0 + 2.0  # action 1 at s'
-    d = q.sarsa_update(phi, torch.tensor([0]), G, nphi, torch.tensor([1]), run_idx=torch.tensor([0]),
+    d = q.sarsa_update(phi, torch.tensor([0]), G, nphi, torch.tensor([1]), None, torch.tensor([0]),
                        duration=torch.tensor([k]))
     assert d.item() == pytest.approx(G.item() + gamma**k * boot - q_sa)
     # lengths: only the first 2 rewards count
@@ -124,27 +116,17 @@ def test_batched_runs_equal_separate_learners():
         torch.testing.assert_close(big.weight[r], small[r].weight[0])
 
 
-def test_flat_dense_gather_and_structured_evaluation_agree():
+def test_dense_and_gathered_evaluation_equal_the_per_row_product():
     torch.manual_seed(2)
-    R, O, A, m, E = 4, 3, 5, 7, 6
+    R, O, A, m, B = 4, 3, 5, 7, 24
     q = LinearQ(R, A, m, O, dtype=torch.float64)
     q.weight.normal_()
-    phi = torch.randn(R, E, m, dtype=torch.float64)
-    opt = torch.randint(O, (R, E))
-    ref = torch.einsum("ream,rem->rea", q.weight[torch.arange(R)[:, None], opt], phi)
-    torch.testing.assert_close(q.q_values(phi, None, opt), ref)
-    run = torch.arange(R).repeat_interleave(E)
+    phi = torch.randn(B, m, dtype=torch.float64)
+    run, opt = torch.randint(R, (B,)), torch.randint(O, (B,))
+    ref = torch.einsum("bam,bm->ba", q.weight[run, opt], phi)
     for limit in (0, 10**6):
         q.dense_limit = limit
-        torch.testing.assert_close(q.q_values(phi.reshape(-1, m), run, opt.reshape(-1)), ref.reshape(-1, A))
-    torch.testing.assert_close(q.all_q_values(phi)[torch.arange(R)[:, None], torch.arange(E), opt], ref)
-    # structured updates equal flat updates
-    q2 = LinearQ(R, A, m, O, dtype=torch.float64)
-    q2.weight.copy_(q.weight)
-    act, tgt = torch.randint(A, (R, E)), torch.randn(R, E, dtype=torch.float64)
-    q.td_update(phi, act, tgt, None, opt)
-    q2.td_update(phi.reshape(-1, m), act.reshape(-1), tgt.reshape(-1), run, opt.reshape(-1))
-    torch.testing.assert_close(q.weight, q2.weight)
+        torch.testing.assert_close(q.q_values(phi, run, opt), ref)
 
 
 def _chain_step(s, a, n=5):
@@ -163,16 +145,17 @@ def test_q_learning_converges_to_q_star_on_a_chain():
         s = torch.randint(0, n - 1, (R, 8), generator=g)
         a = torch.randint(0, 2, (R, 8), generator=g)
         s2, r, term = _chain_step(s, a, n)
-        q.q_learning_update(eye[s], a, r.double(), eye[s2], term)
+        run = torch.arange(R).repeat_interleave(8)
+        q.q_learning_update(eye[s].reshape(-1, n), a.reshape(-1), r.double().reshape(-1), eye[s2].reshape(-1, n),
+                            term.reshape(-1), run)
     v = -(n - 1 - torch.arange(n - 1, dtype=torch.float64))  # V*(s) = -(steps to goal)
     q_right = v
     q_left = -1.0 + torch.cat([v[:1], v[:-1]])  # left of 0 stays at 0
-    qs = q.q_values(eye[:n - 1].expand(R, n - 1, n), None, None)
+    qs = q.q_values(eye[:n - 1].repeat(R, 1), torch.arange(R).repeat_interleave(n - 1)).view(R, n - 1, 2)
     torch.testing.assert_close(qs[..., 1], q_right.expand(R, -1), atol=1e-6, rtol=0)
     torch.testing.assert_close(qs[..., 0], q_left.expand(R, -1), atol=1e-6, rtol=0)
     # and the greedy policy (epsilon 0) walks right
-    acts = q.act(eye[:n - 1].expand(R, n - 1, n), generator=g, epsilon=0.0)
-    assert bool((acts == 1).all())
+    assert bool((epsilon_greedy(qs.reshape(-1, 2), 0.0, g) == 1).all())
 
 
 def test_epsilon_greedy_frequencies():
@@ -198,16 +181,8 @@ def test_epsilon_greedy_frequencies():
     assert torch.equal(epsilon_greedy(q[:100], eps, _gen(7)), epsilon_greedy(q[:100], eps, _gen(7)))
 
 
-def test_fourier_step_scales_and_initialisation():
+def test_fourier_step_scales():
     b = FourierBasis(2, 1)
     q = LinearQ.from_basis(b, num_runs=2, num_actions=3, num_options=2, alpha=1.0)
     torch.testing.assert_close(q.step_scales, b.step_scales().float())
-    assert q.weight.dtype == torch.float32
-    v = torch.tensor([1.0, 2.0, 3.0, 4.0])
-    q.init_from_value(v, run_idx=1, option_idx=0)
-    x = torch.tensor([[0.2, 0.7]])
-    qv = q.q_values(b(x), torch.tensor([1]), torch.tensor([0]))
-    torch.testing.assert_close(qv, (b(x) @ v).expand(1, 3))
-    assert q.weight[0].abs().sum() == 0 and q.weight[1, 1].abs().sum() == 0
-    q.reset(1, 0)
-    assert q.weight.abs().sum() == 0
+    assert q.weight.dtype == torch.float32 and q.weight.shape == (2, 2, 3, b.num_features)

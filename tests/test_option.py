@@ -1,11 +1,20 @@
 """Options: termination = the parent's initiation set, replay initialisation, refinement."""
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 
 from cst_torchrl.basis import Abstraction, FourierBasis
 from cst_torchrl.regression import EvidencePrior, SufficientStats
-from cst_torchrl.skills.option import Option, OptionSet
+from cst_torchrl.skills.option import Option, OptionConfig, OptionSet
+from cst_torchrl.skills.option_init import Imitation, LeastSquares, Replay
+
+
+def demos(obs, actions=None, rewards=None, **kw):
+    """The part of a skill tree that the init steps read: one demonstration."""
+    return SimpleNamespace(observations=[obs], actions=[] if actions is None else [actions],
+                           rewards=[] if rewards is None else [rewards], **kw)
 
 X = Abstraction("x", (0,), (0.0,), (1.0,))
 
@@ -57,17 +66,6 @@ def test_update_inside_only_learns_from_the_options_own_initiation_set():
     assert two_options(update_inside_only=True).learns_at(x, run, option).tolist() == [False, True, True, False]
 
 
-def test_terminate_outside_ends_an_execution_that_leaves_its_initiation_set_as_a_failure():
-    x = torch.tensor([[0.2], [0.7]])  # the root (option 0, set x >= 0.5) outside and inside its set
-    run, root, steps = torch.zeros(2, dtype=torch.long), torch.zeros(2, dtype=torch.long), torch.ones(2, dtype=torch.long)
-    ended, success = two_options().terminates(x, run, root, steps)
-    assert not ended.any() and not success.any()  # default: only the target or the step cap end it
-    ended, success = two_options(terminate_outside=True).terminates(x, run, root, steps)
-    assert ended.tolist() == [True, False] and not success.any()
-    ended, success = two_options(terminate_outside=True).terminates(x, run, root, steps, torch.tensor([True, True]))
-    assert ended.all() and success.all()  # reaching the target is a success wherever it happens
-
-
 def chain_demo():
     """A deterministic 1-D demonstration: x moves right by 0.05 a step with action 1 of 3."""
     obs = torch.linspace(0.05, 0.95, 19, dtype=torch.float64).unsqueeze(-1)
@@ -85,7 +83,7 @@ def test_experience_replay_makes_the_demonstrated_action_greedy():
         # option 1 = steps 0-9 (target: option 0), option 0 = steps 10-18 (target: the goal)
         opts.options = [Option(0, -1, 0, 0, 50, ((0, 10, 18),)), Option(1, 0, 0, 1, 50, ((0, 0, 9),))]
         before = opts.q_values(obs, torch.zeros(19, dtype=torch.long), torch.zeros(19, dtype=torch.long)).clone()
-        opts.replay([obs], [actions], [rewards], passes=10)
+        Replay(passes=10).apply(opts, demos(obs, actions, rewards))
         lab = torch.cat([torch.ones(10), torch.zeros(9)]).long()
         q = opts.q_values(obs, torch.zeros(19, dtype=torch.long), lab)
         assert torch.equal(before, torch.zeros_like(before))
@@ -104,7 +102,8 @@ def test_least_squares_init_sets_every_action_to_the_value_fit():
     stats = SufficientStats.from_rewards(basis(X(obs)), rewards, 1.0)
     w = stats.weights(EvidencePrior(1e4, 1.0, 1.0))
     opts = OptionSet(2, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3)
-    opts.init_least_squares([w])
+    LeastSquares().apply(opts, demos(obs, merge_order=3, prior=EvidencePrior(1e4, 1.0, 1.0),
+                                     nodes=[SimpleNamespace(id=0, stats=stats)]))
     q = opts.q_values(obs, torch.ones(19, dtype=torch.long), torch.zeros(19, dtype=torch.long)).double()
     v = basis(X(obs)) @ w
     assert torch.allclose(q, v.unsqueeze(-1).expand(-1, 3), atol=1e-2 * float(v.abs().max()))
@@ -132,11 +131,11 @@ def test_imitation_makes_the_demonstrated_actions_greedy_and_keeps_the_shared_pa
     actions = torch.where(obs[:, 0] < 0.5, 2, 0)
     opts = OptionSet(3, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3, dtype=torch.float64)
     opts.options = [Option(0, -1, 0, 0, 50, ((0, 0, 39),))]
-    w = torch.randn(1, opts.groups[0].q.num_features, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    opts.init_least_squares([w[0]])
+    w = torch.randn(opts.groups[0].q.num_features, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    opts.groups[0].q.weight[:, 0] = w  # a value fit's shape: the same for every action
     run, opt = torch.full((40,), 2), torch.zeros(40, dtype=torch.long)
     before = opts.q_values(obs, run, opt).clone()
-    opts.init_imitation([obs], [actions], margin=50.0, ridge=1e-6)
+    Imitation(margin=50.0, ridge=1e-6, scope="own").apply(opts, demos(obs, actions))
     q = opts.q_values(obs, run, opt)
     assert torch.equal(q.argmax(1), actions)
     # the added part is margin * (a ridge fit of the one-hot actions): it sums to ~margin at every
@@ -144,46 +143,34 @@ def test_imitation_makes_the_demonstrated_actions_greedy_and_keeps_the_shared_pa
     assert torch.allclose((q - before).sum(1), torch.full((40,), 50.0, dtype=torch.float64), atol=1e-3)
 
 
-def test_first_fit_negatives_exclude_the_given_states_and_keep_the_positives():
-    # a segment's states on [0.2, 0.5]; the next skill's demonstrated states on [0.55, 0.7]
-    pos = torch.linspace(0.2, 0.5, 30).unsqueeze(-1)
-    nxt = torch.linspace(0.55, 0.7, 30).unsqueeze(-1)
-    idx = torch.zeros(30, dtype=torch.long)
-    probs = {}
-    for given in (False, True):
-        opts = OptionSet(1, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3,
-                         initiation_kw=dict(negative_ratio=0.1))
-        opts.fit_initiation([pos], generator=torch.Generator().manual_seed(0), negatives=[nxt] if given else None)
-        ini = opts.groups[0].initiation
-        u, y = ini.data(0, 0)
-        # stored: the 30 positives, the given negatives, ceil(0.1 * 30) = 3 uniform pseudo-negatives
-        assert int(y.sum()) == 30 and y.numel() == 30 + 3 + (30 if given else 0)
-        probs[given] = (ini.prob(pos, idx, idx), ini.prob(nxt, idx, idx))
-    # the broad envelope of positives and few pseudo-negatives reaches into the next skill's states;
-    # with them as negatives, none of them is inside and every positive still is
-    assert (probs[False][1] >= 0.5).any()
-    assert (probs[True][1] < 0.5).all() and (probs[True][0] >= 0.5).all()
-
-
-def test_imitation_scope_extends_the_fit_to_children_and_the_subtree():
+def test_imitation_scope_extends_the_fit_to_the_children():
     # a chain 2 -> 1 -> 0 (-> goal) along one demonstration: action 2, then 1, then 0
     obs = torch.linspace(0.02, 0.98, 39, dtype=torch.float64).unsqueeze(-1)
     actions = torch.cat([torch.full((13,), 2), torch.full((13,), 1), torch.full((13,), 0)])
     segs = [((0, 26, 38),), ((0, 13, 25),), ((0, 0, 12),)]
     run, zero = torch.zeros(39, dtype=torch.long), torch.zeros(39, dtype=torch.long)
     greedy = {}
-    for scope in ("own", "children", "subtree"):
+    for scope in ("own", "children"):
         opts = OptionSet(1, [X], groups=[0, 0, 0], parents=[-1, 0, 1], step_caps=[50] * 3, num_actions=3,
                          order=9, dtype=torch.float64)
         opts.options = [Option(k, k - 1, 0, k, 50, segs[k]) for k in range(3)]
-        opts.init_imitation([obs], [actions], margin=50.0, ridge=1e-6, scope=scope)
+        Imitation(margin=50.0, ridge=1e-6, scope=scope).apply(opts, demos(obs, actions))
         greedy[scope] = opts.q_values(obs, run, zero).argmax(1)  # the root's greedy actions
-    # the root imitates the demonstration on its own states; on its child's with "children";
-    # on every state of its subtree with "subtree"
+    # the root imitates the demonstration on its own states, and on its child's with "children"
     assert torch.equal(greedy["own"][26:], actions[26:])
+    assert not torch.equal(greedy["own"][13:], actions[13:])
     assert torch.equal(greedy["children"][13:], actions[13:])
-    assert torch.equal(greedy["subtree"], actions)
-    opts = OptionSet(1, [X], groups=[0, 0, 0], parents=[-1, 0, 1], step_caps=[50] * 3, num_actions=3)
-    opts.options = [Option(k, k - 1, 0, k, 50, segs[k]) for k in range(3)]
     with pytest.raises(ValueError, match="scope"):
-        opts.init_imitation([obs], [actions], scope="everything")
+        Imitation(scope="subtree")
+
+
+def test_init_steps_are_objects_and_a_bad_one_is_named():
+    assert [type(s) for s in OptionConfig().init] == [LeastSquares, Imitation]  # the measured default
+    cfg = OptionConfig(init=[{"_target_": "cst_torchrl.skills.option_init.Replay", "passes": 3}])
+    assert cfg.init == [Replay(passes=3)]
+    with pytest.raises(ValueError, match="init step 1: 'cloning' is not an init step"):
+        OptionConfig(init=["cloning"])
+    with pytest.raises(ValueError, match="init step 2: Error locating target"):
+        OptionConfig(init=[Replay(), {"_target_": "cst_torchrl.skills.option_init.Cloning"}])
+    with pytest.raises(ValueError, match="needs the demonstrations' actions"):
+        Imitation().apply(None, demos(torch.zeros(3, 1)))

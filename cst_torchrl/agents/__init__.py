@@ -2,8 +2,9 @@
 and the training loop they share. Agents take an environment object or a batched step function;
 they import no domain."""
 
+from .config import CSTConfig, FlatConfig, InitiationConfig, ManagerConfig, OptionConfig
 from .cst_agent import CSTAgent
 from .flat import FlatAgent
 from .loop import CHECKPOINT_FORMAT, BatchedStepFn, EnvStepper, TrainResult, train
 
-__all__ = ["CSTAgent", "FlatAgent", "BatchedStepFn", "EnvStepper", "TrainResult", "train", "CHECKPOINT_FORMAT"]
+__all__ = ["CSTAgent", "CSTConfig", "FlatConfig", "ManagerConfig", "OptionConfig", "InitiationConfig", "FlatAgent", "BatchedStepFn", "EnvStepper", "TrainResult", "train", "CHECKPOINT_FORMAT"]

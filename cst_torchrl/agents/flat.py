@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
+from cst_torchrl.agents.config import FlatConfig
 from cst_torchrl.basis import Abstraction
 from cst_torchrl.manager import OptionManager
 
@@ -14,18 +15,16 @@ __all__ = ["FlatAgent"]
 
 @dataclass
 class FlatAgent:
-    """Configuration of flat Sarsa agents (gamma 1, epsilon 0.01, alpha 0.0005 scaled per feature):
-    an :class:`OptionManager` without options, so it runs through the same loop as CST."""
+    """Flat Sarsa agents of ``config`` over ``abstraction``: an :class:`OptionManager` without
+    options, so they run through the same loop as CST."""
 
     abstraction: Abstraction
-    order: int = 5
-    alpha: float = 0.0005
-    epsilon: float = 0.01
-    gamma: float = 1.0
-    num_actions: int = 5
+    config: FlatConfig = field(default_factory=FlatConfig)
     name: str = "flat"
 
-    def build(self, runs: int, generator: torch.Generator, envs_per_run: int = 1) -> OptionManager:
-        return OptionManager(None, self.abstraction, runs, num_actions=self.num_actions, order=self.order,
-                             alpha=self.alpha, gamma=self.gamma, epsilon=self.epsilon, envs_per_run=envs_per_run,
-                             generator=generator)
+    def build(self, runs: int, num_actions: int, generator: torch.Generator, envs_per_run: int = 1,
+              device=None) -> OptionManager:
+        c = self.config
+        manager = OptionManager(None, self.abstraction, runs, num_actions=num_actions, order=c.order, alpha=c.alpha,
+                                gamma=c.gamma, epsilon=c.epsilon, envs_per_run=envs_per_run, generator=generator)
+        return manager.to(device) if device is not None else manager

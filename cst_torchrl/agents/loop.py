@@ -70,8 +70,9 @@ class BatchedStepFn:
 
     exact_resume = True
 
-    def __init__(self, step_fn: Callable, starts: Tensor, observe: Optional[Callable] = None):
+    def __init__(self, step_fn: Callable, starts: Tensor, num_actions: int, observe: Optional[Callable] = None):
         self.step_fn, self.starts, self.observe = step_fn, torch.as_tensor(starts), observe or (lambda s: s)
+        self.num_actions = int(num_actions)
         self.state: Optional[Tensor] = None
         self.generator: Optional[torch.Generator] = None
 
@@ -113,7 +114,11 @@ class EnvStepper:
     def __init__(self, env, observation_key="observation"):
         from torchrl.envs.utils import step_mdp
 
+        from cst_torchrl.agents.spec import discrete_actions
+
         self.env, self.key, self._step_mdp = env, observation_key, step_mdp
+        self.actions = discrete_actions(env.action_spec)
+        self.num_actions = self.actions.n
         self.td = None
         self.exact_resume = False
 
@@ -131,7 +136,7 @@ class EnvStepper:
         return self.td.get(self.key)
 
     def step(self, action: Tensor):
-        self.td.set("action", action)
+        self.td.set("action", self.actions.encode(action))
         td = self.env.step(self.td)
         nxt = td.get("next")
         out = (nxt.get(self.key), nxt.get("reward").reshape(-1), nxt.get("terminated").reshape(-1).bool())
@@ -215,7 +220,7 @@ def train(agent, env_or_step_fn, episodes: int, runs: int, seed: int = 0, log_pa
         if cfg != (R, episodes, E, int(seed), agent.name):
             raise ValueError(f"{ckpt}: checkpoint of (runs, episodes, envs_per_run, seed, agent) = {cfg}, "
                              f"asked {(R, episodes, E, int(seed), agent.name)}")
-    manager: OptionManager = agent.build(R, gen, E)
+    manager: OptionManager = agent.build(R, stepper.num_actions, gen, E)
     options = manager.options
     run = manager.run_index(B)
     obs = stepper.reset(B, gen)

@@ -1,10 +1,10 @@
 """CST agents (from a skill tree) against flat Sarsa agents in PinBall: the paper's Figure 4 setting.
 
 Every node of the tree is an option (initiation classifier, termination = the parent's initiation
-set, Q-learning policy initialised as ``train.cst.option_init`` says: by default the least-squares
-value fit plus imitation of the demonstrated actions, the paper's 10 passes of replay on request);
-the manager is SMDP Sarsa over an order-5 Fourier basis, its values first replayed from the
-demonstrations' option chains (``train.cst.manager_replay``); episodes are capped at
+set, Q-learning policy initialised by the steps of ``train.cst.options.init``: by default the
+least-squares value fit plus imitation of the demonstrated actions, the paper's 10 passes of replay
+on request); the manager is SMDP Sarsa over an order-5 Fourier basis, its values first replayed
+from the demonstrations' option chains (``train.cst.manager.replay``); episodes are capped at
 ``train.max_actions``. All runs of an agent step together through the batched physics; the
 agents train in parallel processes.
 """
@@ -19,11 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
 
 from cst_torchrl.skills.tree import SkillTree
 
-__all__ = ["cst_agent", "learning_curves", "pinball_stepper", "train_agent", "read_log", "save_demo_actions"]
+__all__ = ["learning_curves", "pinball_stepper", "train_agent", "read_log"]
 
 
 def pinball_stepper(layout: str):
@@ -41,61 +40,30 @@ def pinball_stepper(layout: str):
         return nxt, r, goal
 
     starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
-    return BatchedStepFn(step_fn, starts), lay
-
-
-def save_demo_actions(trajectories, out: Path) -> Path:
-    """The demonstrations' actions and rewards, which the CST agent's option replay needs."""
-    path = Path(out) / "demo_actions.pt"
-    torch.save({"actions": [tr["action"] for tr in trajectories],
-                "rewards": [tr["next", "reward"].reshape(-1).double() for tr in trajectories]}, path)
-    return path
-
-
-def cst_agent(tree: SkillTree, demos: dict, cst: dict | None = None, **option_kw):
-    """The CST agent of the settings ``cst`` (``configs/pinball.yaml``, ``train.cst``; missing keys
-    take the library's defaults, unknown ones are refused by :meth:`OptionSet.from_tree`):
-    ``option_init``, ``manager_replay``, ``initiation_negatives`` (pseudo-negatives per positive of
-    the initiation sets' first fit), ``initiation_sweeps`` (its sweep cap), and ``from_tree``'s
-    own ``imitation_margin``, ``imitation_scope``, ``demo_negatives`` (the other nodes'
-    demonstrated states as negatives of that fit), ``update_inside_only``, ``terminate_outside``.
-    ``demos``: the demonstrations' ``"actions"`` and ``"rewards"`` (:func:`save_demo_actions`);
-    ``option_kw``: further :meth:`OptionSet.from_tree` keywords (e.g. ``alpha``)."""
-    from envs.pinball import PINBALL_ABSTRACTIONS
-
-    from cst_torchrl.agents import CSTAgent
-    from cst_torchrl.basis import Abstraction
-
-    c = dict(cst or {})
-    init, replay = c.pop("option_init", "replay"), int(c.pop("manager_replay", 0))
-    renamed = (("initiation_negatives", "negative_ratio"), ("initiation_sweeps", "max_sweeps"))
-    initiation_kw = {key: c.pop(name) for name, key in renamed if name in c}
-    kw = c | ({"initiation_kw": initiation_kw} if initiation_kw else {}) | option_kw  # the rest: from_tree's names
-    return CSTAgent(tree, Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), demos["actions"], demos["rewards"],
-                    init=init, manager_replay=replay, option_kw=kw)
+    return BatchedStepFn(step_fn, starts, 5), lay
 
 
 def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed: int, cap: int, resume: bool,
-                cst: dict | None = None) -> None:
-    """Train ``runs`` agents of kind ``name`` ("cst" or "flat"); the CST agent (:func:`cst_agent`
-    of the settings ``cst``) reads the tree and the demonstrations' actions and rewards saved in
-    ``out`` (``skill_tree.pt``, ``demo_actions.pt``)."""
+                config) -> None:
+    """Train ``runs`` agents of kind ``name`` ("cst" or "flat") of the settings ``config``
+    (:class:`CSTConfig` or :class:`FlatConfig`); the CST agent reads the tree saved in ``out``
+    (``skill_tree.pt``, with the demonstrations' actions and rewards)."""
     torch.set_num_threads(1)
     from envs.pinball import PINBALL_ABSTRACTIONS
 
-    from cst_torchrl.agents import FlatAgent, train
+    from cst_torchrl.agents import CSTAgent, FlatAgent, train
     from cst_torchrl.basis import Abstraction
 
     out = Path(out)
     stepper, _ = pinball_stepper(layout)
+    ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     if name == "cst":
-        agent = cst_agent(SkillTree.load(out / "skill_tree.pt"), torch.load(out / "demo_actions.pt", weights_only=True),
-                          cst)
+        agent = CSTAgent(SkillTree.load(out / "skill_tree.pt"), config, ab)
     else:
-        agent = FlatAgent(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]))
+        agent = FlatAgent(ab, config)
     t = time.time()
     result = train(agent, stepper, episodes, runs, seed=seed, log_path=out / f"{name}.csv",
-          checkpoint_path=out / f"{name}.ckpt", resume=resume, max_episode_steps=cap, progress=True)
+                   checkpoint_path=out / f"{name}.ckpt", resume=resume, max_episode_steps=cap, progress=True)
     (out / f"{name}.json").write_text(json.dumps({"seconds": time.time() - t, "counts": result.counts}))
 
 
@@ -111,15 +79,14 @@ def read_log(path: Path, runs: int, episodes: int) -> tuple[np.ndarray, np.ndarr
     return ret, steps, goal
 
 
-def learning_curves(cfg: DictConfig, tree: SkillTree, trajectories, out: Path) -> dict:
+def learning_curves(cfg, tree: SkillTree, out: Path) -> dict:
     """Train CST (and flat, if configured) agents; write ``learning_curves.png`` / ``.csv``; return a summary."""
     from cst_torchrl.plotting import plot_learning_curves
 
     t = cfg.train
-    save_demo_actions(trajectories, out)
     names = ["cst", "flat"] if t.flat_baseline else ["cst"]
-    cst = dict(t.cst) if "cst" in t else {}
-    jobs = [(n, cfg.layout, str(out), t.runs, t.episodes, cfg.seed, t.max_actions, t.resume, cst) for n in names]
+    jobs = [(n, cfg.layout, str(out), t.runs, t.episodes, cfg.seed, t.max_actions, t.resume, getattr(t, n))
+            for n in names]
     print(f"[4/4] training {' and '.join(names)} agents: {t.runs} runs x {t.episodes} episodes "
           f"(cap {t.max_actions} actions)")
     with mp.get_context("spawn").Pool(len(names)) as pool:

@@ -14,22 +14,22 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig
 
 from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl.changepoint import ChangepointDetector
+from cst_torchrl.experiments.config import PinballConfig
 from cst_torchrl.regression import EvidencePrior
 from cst_torchrl.skills.tree import SkillTree, segment_aligned
 
 __all__ = ["run", "demonstrations", "build_tree", "figure3"]
 
 
-def demonstrations(cfg: DictConfig):
+def demonstrations(cfg: PinballConfig):
     """The configured demonstration set: ``demos.path`` (a saved set) or the automatic demonstrator."""
     from envs.pinball import demonstrate
     from envs.pinball.io import DemonstrationSet
 
-    if cfg.demos.get("path"):
+    if cfg.demos.path:
         ds = DemonstrationSet.load(cfg.demos.path)
         if ds.layout != cfg.layout:
             raise ValueError(f"{cfg.demos.path}: demonstrations of {ds.layout!r}, the config's layout is {cfg.layout!r}")
@@ -37,8 +37,9 @@ def demonstrations(cfg: DictConfig):
     return demonstrate(cfg.layout, n_per_start=cfg.demos.per_start, seed=cfg.seed, dtype=torch.float64)
 
 
-def build_tree(cfg: DictConfig, trajectories) -> SkillTree:
-    """Segment (aligned in order) and merge the demonstrations' chains into a tree."""
+def build_tree(cfg: PinballConfig, trajectories) -> SkillTree:
+    """Segment (aligned in order) and merge the demonstrations' chains into a tree (which keeps
+    their actions and rewards for the CST agent)."""
     from envs.pinball import PINBALL_ABSTRACTIONS
 
     s = cfg.segment
@@ -48,12 +49,14 @@ def build_tree(cfg: DictConfig, trajectories) -> SkillTree:
                               max_particles=s.max_particles, gamma=s.gamma, prior=prior, merge_order=s.merge_order)
     obs = [td["observation"].double() for td in trajectories]
     rew = [td["next", "reward"].squeeze(-1).double() for td in trajectories]
+    act = [td["action"].reshape(-1).long() for td in trajectories]
     gen = torch.Generator().manual_seed(cfg.seed)
     if s.alignment_variance:
         chains = segment_aligned(det, obs, rew, variance=s.alignment_variance, generator=gen)
     else:
         chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
-    return SkillTree.from_chains(chains, obs, det.models, merge_order=s.merge_order, prior=prior, overlap=s.overlap)
+    return SkillTree.from_chains(chains, obs, det.models, merge_order=s.merge_order, prior=prior, overlap=s.overlap,
+                                actions=act, rewards=rew)
 
 
 def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:
@@ -85,7 +88,7 @@ def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:
     fig.savefig(path, dpi=110)
 
 
-def run(cfg: DictConfig) -> dict:
+def run(cfg: PinballConfig) -> dict:
     """The whole pipeline; returns a summary (also written as ``summary.json`` under ``cfg.out``)."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -104,7 +107,7 @@ def run(cfg: DictConfig) -> dict:
     if cfg.train.episodes > 0:
         from cst_torchrl.experiments.learning import learning_curves
 
-        summary["learning"] = learning_curves(cfg, tree, ds.trajectories, out)
+        summary["learning"] = learning_curves(cfg, tree, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(f"done in {time.perf_counter() - t0:.0f} s; outputs in {out}")
     return summary

@@ -97,12 +97,11 @@ class LinearQ(nn.Module):
         step_scales: ``[m]`` per-feature scale of ``alpha`` (Fourier: ``1/||c||``, 1 for ``c = 0``;
             see ``FourierBasis.step_scales``); ``None``: all ones.
         gamma: discount (paper: 1).
-        epsilon: exploration rate of :meth:`act` (paper: 0.01).
+        epsilon: exploration rate of the policies acting on these values (paper: 0.01).
         dense_limit: flat evaluation (arbitrary ``(run, option)`` per row) multiplies by all
             ``R * O`` weight blocks and gathers when ``R * O <= dense_limit``; above it, it
             gathers the ``[B, A, m]`` weights instead (measured on one CPU core at B = 1024, m = 256:
-            dense 0.19 ms vs gather 1.8 ms at R*O = 4, equal near R*O = 64; the structured layout
-            ``[R, E, m]`` is fastest throughout).
+            dense 0.19 ms vs gather 1.8 ms at R*O = 4, equal near R*O = 64).
         dtype, device: of the weights (float32 default).
 
     Buffers: ``weight [R, O, A, m]``, ``step_scales [m]`` (move with ``.to(device)``, saved in
@@ -151,82 +150,26 @@ class LinearQ(nn.Module):
         return cls(num_runs, num_actions, basis.num_features, num_options, step_scales=basis.step_scales(), **kw)
 
     # ------------------------------------------------------------------ evaluation
-    def _index(self, phi: Tensor, run_idx: Optional[Tensor], option_idx: Optional[Tensor]):
-        """Normalise the two calling conventions to flat ``[B]`` indices (for updates)."""
-        if run_idx is None:
-            # structured: phi [R, E, m], option_idx [R, E] or None
-            if phi.dim() != 3 or phi.shape[0] != self.num_runs:
-                raise ValueError("without run_idx, phi must be [R, E, m] with R = num_runs")
-            R, E = phi.shape[:2]
-            run_idx = torch.arange(R, device=phi.device).repeat_interleave(E)
-            option_idx = None if option_idx is None else option_idx.reshape(-1)
-            phi = phi.reshape(R * E, -1)
+    def _index(self, run_idx: Tensor, option_idx: Optional[Tensor]) -> tuple[Tensor, Tensor]:
         if option_idx is None:
             if self.num_options != 1:
                 raise ValueError("option_idx is required when num_options > 1")
             option_idx = torch.zeros_like(run_idx)
-        return phi, run_idx.long(), option_idx.long()
+        return run_idx.long(), option_idx.long()
 
-    def q_values(self, phi: Tensor, run_idx: Optional[Tensor] = None, option_idx: Optional[Tensor] = None) -> Tensor:
-        """Action values.
-
-        Two layouts:
-          * flat: ``phi [B, m]``, ``run_idx [B]``, ``option_idx [B]`` (``None`` when ``O = 1``)
-            -> ``[B, A]``;
-          * structured: ``phi [R, E, m]`` (``E`` envs per run), ``run_idx=None``,
-            ``option_idx [R, E]`` -> ``[R, E, A]``: one batched matmul over all options of each
-            run, then a gather.
-        """
+    def q_values(self, phi: Tensor, run_idx: Tensor, option_idx: Optional[Tensor] = None) -> Tensor:
+        """Action values ``[B, A]`` of rows ``phi [B, m]`` under runs ``run_idx [B]`` and options
+        ``option_idx [B]`` (``None`` when ``O = 1``)."""
         W = self.weight
         R, O, A, m = W.shape
         phi = phi.to(W.dtype)
-        if run_idx is None:
-            if phi.dim() != 3 or phi.shape[0] != R:
-                raise ValueError("without run_idx, phi must be [R, E, m] with R = num_runs")
-            E = phi.shape[1]
-            allq = torch.bmm(phi, W.reshape(R, O * A, m).transpose(1, 2)).view(R, E, O, A)
-            if option_idx is None:
-                if O != 1:
-                    raise ValueError("option_idx is required when num_options > 1")
-                return allq[:, :, 0]
-            idx = option_idx.long().view(R, E, 1, 1).expand(R, E, 1, A)
-            return allq.gather(2, idx).squeeze(2)
-        phi, run_idx, option_idx = self._index(phi, run_idx, option_idx)
+        run_idx, option_idx = self._index(run_idx, option_idx)
         block = run_idx * O + option_idx  # [B]
         if R * O <= self.dense_limit:
             allq = (phi @ W.reshape(R * O * A, m).T).view(-1, R * O, A)
             return allq.gather(1, block.view(-1, 1, 1).expand(-1, 1, A)).squeeze(1)
         Wg = W.reshape(R * O, A, m)[block]  # [B, A, m]
         return torch.einsum("bam,bm->ba", Wg, phi)
-
-    def all_q_values(self, phi: Tensor) -> Tensor:
-        """Every option's values for every run: ``phi [R, E, m]`` -> ``[R, E, O, A]``."""
-        R, O, A, m = self.weight.shape
-        E = phi.shape[1]
-        return torch.bmm(phi.to(self.weight.dtype), self.weight.reshape(R, O * A, m).transpose(1, 2)).view(R, E, O, A)
-
-    def forward(self, phi: Tensor, run_idx: Optional[Tensor] = None, option_idx: Optional[Tensor] = None) -> Tensor:
-        return self.q_values(phi, run_idx, option_idx)
-
-    # ------------------------------------------------------------------ acting
-    def act(
-        self,
-        phi: Tensor,
-        run_idx: Optional[Tensor] = None,
-        option_idx: Optional[Tensor] = None,
-        *,
-        generator: Optional[torch.Generator] = None,
-        epsilon: Optional[float] = None,
-        mask: Optional[Tensor] = None,
-    ) -> Tensor:
-        """Epsilon-greedy actions (``epsilon`` default: the learner's): ``[B]`` (flat) or ``[R, E]``
-        (structured); ``mask`` of shape ``[..., A]`` marks allowed actions."""
-        q = self.q_values(phi, run_idx, option_idx)
-        lead = q.shape[:-1]
-        flat_mask = None if mask is None else mask.reshape(-1, self.num_actions)
-        a = epsilon_greedy(q.reshape(-1, self.num_actions), self.epsilon if epsilon is None else epsilon,
-                           generator, flat_mask)
-        return a.view(lead)
 
     # ------------------------------------------------------------------ learning
     @torch.no_grad()
@@ -235,28 +178,26 @@ class LinearQ(nn.Module):
         phi: Tensor,
         action: Tensor,
         target: Tensor,
-        run_idx: Optional[Tensor] = None,
+        run_idx: Tensor,
         option_idx: Optional[Tensor] = None,
         alpha: Optional[float] = None,
     ) -> Tensor:
         """Move ``Q(s, a)`` toward ``target`` for a batch: ``weight[r, o, a] += alpha * scales *
         (target - Q) * phi``. Increments of one batch are summed (see module docstring).
 
-        Shapes: flat ``phi [B, m]``, ``action, target, run_idx, option_idx [B]``; or structured
-        ``phi [R, E, m]`` with ``action, target, option_idx [R, E]``. Returns ``delta`` (same
-        shape as ``target``), computed from the weights before the update.
+        Shapes: ``phi [B, m]``, ``action, target, run_idx, option_idx [B]``. Returns ``delta [B]``,
+        computed from the weights before the update.
         """
-        shape = target.shape
         q = self.q_values(phi, run_idx, option_idx)
-        q_sa = q.reshape(-1, self.num_actions).gather(1, action.reshape(-1, 1).long()).squeeze(1)
+        q_sa = q.gather(1, action.reshape(-1, 1).long()).squeeze(1)
         delta = target.reshape(-1).to(q_sa.dtype) - q_sa
-        phi_f, run_f, opt_f = self._index(phi, run_idx, option_idx)
+        run_f, opt_f = self._index(run_idx, option_idx)
         R, O, A, m = self.weight.shape
         rows = (run_f * O + opt_f) * A + action.reshape(-1).long()
         step = (self.alpha if alpha is None else float(alpha)) * delta
-        inc = step.unsqueeze(1) * phi_f.to(self.weight.dtype) * self.step_scales
+        inc = step.unsqueeze(1) * phi.to(self.weight.dtype) * self.step_scales
         self.weight.view(R * O * A, m).index_add_(0, rows, inc)
-        return delta.view(shape)
+        return delta
 
     def _discount(self, like: Tensor, duration: Optional[Tensor], terminal: Optional[Tensor]) -> Tensor:
         if duration is None:
@@ -275,25 +216,22 @@ class LinearQ(nn.Module):
         reward: Tensor,
         next_phi: Tensor,
         next_action: Tensor,
-        terminal: Optional[Tensor] = None,
-        run_idx: Optional[Tensor] = None,
+        terminal: Optional[Tensor],
+        run_idx: Tensor,
         option_idx: Optional[Tensor] = None,
         *,
         duration: Optional[Tensor] = None,
-        next_option_idx: Optional[Tensor] = None,
         alpha: Optional[float] = None,
     ) -> Tensor:
-        """(SMDP) Sarsa: ``target = reward + gamma^k (1 - terminal) Q(s', a')``.
+        """(SMDP) Sarsa: ``target = reward + gamma^k (1 - terminal) Q(s', a')``, same run and option.
 
         ``reward`` is the accumulated discounted reward of the ``duration`` (``k``, default 1)
-        steps; ``terminal`` (bool, default all False) drops the bootstrap. ``next_option_idx``
-        defaults to ``option_idx``. Shapes as in :meth:`td_update`; returns ``delta``.
+        steps; ``terminal`` (bool, ``None``: all False) drops the bootstrap. Shapes as in
+        :meth:`td_update`; returns ``delta``.
         """
         reward = reward.to(self.weight.dtype)
-        nxt_opt = option_idx if next_option_idx is None else next_option_idx
-        q_next = self.q_values(next_phi, run_idx, nxt_opt)
+        q_next = self.q_values(next_phi, run_idx, option_idx)
         boot = q_next.gather(-1, next_action.long().unsqueeze(-1)).squeeze(-1)
-        boot = torch.where(torch.isfinite(boot), boot, torch.zeros_like(boot))
         target = reward + self._discount(reward, duration, terminal) * boot
         return self.td_update(phi, action, target, run_idx, option_idx, alpha)
 
@@ -304,56 +242,19 @@ class LinearQ(nn.Module):
         action: Tensor,
         reward: Tensor,
         next_phi: Tensor,
-        terminal: Optional[Tensor] = None,
-        run_idx: Optional[Tensor] = None,
+        terminal: Optional[Tensor],
+        run_idx: Tensor,
         option_idx: Optional[Tensor] = None,
         *,
         duration: Optional[Tensor] = None,
-        next_option_idx: Optional[Tensor] = None,
-        next_mask: Optional[Tensor] = None,
         alpha: Optional[float] = None,
     ) -> Tensor:
-        """(SMDP) Q-learning: ``target = reward + gamma^k (1 - terminal) max_{a' in mask} Q(s', a')``.
-
-        ``next_mask [..., A]`` (bool) restricts the max to the actions available at ``s'``.
-        Other arguments as in :meth:`sarsa_update`; returns ``delta``.
-        """
+        """(SMDP) Q-learning: ``target = reward + gamma^k (1 - terminal) max_a' Q(s', a')``, same
+        run and option. Arguments as in :meth:`sarsa_update`; returns ``delta``."""
         reward = reward.to(self.weight.dtype)
-        nxt_opt = option_idx if next_option_idx is None else next_option_idx
-        q_next = self.q_values(next_phi, run_idx, nxt_opt)
-        if next_mask is not None:
-            q_next = q_next.masked_fill(~next_mask.reshape(q_next.shape).bool(), float("-inf"))
-        boot = q_next.max(dim=-1).values
-        boot = torch.where(torch.isfinite(boot), boot, torch.zeros_like(boot))
+        boot = self.q_values(next_phi, run_idx, option_idx).max(dim=-1).values
         target = reward + self._discount(reward, duration, terminal) * boot
         return self.td_update(phi, action, target, run_idx, option_idx, alpha)
-
-    # ------------------------------------------------------------------ initialisation
-    @torch.no_grad()
-    def set_weights(self, weights: Tensor, run_idx: Tensor | int, option_idx: Tensor | int = 0) -> None:
-        """Overwrite the weights of ``(run, option)`` pairs: ``weights [P, A, m]`` (or ``[A, m]``
-        broadcast) for indices ``[P]`` (or ints). E.g. from a least-squares fit."""
-        run = torch.as_tensor(run_idx, device=self.weight.device).long().reshape(-1)
-        opt = torch.as_tensor(option_idx, device=self.weight.device).long().reshape(-1)
-        run, opt = torch.broadcast_tensors(run, opt)
-        w = weights.to(self.weight).expand(run.shape[0], self.num_actions, self.num_features)
-        self.weight[run, opt] = w
-
-    @torch.no_grad()
-    def init_from_value(self, value_weights: Tensor, run_idx: Tensor | int, option_idx: Tensor | int = 0) -> None:
-        """Least-squares initialisation: set ``Q(s, a) = V(s) = value_weights . phi(s)`` for every
-        action (``value_weights [P, m]`` or ``[m]``, e.g. ``SufficientStats.weights`` of the
-        option's segments under this learner's basis)."""
-        v = value_weights.to(self.weight)
-        v = v.reshape(-1, 1, self.num_features).expand(-1, self.num_actions, self.num_features)
-        self.set_weights(v, run_idx, option_idx)
-
-    @torch.no_grad()
-    def reset(self, run_idx: Tensor | int, option_idx: Tensor | int = 0, value: float = 0.0) -> None:
-        """Reset ``(run, option)`` pairs to constant weights (e.g. when a new option takes a slot)."""
-        w = torch.full((1, self.num_actions, self.num_features), float(value), dtype=self.weight.dtype,
-                       device=self.weight.device)
-        self.set_weights(w, run_idx, option_idx)
 
     def extra_repr(self) -> str:
         R, O, A, m = self.weight.shape

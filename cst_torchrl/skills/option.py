@@ -22,31 +22,13 @@ Every tree node becomes an option ``o``:
   would be the only ones pushed *below* the untried actions' zero initial values by replay). A
   root's target is the goal, whose reward the domain already pays, so it gets nothing extra.
   Steps that reach the target are terminal (no bootstrap); a time-out bootstraps.
-  With ``update_inside_only`` (a deviation, the PinBall default) an execution learns only from
+  With ``update_inside_only`` (a deviation, the default) an execution learns only from
   the steps that start inside the option's own initiation set: an option that drifts off its
   region keeps running toward its target, but its transitions there, with bootstraps from the
   Fourier fit's arbitrary extrapolation, no longer move the (global) fit inside the region
   (measured, ``benchmarks/RESULTS.md``, PinBall learning).
-* **Initialisation** (``init=``): a ``"+"``-joined sequence of steps, applied in order, or
-  ``"none"`` (zeros):
-
-  - ``"replay"`` (the paper's choice): ``replay_passes`` (10) passes of experience replay of the
-    option's demonstrated segments, each a forward sweep over the segments' ``(s, a, r, s')``
-    transitions with Q-learning updates, the segment's last transition terminal (with the
-    termination reward); all options' transitions at the same offset go in one batched update.
-  - ``"lstsq"`` (the paper's alternative): ``Q(s, a) = V(s)`` for all ``a`` with ``V`` the
-    least-squares value fit of the node's merge statistics (``SufficientStats.weights``; needs
-    ``tree.merge_order`` equal to the option order).
-  - ``"imitation"`` (a deviation, not in the paper): adds ``imitation_margin * P(a | s)`` to
-    ``Q(s, a)``, with ``P`` a ridge regression of the one-hot demonstrated actions on the
-    option's features at its segments' states (penalty ``imitation_ridge`` times the mean
-    squared feature norm). The demonstrated action becomes the greedy one where the regression
-    separates them; the shared part of ``Q`` is untouched, so TD learning takes over from there.
-    Replay alone cannot do this: it only ever updates the demonstrated action, and with the
-    domain's negative step rewards it pushes that action *below* its untried neighbours (measured,
-    ``benchmarks/RESULTS.md``, PinBall learning).
-
-  ``"lstsq+imitation"`` is the default of the PinBall experiment (``configs/pinball.yaml``).
+* **Initialisation**: :class:`OptionConfig` ``init``, a list of steps applied in order
+  (:mod:`cst_torchrl.skills.option_init`: least squares, imitation, replay).
 
 All options of a tree are ONE batched structure, :class:`OptionSet`: options are grouped by
 abstraction (PinBall: one group); each group holds one :class:`~cst_torchrl.learners.LinearQ`
@@ -56,8 +38,9 @@ abstraction (PinBall: one group); each group holds one :class:`~cst_torchrl.lear
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Optional, Sequence
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, List, Optional, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -65,7 +48,79 @@ from torch import Tensor, nn
 from cst_torchrl.basis import Abstraction, FourierBasis
 from cst_torchrl.learners import InitiationClassifier, LinearQ
 
-__all__ = ["Option", "OptionSet"]
+__all__ = ["Option", "OptionSet", "OptionConfig", "InitiationConfig"]
+
+
+@dataclass
+class InitiationConfig:
+    """Settings of the options' initiation classifiers (:class:`~cst_torchrl.learners.InitiationClassifier`):
+    polynomial ``order`` (paper: 2), learning rate ``lr`` (paper: 0.1), ``sweeps_per_point``
+    (paper: 100) capped at ``max_sweeps`` a call, ``negative_ratio`` uniform pseudo-negatives per
+    positive in the first fit, ``capacity`` stored points per (run, option)."""
+
+    order: int = 2
+    lr: float = 0.1
+    sweeps_per_point: int = 100
+    max_sweeps: int = 1000
+    negative_ratio: float = 1.0
+    capacity: int = 2000
+
+
+def _default_init() -> list:
+    from cst_torchrl.skills.option_init import Imitation, LeastSquares
+
+    return [LeastSquares(), Imitation()]
+
+
+@dataclass
+class OptionConfig:
+    """Settings of the options built from a tree (module docstring); the defaults are the
+    measured winners on PinBall (``benchmarks/RESULTS.md``, "PinBall learning"; deviations from
+    the paper in docs/deviations.md).
+
+    Args:
+        init: initialisation steps applied in order (:mod:`cst_torchrl.skills.option_init`;
+            default least squares, then imitation over own and children's segments, margin
+            10,000; the paper: ``[Replay()]``). A mapping with a Hydra ``_target_`` is
+            instantiated.
+        order: Fourier order of the option policies (paper: 3).
+        alpha, epsilon, gamma: Q-learning (paper: 0.0005 scaled per feature, 0.01, 1).
+        termination_reward: added on reaching the target, non-root options (10,000: PinBall's goal reward).
+        update_inside_only: learn only from steps inside the option's own initiation set (a deviation).
+        min_step_cap, max_step_cap: bounds of the step cap (twice the longest demonstrated segment).
+        initiation: the initiation classifiers' settings.
+    """
+
+    init: List[Any] = field(default_factory=_default_init)
+    order: int = 3
+    alpha: float = 0.0005
+    epsilon: float = 0.01
+    gamma: float = 1.0
+    termination_reward: float = 10000.0
+    update_inside_only: bool = True
+    min_step_cap: int = 50
+    max_step_cap: int = 500
+    initiation: InitiationConfig = field(default_factory=InitiationConfig)
+
+    def __post_init__(self):
+        from cst_torchrl.skills.option_init import INIT_STEPS, InitStep
+
+        steps = []
+        for k, st in enumerate(self.init):
+            if isinstance(st, dict) or (hasattr(st, "keys") and "_target_" in st):
+                from hydra.utils import instantiate
+
+                try:
+                    st = instantiate(st)
+                except Exception as e:  # noqa: BLE001 - a bad step is the user's input
+                    raise ValueError(f"init step {k + 1}: {str(e).splitlines()[0]}") from None
+            if not isinstance(st, InitStep):
+                names = ", ".join(f"{c.__module__}.{c.__name__}" for c in INIT_STEPS)
+                raise ValueError(f"init step {k + 1}: {st!r} is not an init step ({names})")
+            steps.append(st)
+        self.init = steps
+        if isinstance(self.initiation, dict):
+            self.initiation = InitiationConfig(**self.initiation)
 
 
 @dataclass(frozen=True)
@@ -128,8 +183,7 @@ class OptionSet(nn.Module):
                  parents: Sequence[int], step_caps: Sequence[int], *, num_actions: int = 5, order: int = 3,
                  alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01,
                  termination_reward: float = 10000.0, initiation_kw: Optional[dict] = None,
-                 update_inside_only: bool = False, terminate_outside: bool = False,
-                 options: Optional[Sequence[Option]] = None,
+                 update_inside_only: bool = False, options: Optional[Sequence[Option]] = None,
                  dtype: torch.dtype = torch.float32):
         super().__init__()
         O = len(groups)
@@ -139,7 +193,7 @@ class OptionSet(nn.Module):
             raise ValueError("OptionSet: a parent must be -1 or an option index")
         self.num_runs, self.num_options, self.num_actions = int(num_runs), O, int(num_actions)
         self.order, self.gamma, self.termination_reward = int(order), float(gamma), float(termination_reward)
-        self.update_inside_only, self.terminate_outside = bool(update_inside_only), bool(terminate_outside)
+        self.update_inside_only = bool(update_inside_only)
         self.options = list(options) if options is not None else []
         g = torch.as_tensor(list(groups), dtype=torch.long)
         local = torch.zeros(O, dtype=torch.long)
@@ -162,144 +216,46 @@ class OptionSet(nn.Module):
 
     # ------------------------------------------------------------------ building from a tree
     @classmethod
-    def from_tree(cls, tree, num_runs: int, *, actions: Optional[Sequence[Tensor]] = None,
-                  rewards: Optional[Sequence[Tensor]] = None, init: str = "replay", replay_passes: int = 10,
-                  imitation_margin: float = 1000.0, imitation_ridge: float = 1e-4, imitation_scope: str = "own",
-                  demo_negatives: bool = False, min_step_cap: int = 50, max_step_cap: int = 500,
-                  generator: Optional[torch.Generator] = None, **kw) -> "OptionSet":
-        """Options of every node of ``tree`` (a ``SkillTree``; option ``k`` = node ``k``).
-
-        ``actions[k] [T_k]`` and ``rewards[k] [T_k]`` are the demonstrations behind
-        ``tree.observations[k]`` (needed by the ``replay`` and ``imitation`` steps of ``init``;
-        ``imitation_margin`` and ``imitation_ridge`` are that step's, see the module docstring).
-        The initiation sets are fit on the nodes' member states (pseudo-negatives from
-        ``generator``). ``kw`` go to the constructor.
-        """
-        models = tree.models
+    def from_tree(cls, tree, num_runs: int, num_actions: int, config: Optional["OptionConfig"] = None,
+                  generator: Optional[torch.Generator] = None, dtype: torch.dtype = torch.float32) -> "OptionSet":
+        """Options of every node of ``tree`` (a ``SkillTree``; option ``k`` = node ``k``) for
+        ``num_runs`` runs and ``num_actions`` primitive actions, set up as ``config`` says (default :class:`OptionConfig`): the
+        initiation sets first fit on the nodes' member states (pseudo-negatives from
+        ``generator``), then the ``config.init`` steps applied in order
+        (:mod:`cst_torchrl.skills.option_init`)."""
+        c = OptionConfig() if config is None else config
         used = sorted({n.model for n in tree.nodes})
         group_of_model = {m: k for k, m in enumerate(used)}
         opts = []
         for n in tree.nodes:
             segs = tuple((k, tree.chains[k][j].start, tree.chains[k][j].end) for k, j in n.members)
             longest = max(e - s + 1 for _, s, e in segs)
-            cap = int(min(max_step_cap, max(min_step_cap, 2 * longest)))
+            cap = int(min(c.max_step_cap, max(c.min_step_cap, 2 * longest)))
             opts.append(Option(n.id, -1 if n.parent is None else int(n.parent), group_of_model[n.model], 0, cap, segs))
-        self = cls(num_runs, [models[m].abstraction for m in used], [o.group for o in opts], [o.parent for o in opts],
-                   [o.step_cap for o in opts], options=opts, **kw)
+        self = cls(num_runs, [tree.models[m].abstraction for m in used], [o.group for o in opts],
+                   [o.parent for o in opts], [o.step_cap for o in opts], num_actions=num_actions,
+                   order=c.order, alpha=c.alpha, gamma=c.gamma, epsilon=c.epsilon,
+                   termination_reward=c.termination_reward, initiation_kw=dataclasses.asdict(c.initiation),
+                   update_inside_only=c.update_inside_only, options=opts, dtype=dtype)
         self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
-        states = [tree.member_states(n.id) for n in tree.nodes]
-        negatives = [torch.cat([x for m, x in enumerate(states) if m != o]) for o in range(len(states))] \
-            if demo_negatives else None  # every demonstrated state belongs to exactly one node
-        self.fit_initiation(states, generator=generator, negatives=negatives)
-        steps = [] if init == "none" else init.split("+")
-        if init != "none" and any(st not in ("lstsq", "imitation", "replay") for st in steps):
-            raise ValueError(f"init must be 'none' or '+'-joined steps of lstsq, imitation, replay; got {init!r}")
-        for st in steps:
-            if st == "lstsq":
-                if tree.merge_order != self.order:
-                    raise ValueError(f"init 'lstsq' needs the tree's merge order ({tree.merge_order}) = option order "
-                                     f"({self.order})")
-                self.init_least_squares([n.stats.weights(tree.prior) for n in tree.nodes])
-            elif actions is None or (st == "replay" and rewards is None):
-                raise ValueError(f"init {st!r} needs the demonstrations' actions" + (" and rewards" if st == "replay" else ""))
-            elif st == "imitation":
-                self.init_imitation(tree.observations, actions, margin=imitation_margin, ridge=imitation_ridge,
-                                    scope=imitation_scope)
-            else:
-                self.replay(tree.observations, actions, rewards, passes=replay_passes)
+        self.fit_initiation([tree.member_states(n.id) for n in tree.nodes], generator=generator)
+        for step in c.init:
+            step.apply(self, tree)
         return self
 
     @torch.no_grad()
-    def fit_initiation(self, states: Sequence[Tensor], generator: Optional[torch.Generator] = None,
-                       negatives: Optional[Sequence[Tensor]] = None) -> None:
+    def fit_initiation(self, states: Sequence[Tensor], generator: Optional[torch.Generator] = None) -> None:
         """First fit of every option's initiation set (all runs) on the positives ``states[o] [n_o, D]``
-        and, if given, the negatives ``negatives[o] [n'_o, D]`` (besides the classifier's uniform
-        pseudo-negatives)."""
+        (against the classifier's uniform pseudo-negatives, drawn from ``generator``)."""
         for k, grp in enumerate(self.groups):
             mem = self._members[k].tolist()
             xs = [states[o] for o in mem]
-            ys = [torch.ones(s.shape[0], dtype=torch.bool) for s in xs]
-            if negatives is not None:
-                xs = [torch.cat([x, negatives[o].to(x)]) for x, o in zip(xs, mem)]
-                ys = [torch.cat([y, torch.zeros(negatives[o].shape[0], dtype=torch.bool)]) for y, o in zip(ys, mem)]
             x = torch.cat(xs).repeat(self.num_runs, 1)
-            y = torch.cat(ys).repeat(self.num_runs)
+            y = torch.ones(x.shape[0], dtype=torch.bool)
             n = torch.tensor([s.shape[0] for s in xs])
             opt = torch.repeat_interleave(torch.arange(len(mem)), n).repeat(self.num_runs)
             run = torch.arange(self.num_runs).repeat_interleave(int(n.sum()))
             grp.initiation.fit(x, run, opt, labels=y, generator=generator)
-
-    @torch.no_grad()
-    def init_least_squares(self, value_weights: Sequence[Tensor]) -> None:
-        """``Q_o(s, a) = value_weights[o] . phi_o(s)`` for every action and run."""
-        for k, grp in enumerate(self.groups):
-            for j, o in enumerate(self._members[k].tolist()):
-                grp.q.init_from_value(value_weights[o].reshape(1, -1).expand(self.num_runs, -1),
-                                      torch.arange(self.num_runs), j)
-
-    @torch.no_grad()
-    def init_imitation(self, observations: Sequence[Tensor], actions: Sequence[Tensor], margin: float = 1000.0,
-                       ridge: float = 1e-4, scope: str = "own") -> None:
-        """Add ``margin * P_o(a | s)`` to every run's ``Q_o`` (module docstring): ``P_o`` is the ridge
-        regression of the one-hot demonstrated actions ``actions[k] [T_k]`` on ``phi_o`` at the
-        states ``observations[k] [T_k, D]`` of option ``o``'s segments."""
-        from cst_torchrl.learners.ridge import ridge as ridge_fit
-
-        if not self.options:
-            raise ValueError("init_imitation needs the options' segments (build with from_tree)")
-        if scope not in ("own", "children", "subtree"):
-            raise ValueError(f"imitation scope must be 'own', 'children' or 'subtree', got {scope!r}")
-
-        def below(o: int, deep: bool) -> tuple:
-            kids = [c for c in self.options if c.parent == o]
-            return sum((c.segments + (below(c.id, deep) if deep else ()) for c in kids), ())
-
-        for o in self.options:
-            grp = self.groups[o.group]
-            segs = o.segments + (below(o.id, scope == "subtree") if scope != "own" else ())
-            x = torch.cat([observations[k][st:en + 1] for k, st, en in segs]).double()
-            a = torch.cat([torch.as_tensor(actions[k]).reshape(-1)[st:en + 1] for k, st, en in segs]).long()
-            phi = grp.basis(grp.abstraction(x))
-            lam = float(ridge) * float((phi * phi).sum(-1).mean())
-            w = ridge_fit(phi, torch.nn.functional.one_hot(a, self.num_actions).double(), lam)  # [m, A]
-            grp.q.weight[:, o.local] += float(margin) * w.T.to(grp.q.weight)
-
-    @torch.no_grad()
-    def replay(self, observations: Sequence[Tensor], actions: Sequence[Tensor], rewards: Sequence[Tensor],
-               passes: int = 10) -> None:
-        """Experience replay of the demonstrated segments (module docstring), computed for run 0
-        and copied to every run (replay is deterministic)."""
-        if not self.options:
-            raise ValueError("replay needs the options' segments (build with from_tree)")
-        s, a, r, s2, term, opt, off = [], [], [], [], [], [], []
-        for o in self.options:
-            for k, st, en in o.segments:
-                obs = observations[k].double()
-                t = torch.arange(st, en + 1)
-                s.append(obs[t])
-                s2.append(obs[(t + 1).clamp(max=obs.shape[0] - 1)])
-                a.append(torch.as_tensor(actions[k]).reshape(-1)[t].long())
-                rr = torch.as_tensor(rewards[k], dtype=torch.float64).reshape(-1)[t].clone()
-                last = t == en
-                if o.parent >= 0:
-                    rr = rr + last.double() * self.termination_reward
-                r.append(rr)
-                term.append(last)
-                opt.append(torch.full_like(t, o.id))
-                off.append(t - st)
-        s, s2, a, r = torch.cat(s), torch.cat(s2), torch.cat(a), torch.cat(r)
-        term, opt, off = torch.cat(term), torch.cat(opt), torch.cat(off)
-        order = torch.argsort(off, stable=True)
-        s, s2, a, r, term, opt, off = (v[order] for v in (s, s2, a, r, term, opt, off))
-        counts = torch.bincount(off).tolist()
-        bounds = [0] + torch.cumsum(torch.tensor(counts), 0).tolist()
-        run0 = torch.zeros_like(opt)
-        for _ in range(int(passes)):
-            for i in range(len(counts)):
-                sl = slice(bounds[i], bounds[i + 1])
-                self.q_update(s[sl], a[sl], r[sl], s2[sl], term[sl], run0[sl], opt[sl], add_termination_reward=False)
-        for grp in self.groups:
-            grp.q.weight.copy_(grp.q.weight[:1].expand_as(grp.q.weight))
 
     # ------------------------------------------------------------------ per-step queries
     def _split(self, option: Tensor):
@@ -347,8 +303,6 @@ class OptionSet(nn.Module):
         hold = self.target_holds(obs, run, goal, inside=inside).gather(1, opt.unsqueeze(1)).squeeze(1)
         success = hold & (option >= 0)
         ended = success | ((option >= 0) & (steps >= self.step_cap[opt]))
-        if self.terminate_outside:
-            ended = ended | ((option >= 0) & ~inside.gather(1, opt.unsqueeze(1)).squeeze(1))
         return ended, success
 
     def learns_at(self, obs: Tensor, run: Tensor, option: Tensor) -> Tensor:

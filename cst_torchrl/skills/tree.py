@@ -55,6 +55,10 @@ class SkillTree:
         prior: evidence prior of the merge test.
         overlap: two segments overlap when some pair of their states is within this distance
             (Euclidean, in the abstraction's ``[0, 1]^d`` coordinates).
+
+    Per demonstration ``k`` the tree keeps ``observations[k] [T_k, D]`` and, when given,
+    ``actions[k] [T_k]`` (long) and ``rewards[k] [T_k]`` (float64): what an agent's option
+    initialisation reads (:mod:`cst_torchrl.skills.option_init`).
     """
 
     models: list[Model]
@@ -65,23 +69,37 @@ class SkillTree:
     chains: list[SkillChain] = field(default_factory=list)
     observations: list[Tensor] = field(default_factory=list, repr=False)
     assignment: list[list[int]] = field(default_factory=list)
+    actions: list[Tensor] = field(default_factory=list, repr=False)
+    rewards: list[Tensor] = field(default_factory=list, repr=False)
 
     # ------------------------------------------------------------------ building
     @classmethod
     def from_chains(cls, chains: Sequence[SkillChain], observations: Sequence[Tensor], models: Sequence[Model],
-                    *, merge_order: int, prior: EvidencePrior = EvidencePrior(), overlap: float = 0.05) -> "SkillTree":
-        """Merge ``chains`` (segmented with ``merge_order`` statistics) of ``observations [T_k, D]``."""
-        if len(chains) != len(observations):
-            raise ValueError(f"{len(chains)} chains but {len(observations)} observation tensors")
+                    *, merge_order: int, prior: EvidencePrior = EvidencePrior(), overlap: float = 0.05,
+                    actions: Sequence[Tensor] | None = None, rewards: Sequence[Tensor] | None = None) -> "SkillTree":
+        """Merge ``chains`` (segmented with ``merge_order`` statistics) of ``observations [T_k, D]``
+        (with the demonstrations' ``actions [T_k]`` and ``rewards [T_k]``, if given)."""
+        n = len(chains)
+        if any(x is not None and len(x) != n for x in (observations, actions, rewards)):
+            raise ValueError(f"{n} chains, {len(observations)} observation tensors"
+                             + "".join(f", {len(x)} {name}" for x, name in ((actions, "actions"), (rewards, "rewards"))
+                                       if x is not None))
         tree = cls(list(models), merge_order, prior, overlap)
-        for chain, obs in zip(chains, observations):
-            tree.add_chain(chain, obs)
+        for k, (chain, obs) in enumerate(zip(chains, observations)):
+            tree.add_chain(chain, obs, None if actions is None else actions[k], None if rewards is None else rewards[k])
         return tree
 
-    def add_chain(self, chain: SkillChain, observation: Tensor) -> list[int]:
-        """Merge one chain into the tree; returns the node id of each of its segments."""
+    def add_chain(self, chain: SkillChain, observation: Tensor, actions: Tensor | None = None,
+                  rewards: Tensor | None = None) -> list[int]:
+        """Merge one chain into the tree; returns the node id of each of its segments. ``actions``
+        and ``rewards`` (``[T]``) are kept for every chain or for none."""
         if observation.shape[0] != chain.length:
             raise ValueError(f"chain of {chain.length} steps but observation of {observation.shape[0]}")
+        for name, x, kept in (("actions", actions, self.actions), ("rewards", rewards, self.rewards)):
+            if self.chains and (x is None) != (not kept):
+                raise ValueError(f"{name} are kept for every chain of a tree or for none")
+            if x is not None and torch.as_tensor(x).reshape(-1).shape[0] != chain.length:
+                raise ValueError(f"chain of {chain.length} steps but {name} of {torch.as_tensor(x).reshape(-1).shape[0]}")
         for s in chain:
             if s.merge_stats is None:
                 raise ValueError("segments carry no merge statistics: segment with ChangepointDetector(merge_order=...)")
@@ -91,6 +109,10 @@ class SkillTree:
         k = len(self.chains)
         self.chains.append(chain)
         self.observations.append(observation)
+        if actions is not None:
+            self.actions.append(torch.as_tensor(actions).reshape(-1).long())
+        if rewards is not None:
+            self.rewards.append(torch.as_tensor(rewards).reshape(-1).double())
         ids = [-1] * len(chain)
         parent, candidates = None, self.roots
         i = len(chain) - 1
@@ -196,6 +218,8 @@ class SkillTree:
             "assignment": self.assignment,
         }
         tensors = {f"obs{k}": o.detach().cpu() for k, o in enumerate(self.observations)}
+        tensors |= {f"actions{k}": a.detach().cpu() for k, a in enumerate(self.actions)}
+        tensors |= {f"rewards{k}": r.detach().cpu() for k, r in enumerate(self.rewards)}
         for n in self.nodes:
             for name, t in n.stats.to_dict().items():
                 tensors[f"node{n.id}.{name}"] = torch.as_tensor(t).detach().cpu()
@@ -231,6 +255,10 @@ class SkillTree:
                         for s, q in zip(c["segments"], c["models"])]
                 tree.chains.append(SkillChain(segs, c["length"], c["log_prob"]))
                 tree.observations.append(t[f"obs{k}"])
+                if f"actions{k}" in t:
+                    tree.actions.append(t[f"actions{k}"])
+                if f"rewards{k}" in t:
+                    tree.rewards.append(t[f"rewards{k}"])
             tree.assignment = meta["assignment"]
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path}: corrupt skill tree ({type(e).__name__}: {e})") from None

@@ -1,0 +1,52 @@
+"""The agents' settings: one typed home each, defaults = the measured winners.
+
+:class:`CSTConfig` (the CST agent) holds a :class:`ManagerConfig` and an
+:class:`~cst_torchrl.skills.option.OptionConfig`; :class:`FlatConfig` is the flat Sarsa baseline's.
+They are plain dataclasses, and also the schemas of the experiment configs: Hydra / OmegaConf
+check every override against them (an unknown key or a value of the wrong type is refused when the
+config is composed, before any work), and ``OmegaConf.to_object`` returns these very objects.
+
+Deviations from the paper (each named, measured and listed in docs/deviations.md): the options'
+``init`` (least squares + imitation, not replay), ``update_inside_only``, the manager's ``replay``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from cst_torchrl.skills.option import InitiationConfig, OptionConfig
+
+__all__ = ["CSTConfig", "ManagerConfig", "FlatConfig", "OptionConfig", "InitiationConfig"]
+
+
+@dataclass
+class ManagerConfig:
+    """The CST agent's SMDP Sarsa manager: Fourier ``order`` (paper: 5), ``alpha`` (0.0005,
+    scaled per feature), ``epsilon`` (0.01), ``gamma`` (1), and ``replay`` passes of experience
+    replay of the demonstrations' option chains into its values before learning (a deviation;
+    0: none, the paper)."""
+
+    order: int = 5
+    alpha: float = 0.0005
+    epsilon: float = 0.01
+    gamma: float = 1.0
+    replay: int = 100
+
+
+@dataclass
+class CSTConfig:
+    """The CST agent: its manager and its options."""
+
+    manager: ManagerConfig = field(default_factory=ManagerConfig)
+    options: OptionConfig = field(default_factory=OptionConfig)
+
+
+@dataclass
+class FlatConfig:
+    """Flat linear Sarsa over primitive actions: Fourier ``order`` (5) over the full state,
+    ``alpha`` (0.0005 scaled per feature), ``epsilon`` (0.01), ``gamma`` (1)."""
+
+    order: int = 5
+    alpha: float = 0.0005
+    epsilon: float = 0.01
+    gamma: float = 1.0

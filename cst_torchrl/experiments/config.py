@@ -1,0 +1,74 @@
+"""Typed schemas of the experiment configs (``configs/*.yaml``), registered in Hydra's ConfigStore.
+
+``configs/pinball.yaml`` names ``pinball_schema`` (:class:`PinballConfig`) in its defaults list, so
+composing it checks every key and value against these dataclasses: ``train.runs=abc`` or
+``+train.foo=1`` is refused before any work, and :func:`cst_torchrl.cli.load_config` returns the
+typed objects (``OmegaConf.to_object``), the agents' settings as :class:`CSTConfig` and
+:class:`FlatConfig` themselves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+from hydra.core.config_store import ConfigStore
+
+from cst_torchrl.agents.config import CSTConfig, FlatConfig
+
+__all__ = ["PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig"]
+
+
+@dataclass
+class DemosConfig:
+    """``path``: a saved DemonstrationSet directory (``None``: the automatic demonstrator);
+    ``per_start``: demonstrations per start state (the paper: one pair, one per start)."""
+
+    path: Optional[str] = None
+    per_start: int = 1
+
+
+@dataclass
+class SegmentConfig:
+    """Segmentation and merging (docs/algorithm.md; the paper's PinBall values)."""
+
+    expected_length: float = 100.0   # k
+    num_kept: int = 30               # M (the paper prints M and N swapped)
+    max_particles: int = 50          # N
+    order: int = 1                   # Fourier order of the segmentation models
+    merge_order: int = 3             # the learner's basis, used for merging
+    gamma: float = 1.0
+    weight_var: float = 1.0e8        # prior weight variance
+    u: float = 100.0                 # noise prior InvGamma(v/2, u/2)
+    v: float = 1.0
+    alignment_variance: float = 0.25  # isotropic Gaussians at the first demonstration's changepoints; 0: none
+    overlap: float = 0.05            # merge overlap test distance in the abstraction's [0, 1]^d
+
+
+@dataclass
+class TrainConfig:
+    """Learning: ``runs`` agents per method for ``episodes`` episodes each, capped at
+    ``max_actions`` actions; the CST agent's settings ``cst`` and the flat baseline's ``flat``."""
+
+    runs: int = 4
+    episodes: int = 4
+    max_actions: int = 10000
+    flat_baseline: bool = True
+    resume: bool = False
+    cst: CSTConfig = field(default_factory=CSTConfig)
+    flat: FlatConfig = field(default_factory=FlatConfig)
+
+
+@dataclass
+class PinballConfig:
+    """The paper's PinBall pipeline (``cst-torchrl pinball``)."""
+
+    layout: str = "pinball_hard_multi"
+    seed: int = 0
+    out: str = "outputs/pinball"
+    demos: DemosConfig = field(default_factory=DemosConfig)
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+ConfigStore.instance().store(name="pinball_schema", node=PinballConfig)
