@@ -1,17 +1,21 @@
-"""Steps per second of CST and flat agents acting and learning in the batched PinBall physics.
+"""Per-step cost of CST and flat agents acting and learning on a batched ``PinBallEnv``.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_agents.py [--runs 10] [--steps 400]
 
-Each agent: ``train(...)`` on ``pinball_hard_multi`` with ``runs`` env rows (one per run), stopped
-after ``steps`` loop steps (``stop_after_steps``); the raw physics alone at the same batch is the
-floor. Needs a skill tree: built from one planner demonstration pair (about 20 s) unless
-``--tree DIR`` holds ``skill_tree.pt`` (as `cst-torchrl pinball` writes it).
+Each agent: ``train(...)`` on ``pinball_hard_multi`` through ``PinBallEnv`` of ``runs`` rows (one per
+run, float64 observations), stopped after ``steps`` loop steps (``stop_after_steps``); the floor is
+the same env stepped alone (``env.step`` + ``step_mdp``, random actions) in the same process. Needs
+a skill tree: built from one planner demonstration pair (about 20 s) unless ``--tree DIR`` holds
+``skill_tree.pt`` (as `cst-torchrl pinball` writes it). ``--profile`` prints cProfile's top
+functions of the CST agent's steps.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import platform
+import pstats
 import time
 from pathlib import Path
 
@@ -23,45 +27,56 @@ def main():
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--tree", default="runs/bench_agents")
+    p.add_argument("--profile", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(1)
-    from envs.pinball import PINBALL_ABSTRACTIONS
+    from torchrl.envs.utils import step_mdp
+
     from cst_torchrl.agents import CSTAgent, FlatAgent, train
     from cst_torchrl.basis import Abstraction
-    from cst_torchrl.skills.tree import SkillTree
     from cst_torchrl.cli import load_config
-    from cst_torchrl.experiments.learning import pinball_stepper
     from cst_torchrl.experiments.pinball import build_tree, demonstrations
+    from cst_torchrl.skills.tree import SkillTree
+    from envs.pinball import PINBALL_ABSTRACTIONS, PinBallEnv
 
     out = Path(a.tree)
     out.mkdir(parents=True, exist_ok=True)
-    if not (out / "skill_tree.pt").exists():
+    if not (out / "skill_tree.pt").exists() or not SkillTree.load(out / "skill_tree.pt").actions:
         cfg = load_config("pinball", [])
-        ds = demonstrations(cfg)
-        build_tree(cfg, ds.trajectories).save(out / "skill_tree.pt")
-    stepper, _ = pinball_stepper("pinball_hard_multi")
-    step_fn, starts = stepper.step_fn, stepper.starts
+        build_tree(cfg, demonstrations(cfg).trajectories).save(out / "skill_tree.pt")
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "skill_tree.pt"), abstraction=ab)}
-    s = starts[torch.zeros(a.runs, dtype=torch.long)]
+
+    def env():
+        return PinBallEnv("pinball_hard_multi", batch_size=(a.runs,), dtype=torch.float64, seed=0)
+
+    e = env()
+    td = e.reset()
+    g = torch.Generator().manual_seed(0)
     t = time.perf_counter()
     for _ in range(a.steps):
-        s, _, _ = step_fn(s, torch.randint(0, 5, (a.runs,)))
-    phys = a.steps / (time.perf_counter() - t)
+        td["action"] = torch.randint(0, 5, (a.runs,), generator=g)
+        td = step_mdp(e.step(td), keep_other=True)
+    floor = (time.perf_counter() - t) / a.steps * 1e3
     print(f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, "
           f"{time.strftime('%Y-%m-%d')}, B = {a.runs}")
-    print(f"raw physics: {phys:.0f} loop steps/s ({phys * a.runs:.0f} ball-actions/s)")
+    print(f"PinBallEnv step + step_mdp alone: {floor:.3f} ms/step")
     for name, agent in agents.items():
         # build cost (options: initiation fits and replay) is excluded: time a 1-step call first
         t = time.perf_counter()
-        train(agent, stepper, 1000, a.runs, seed=0, stop_after_steps=1, progress=False)
+        train(agent, env(), 1000, a.runs, seed=0, stop_after_steps=1, progress=False)
         build = time.perf_counter() - t
+        prof = cProfile.Profile() if a.profile and name == "cst" else None
         t = time.perf_counter()
-        train(agent, stepper, 1000, a.runs, seed=0, stop_after_steps=a.steps, progress=False)
-        dt = time.perf_counter() - t - build
-        sps = a.steps / dt
-        print(f"{name}: {sps:.0f} loop steps/s ({sps * a.runs:.0f} agent-actions/s), build {build:.1f} s, "
-              f"{1e3 / sps:.2f} ms/step vs physics {1e3 / phys:.2f} ms/step")
+        if prof is not None:
+            prof.enable()
+        train(agent, env(), 1000, a.runs, seed=0, stop_after_steps=a.steps, progress=False)
+        if prof is not None:
+            prof.disable()
+        ms = (time.perf_counter() - t - build) / a.steps * 1e3
+        print(f"{name}: {ms:.3f} ms/step in all, {ms - floor:.3f} ms beyond the env step; build {build:.1f} s")
+        if prof is not None:
+            pstats.Stats(prof).sort_stats("tottime").print_stats(25)
 
 
 if __name__ == "__main__":

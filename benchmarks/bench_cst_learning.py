@@ -10,7 +10,7 @@ one process per variant (``--jobs`` at a time, one thread each).
     .venv/bin/python benchmarks/bench_cst_learning.py --tree outputs/pinball/skill_tree.pt --runs 20 --episodes 12
 
 (the tree ``make demo`` writes, with the demonstrations' actions and rewards). Prints, per variant, the goal rate and the median steps of
-every episode, and the option counts (starts, successes, time-outs); ``--out DIR`` keeps each
+every episode, and the option counts (starts, successes); ``--out DIR`` keeps each
 variant's per-episode CSV (``DIR/<variant>.csv``, as the training loop writes it).
 """
 
@@ -53,7 +53,8 @@ def run_variant(name: str, tree_path: str, layout: str, runs: int, episodes: int
                 out: str | None) -> tuple:
     torch.set_num_threads(1)
     from cst_torchrl.agents import CSTAgent, CSTConfig, train
-    from cst_torchrl.experiments.learning import pinball_stepper, read_log
+    from cst_torchrl.experiments.learning import read_log
+    from envs.pinball import PinBallEnv
     from cst_torchrl.skills.tree import SkillTree
 
     config = CSTConfig()
@@ -63,10 +64,12 @@ def run_variant(name: str, tree_path: str, layout: str, runs: int, episodes: int
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(out or tmp) / f"{name}.csv"
         log.parent.mkdir(parents=True, exist_ok=True)
-        res = train(agent, pinball_stepper(layout)[0], episodes, runs, seed=seed, log_path=log, max_episode_steps=cap,
-                    progress=False)
+        env = PinBallEnv(layout, batch_size=(runs,), dtype=torch.float64, seed=seed)
+        res = train(agent, env, episodes, runs, seed=seed, log_path=log, max_episode_steps=cap, progress=False)
         _, steps, reached = read_log(log, runs, episodes)
-    return name, time.perf_counter() - t, res.counts, steps, reached
+    counts = {"option_starts": res.log.option_starts.sum((0, 1)).tolist(),
+              "option_successes": res.log.option_successes.sum((0, 1)).tolist()}
+    return name, time.perf_counter() - t, counts, steps, reached
 
 
 def _run(job: tuple) -> tuple:
@@ -98,8 +101,7 @@ def main() -> None:
                   f"{reached[:, late].mean():.2f}")
             print("  goal rate    ", " ".join(f"{v:.2f}" for v in reached.mean(0)))
             print("  median steps ", " ".join(f"{int(v)}" for v in np.median(steps, 0)))
-            print("  option starts", counts["option_starts"], "successes", counts["option_successes"],
-                  "time-outs", counts["option_timeouts"], flush=True)
+            print("  option starts", counts["option_starts"], "successes", counts["option_successes"], flush=True)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ import argparse
 
 import torch
 
-from cst_torchrl.experiments.learning import pinball_stepper
+from envs.pinball import Geometry, load_layout, pinball_step
 from cst_torchrl.skills.option import OptionConfig, OptionSet
 from cst_torchrl.skills.option_init import Imitation, LeastSquares, Replay
 from cst_torchrl.skills.tree import SkillTree
@@ -52,7 +52,12 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(1)
     tree = SkillTree.load(a.tree)
-    step_fn = pinball_stepper(a.layout)[0].step_fn
+    geom = Geometry(load_layout(a.layout))
+
+    def step_fn(s, act):
+        nxt, goal, _ = pinball_step(geom, s, act)
+        return nxt, None, goal
+
     for init in a.inits.split(","):
         g = torch.Generator().manual_seed(0)
         opts = OptionSet.from_tree(tree, 1, 5, OptionConfig(init=INITS[init]()), generator=g, dtype=torch.float64)

@@ -8,21 +8,26 @@ learnt by SMDP Sarsa (:meth:`OptionManager.smdp_update`). A chosen option runs i
 its termination (:meth:`OptionSet.terminates`: target reached, or its step cap); a primitive choice
 lasts one step.
 
-Per-env state in the tensordict (all at the root; :meth:`make_tensordict_primer` puts them in the
-env's specs so that ``env.rollout(policy=manager)``, ``Collector`` and batched envs carry them from
-step to step and reset them, per env, on (partial) resets):
+Per-env state in the tensordict, namespaced under ``"cst"`` (:meth:`make_tensordict_primer` puts
+it in the env's specs so that ``env.rollout(policy=manager)``, collectors and batched envs carry it
+from step to step and reset it, per env, on (partial) resets):
 
-* ``"option"`` long: the executing option, -1 = none (a primitive choice, or nothing yet);
-* ``"option_steps"`` long: steps taken by the current choice;
-* ``"choice"`` long: the current extended action (-1 = none yet);
-* ``"choice_start"`` float ``[D]``: the observation where the current choice was made (the SMDP
-  update's ``s`` and the initiation refinement's start state).
+* ``("cst", "option")`` long: the executing option, -1 = none (a primitive choice, or nothing yet);
+* ``("cst", "option_steps")`` long: steps taken by the current choice;
+* ``("cst", "choice")`` long: the current extended action (-1 = none yet);
+* ``("cst", "choice_start")`` float ``[D]``: the observation where the current choice was made
+  (the SMDP update's ``s`` and the initiation refinement's start state).
 
-``forward`` also writes ``"action"`` (the primitive action to take), ``"decision"`` (bool: a new
-choice was made at this state) and ``"option_ended"`` / ``"option_success"`` (bool: the option
-executing up to this state terminated here / reached its target). Rewards are not seen by the
-policy (``step_mdp`` drops them); the SMDP return of a choice is accumulated by the training loop
-(:mod:`cst_torchrl.agents.loop`), which calls the same tensor-level :meth:`OptionManager.step`.
+``forward`` also writes ``"action"`` (the primitive action in the env's encoding: an index for a
+``Categorical`` action spec, a one-hot vector for ``OneHot``), ``("cst", "action")`` (its index),
+``("cst", "decision")`` (bool: a new choice was made at this state) and ``("cst",
+"option_ended")`` / ``("cst", "option_success")`` (bool: the option executing up to this state
+terminated here / reached its target). A caller that has already evaluated the options'
+termination at this state (the training loop, :mod:`cst_torchrl.agents.loop`) passes it as
+``("cst", "ended_at_obs")`` / ``("cst", "success_at_obs")``, which ``forward`` consumes. Under
+``torchrl.envs.utils.set_exploration_type(ExplorationType.DETERMINISTIC)`` (or ``MODE``) both the
+manager and the options act greedily (epsilon 0). Rewards are not seen by the policy; the SMDP
+return of a choice is accumulated by the training loop.
 
 Runs: ``R`` independent learners live in the leading dimension of the weights; env ``b`` of a
 flattened batch of ``B = R * E`` belongs to run ``b // E`` (``envs_per_run = E``).
@@ -37,10 +42,20 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
+from cst_torchrl.actions import DiscreteActions
 from cst_torchrl.basis import Abstraction, FourierBasis
 from cst_torchrl.learners import LinearQ, epsilon_greedy
 
-__all__ = ["OptionManager", "OptionState"]
+__all__ = ["OptionManager", "OptionState", "greedy_now"]
+
+STATE_KEYS = ("option", "option_steps", "choice", "choice_start")
+
+
+def greedy_now() -> bool:
+    """Whether TorchRL's current exploration type asks for greedy actions (``DETERMINISTIC`` or ``MODE``)."""
+    from torchrl.envs.utils import ExplorationType, exploration_type
+
+    return exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
 
 
 class OptionState(NamedTuple):
@@ -74,7 +89,9 @@ class OptionManager(TensorDictModuleBase):
             i.e. a flat Sarsa agent).
         abstraction: the manager's view of the observation (PinBall: the full state).
         num_runs: ``R``.
-        num_actions: primitive actions ``A``.
+        actions: the primitive actions: a :class:`~cst_torchrl.actions.DiscreteActions` (from
+            the env's action spec, :func:`~cst_torchrl.actions.discrete_actions`) or their
+            number ``A`` (taken as indices).
         order: Fourier order (paper: 5).
         alpha, gamma, epsilon: Sarsa parameters (paper: 0.0005, 1, 0.01).
         envs_per_run: ``E`` (env ``b`` belongs to run ``b // E``).
@@ -82,7 +99,7 @@ class OptionManager(TensorDictModuleBase):
         generator: the ``torch.Generator`` of all exploration draws (manager and options).
     """
 
-    def __init__(self, options, abstraction: Abstraction, num_runs: int, *, num_actions: int = 5, order: int = 5,
+    def __init__(self, options, abstraction: Abstraction, num_runs: int, *, actions: DiscreteActions | int, order: int = 5,
                  alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01, envs_per_run: int = 1,
                  observation_key="observation", generator: Optional[torch.Generator] = None,
                  dtype: torch.dtype = torch.float32):
@@ -90,6 +107,10 @@ class OptionManager(TensorDictModuleBase):
         self.options = options
         self.abstraction = abstraction
         self.basis = FourierBasis(abstraction.dim, order)
+        if isinstance(actions, int):
+            actions = DiscreteActions(actions, False, torch.long)
+        self.actions = actions
+        num_actions = actions.n
         self.num_runs, self.num_actions, self.envs_per_run = int(num_runs), int(num_actions), int(envs_per_run)
         self.num_options = 0 if options is None else options.num_options
         if options is not None and options.num_runs != self.num_runs:
@@ -98,9 +119,9 @@ class OptionManager(TensorDictModuleBase):
                                     alpha=alpha, gamma=gamma, epsilon=epsilon, dtype=dtype)
         self.generator = generator if generator is not None else torch.Generator()
         self.observation_key = observation_key
-        self.in_keys = [observation_key, "option", "option_steps", "choice", "choice_start"]
-        self.out_keys = ["action", "option", "option_steps", "choice", "choice_start", "decision",
-                         "option_ended", "option_success"]
+        self.in_keys = [observation_key] + [("cst", k) for k in STATE_KEYS]
+        self.out_keys = ["action"] + [("cst", k) for k in ("action", *STATE_KEYS, "decision", "option_ended",
+                                                            "option_success")]
 
     # ------------------------------------------------------------------ tensor-level API
     def features(self, obs: Tensor) -> Tensor:
@@ -124,12 +145,13 @@ class OptionManager(TensorDictModuleBase):
         return epsilon_greedy(q, eps, self.generator, self.mask(obs, run))
 
     def step(self, obs: Tensor, state: OptionState, run: Optional[Tensor] = None,
-             termination: Optional[tuple[Tensor, Tensor]] = None) -> StepOut:
+             termination: Optional[tuple[Tensor, Tensor]] = None, epsilon: Optional[float] = None) -> StepOut:
         """One decision for every env at ``obs [B, D]`` given the current per-env state.
 
         Ends options whose termination holds here (target or step cap; ``termination = (ended,
         success)`` passes an :meth:`OptionSet.terminates` result already computed at ``obs``),
-        makes a new choice where no option runs, and returns the primitive action of every env."""
+        makes a new choice where no option runs, and returns the primitive action (index) of every
+        env. ``epsilon`` overrides both levels' exploration rate (0: greedy)."""
         B = obs.shape[0]
         run = self.run_index(B, obs.device) if run is None else run
         option, steps, choice, start = state
@@ -140,14 +162,14 @@ class OptionManager(TensorDictModuleBase):
         else:
             ended = success = torch.zeros(B, dtype=torch.bool, device=obs.device)
         need = (option < 0) | ended
-        new = self.choose(obs, run)
+        new = self.choose(obs, run, epsilon=epsilon)
         choice = torch.where(need, new, choice)
         is_opt = choice >= self.num_actions
         option = torch.where(need, torch.where(is_opt, choice - self.num_actions, -1), option)
         steps = torch.where(need, torch.zeros_like(steps), steps)
         start = torch.where(need.unsqueeze(-1), obs.to(start.dtype), start)
         if self.options is not None and bool((option >= 0).any()):
-            opt_action = self.options.act(obs, run, option, self.generator)
+            opt_action = self.options.act(obs, run, option, self.generator, epsilon)
             action = torch.where(option >= 0, opt_action, choice)
         else:
             action = choice
@@ -185,38 +207,37 @@ class OptionManager(TensorDictModuleBase):
         D = obs.shape[-1]
         flat = obs.reshape(-1, D)
         B = flat.shape[0]
+        empty = OptionState.empty(B, D, obs.dtype, obs.device)
 
         def get(key, default):
-            v = tensordict.get(key, None)
+            v = tensordict.get(("cst", key), None)
             return default if v is None else v.reshape(default.shape).to(default.dtype)
 
-        empty = OptionState.empty(B, D, obs.dtype, obs.device)
-        state = OptionState(get("option", empty.option), get("option_steps", empty.steps),
-                            get("choice", empty.choice), get("choice_start", empty.start))
-        out = self.step(flat, state)
-        tensordict.set("action", out.action.reshape(bs))
-        tensordict.set("option", out.state.option.reshape(bs))
-        tensordict.set("option_steps", out.state.steps.reshape(bs))
-        tensordict.set("choice", out.state.choice.reshape(bs))
-        tensordict.set("choice_start", out.state.start.reshape(*bs, D))
-        tensordict.set("decision", out.decision.reshape(bs))
-        tensordict.set("option_ended", out.ended.reshape(bs))
-        tensordict.set("option_success", out.success.reshape(bs))
+        state = OptionState(*(get(k, d) for k, d in zip(STATE_KEYS, empty)))
+        known = [tensordict.pop(("cst", k), None) for k in ("ended_at_obs", "success_at_obs")]
+        termination = None if known[0] is None else tuple(t.reshape(B) for t in known)
+        out = self.step(flat, state, termination=termination, epsilon=0.0 if greedy_now() else None)
+        act = self.actions.encode(out.action)
+        tensordict.set("action", act.reshape(bs + act.shape[1:]))
+        values = (out.action, *out.state, out.decision, out.ended, out.success)
+        for k, v in zip(("action", *STATE_KEYS, "decision", "option_ended", "option_success"), values):
+            tensordict.set(("cst", k), v.reshape(bs + v.shape[1:]))
         return tensordict
 
     def make_tensordict_primer(self, obs_dim: Optional[int] = None, dtype: torch.dtype = torch.float32):
-        """A :class:`~torchrl.envs.TensorDictPrimer` of the per-env state (``"option"`` and
-        ``"choice"`` default -1, ``"option_steps"`` 0, ``"choice_start"`` zeros ``[obs_dim]``),
-        with ``expand_specs=True`` so it fits batched envs."""
+        """A :class:`~torchrl.envs.TensorDictPrimer` of the per-env state (``("cst", "option")``
+        and ``("cst", "choice")`` default -1, ``("cst", "option_steps")`` 0, ``("cst",
+        "choice_start")`` zeros ``[obs_dim]``), with ``expand_specs=True`` so it fits batched envs."""
         from torchrl.data import Composite, Unbounded
         from torchrl.envs import TensorDictPrimer
 
         D = int(obs_dim if obs_dim is not None else max(self.abstraction.columns) + 1)
-        spec = Composite(
+        spec = Composite(cst=Composite(
             option=Unbounded((), dtype=torch.long),
             option_steps=Unbounded((), dtype=torch.long),
             choice=Unbounded((), dtype=torch.long),
             choice_start=Unbounded((D,), dtype=dtype),
-        )
-        return TensorDictPrimer(spec, default_value={"option": -1, "option_steps": 0, "choice": -1,
-                                                     "choice_start": 0.0}, expand_specs=True)
+        ))
+        defaults = {("cst", "option"): -1, ("cst", "option_steps"): 0, ("cst", "choice"): -1,
+                    ("cst", "choice_start"): 0.0}
+        return TensorDictPrimer(spec, default_value=defaults, expand_specs=True)

@@ -15,10 +15,11 @@ from cst_torchrl.skills.tree import SkillTree
 FULL = Abstraction("full", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0, 1.0))
 
 
-def pinball(layout):
-    from cst_torchrl.experiments.learning import pinball_stepper
+def pinball(layout, rows=None, seed=0, **kw):
+    """A PinBallEnv of ``rows`` balls (unbatched for ``None``), seeded."""
+    from envs.pinball import PinBallEnv
 
-    return pinball_stepper(layout)
+    return PinBallEnv(layout, batch_size=() if rows is None else (rows,), seed=seed, dtype=torch.float64, **kw)
 
 
 def small_tree():
@@ -61,14 +62,14 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, kind):
     else:
         agent = small_cst(init=[Replay()])
     kw = dict(episodes=3, runs=2, seed=3, max_episode_steps=60, progress=False)
-    ref, man_ref, _ = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "ref.csv",
+    ref, man_ref, _ = train(agent, pinball("pinball_empty", 2), log_path=tmp_path / "ref.csv",
                             checkpoint_path=tmp_path / "ref.pt", **kw)
-    part = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "run.csv",
-                    checkpoint_path=tmp_path / "run.pt", stop_after_steps=70, **kw).returns
+    part = train(agent, pinball("pinball_empty", 2), log_path=tmp_path / "run.csv",
+                 checkpoint_path=tmp_path / "run.pt", stop_after_steps=70, **kw).returns
     assert torch.isnan(part).any()  # interrupted before the end
     payload = torch.load(tmp_path / "run.pt", weights_only=True)
     assert payload["total_steps"] == 70
-    out, man, _ = train(agent, pinball("pinball_empty")[0], log_path=tmp_path / "run.csv",
+    out, man, _ = train(agent, pinball("pinball_empty", 2, seed=9), log_path=tmp_path / "run.csv",
                         checkpoint_path=tmp_path / "run.pt", resume=True, **kw)
     assert not torch.isnan(ref).any()
     assert torch.equal(out, ref)
@@ -82,28 +83,38 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, kind):
 def test_a_checkpoint_of_another_configuration_is_refused(tmp_path):
     agent = FlatAgent(FULL, FlatConfig(order=1))
     kw = dict(episodes=1, seed=0, max_episode_steps=5, progress=False, checkpoint_path=tmp_path / "c.pt")
-    train(agent, pinball("pinball_empty")[0], runs=1, **kw)
+    train(agent, pinball("pinball_empty", 1), runs=1, **kw)
     with pytest.raises(ValueError, match="checkpoint of"):
-        train(agent, pinball("pinball_empty")[0], runs=2, resume=True, **kw)
+        train(agent, pinball("pinball_empty", 2), runs=2, resume=True, **kw)
+    # a truncated checkpoint is one clear line
+    data = (tmp_path / "c.pt").read_bytes()
+    (tmp_path / "c.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="unreadable training checkpoint"):
+        train(agent, pinball("pinball_empty", 1), runs=1, resume=True, **kw)
 
 
 def test_cst_loop_runs_options_and_refines_their_initiation_sets():
     agent = small_cst(option_order=3, init=[Replay()], update_inside_only=False)
-    ret, man, c = train(agent, pinball("pinball_empty")[0], episodes=2, runs=2, seed=0, max_episode_steps=150,
-                        progress=False)
-    assert sum(c["option_starts"]) > 0
-    assert sum(c["option_successes"]) + sum(c["option_timeouts"]) > 0
+    ret, man, log = train(agent, pinball("pinball_empty", 2), episodes=2, runs=2, seed=0, max_episode_steps=150,
+                          progress=False)
+    assert log.option_starts.sum() > 0
+    assert (log.option_starts.sum((0, 1)) >= log.option_successes.sum((0, 1))).all()
+    assert (log.choices >= log.primitive_choices).all() and (log.choices > 0).all()
     init = man.options.groups[0].initiation
     assert (init.size > 60).any()  # refinement added points to the first fit's 60 (+ pseudo-negatives)
 
 
-def test_flat_sarsa_improves_on_a_tiny_layout():
-    # pinball_empty (no obstacle), order 3, and ten times the paper's step size so that 20 episodes
-    # show it (with alpha = 0.0005 flat Sarsa needs far more episodes: the point of the paper)
-    ret = train(FlatAgent(FULL, FlatConfig(order=3, alpha=0.005)), pinball("pinball_empty")[0], episodes=20, runs=8, seed=0,
-                max_episode_steps=800, progress=False).returns
-    first, last = ret[:, :5].mean(), ret[:, -5:].mean()
-    assert last > first + 2000, (first, last)
+@pytest.mark.slow  # about 25 s; `make test` and CI run the slow set too
+def test_flat_sarsa_learns_on_a_tiny_layout():
+    # pinball_empty (no obstacle), order 3, and ten times the paper's step size so that 12 episodes
+    # show it (with alpha = 0.0005 flat Sarsa needs far more episodes: the point of the paper);
+    # the reference is the same agent, seeds and starts with alpha = 0 (it never learns)
+    late = {}
+    for alpha in (0.005, 0.0):
+        ret = train(FlatAgent(FULL, FlatConfig(order=3, alpha=alpha)), pinball("pinball_empty", 8), episodes=12,
+                    runs=8, seed=0, max_episode_steps=800, progress=False).returns
+        late[alpha] = ret[:, 6:].mean()
+    assert late[0.005] > late[0.0] + 1000, late
 
 
 def test_the_default_cst_agent_is_the_measured_one():

@@ -23,7 +23,7 @@ def half_sets(runs=1):
 
 def test_the_manager_never_picks_an_option_outside_its_initiation_set():
     opts = half_sets()
-    man = OptionManager(opts, X, 1, num_actions=3, order=2, epsilon=1.0, generator=torch.Generator().manual_seed(0))
+    man = OptionManager(opts, X, 1, actions=3, order=2, epsilon=1.0, generator=torch.Generator().manual_seed(0))
     x = torch.rand(4000, 1, generator=torch.Generator().manual_seed(1))
     run = torch.zeros(4000, dtype=torch.long)
     c = man.choose(x, run)
@@ -44,7 +44,7 @@ def test_the_manager_never_picks_an_option_outside_its_initiation_set():
 
 def test_smdp_update_over_a_k_step_option_equals_the_closed_form():
     torch.manual_seed(0)
-    man = OptionManager(half_sets(2), X, 2, num_actions=3, order=3, alpha=0.01, gamma=0.9)
+    man = OptionManager(half_sets(2), X, 2, actions=3, order=3, alpha=0.01, gamma=0.9)
     man.q.weight.normal_()
     W0 = man.q.weight.clone()
     s, s2 = torch.tensor([[0.3], [0.8]]), torch.tensor([[0.45], [0.2]])
@@ -66,7 +66,7 @@ def test_smdp_update_over_a_k_step_option_equals_the_closed_form():
 def pinball_manager(R=2, E=2):
     """Options whose sets hold everywhere (unfitted), valued high: every env runs option 0."""
     opts = OptionSet(R, [FULL], groups=[0, 0], parents=[-1, 0], step_caps=[1000, 1000], num_actions=5)
-    man = OptionManager(opts, FULL, R, envs_per_run=E, epsilon=0.0, generator=torch.Generator().manual_seed(0))
+    man = OptionManager(opts, FULL, R, actions=5, envs_per_run=E, epsilon=0.0, generator=torch.Generator().manual_seed(0))
     man.q.weight[:, 0, 5, 0] = 100.0  # option 0 (choice 5); option 1's target (option 0's set) always holds
     return man
 
@@ -78,11 +78,11 @@ def test_rollout_with_the_primer_keeps_per_env_option_state():
     env = TransformedEnv(PinBallEnv(batch_size=(4,), seed=0), man.make_tensordict_primer())
     td = env.rollout(12, policy=man, break_when_any_done=False)
     assert td.batch_size == (4, 12)
-    assert (td["option"] == 0).all() and (td["choice"] == 5).all()
-    assert torch.equal(td["option_steps"], torch.arange(1, 13).expand(4, 12))  # carried across steps
-    assert td["decision"][:, 0].all() and not td["decision"][:, 1:].any()
+    assert (td["cst", "option"] == 0).all() and (td["cst", "choice"] == 5).all()
+    assert torch.equal(td["cst", "option_steps"], torch.arange(1, 13).expand(4, 12))  # carried across steps
+    assert td["cst", "decision"][:, 0].all() and not td["cst", "decision"][:, 1:].any()
     # the start state is kept for the whole execution
-    assert torch.equal(td["choice_start"], td["observation"][:, :1].expand(-1, 12, -1))
+    assert torch.equal(td["cst", "choice_start"], td["observation"][:, :1].expand(-1, 12, -1))
 
 
 def test_partial_reset_clears_the_option_of_the_finished_env_only():
@@ -94,13 +94,13 @@ def test_partial_reset_clears_the_option_of_the_finished_env_only():
     td = env.reset()
     for _ in range(3):
         td = step_mdp(env.step(man(td)))
-    assert td["option_steps"].tolist() == [3, 3, 3, 3] and (td["option"] == 0).all()
+    assert td["cst", "option_steps"].tolist() == [3, 3, 3, 3] and (td["cst", "option"] == 0).all()
     td["_reset"] = torch.tensor([[False], [True], [False], [False]])
     td = env.reset(td)
-    assert td["option"].tolist() == [0, -1, 0, 0] and td["option_steps"].tolist() == [3, 0, 3, 3]
-    assert td["choice"].tolist() == [5, -1, 5, 5]
+    assert td["cst", "option"].tolist() == [0, -1, 0, 0] and td["cst", "option_steps"].tolist() == [3, 0, 3, 3]
+    assert td["cst", "choice"].tolist() == [5, -1, 5, 5]
     td = man(td)
-    assert td["option_steps"].tolist() == [4, 1, 4, 4] and td["decision"].tolist() == [False, True, False, False]
+    assert td["cst", "option_steps"].tolist() == [4, 1, 4, 4] and td["cst", "decision"].tolist() == [False, True, False, False]
     # an env that reaches the goal in a rollout is reset alone: its option restarts, the others run on
     tx, ty = base.layout.target
     start = torch.tensor([[tx, ty, 0.0, 0.0], [0.2, 0.9, 0.0, 0.0], [0.2, 0.9, 0.0, 0.0], [0.2, 0.9, 0.0, 0.0]],
@@ -109,8 +109,8 @@ def test_partial_reset_clears_the_option_of_the_finished_env_only():
     td0["state"], td0["observation"] = start, start.float()  # the env steps from "state"
     out = env.rollout(6, policy=man, tensordict=td0, auto_reset=False, break_when_any_done=False)
     assert out["next", "terminated"][0, 0].item() and not out["next", "terminated"][1:, 0].any()
-    assert out["option_steps"][0].tolist() == [1, 1, 2, 3, 4, 5]
-    assert out["option_steps"][1:].tolist() == [[1, 2, 3, 4, 5, 6]] * 3
+    assert out["cst", "option_steps"][0].tolist() == [1, 1, 2, 3, 4, 5]
+    assert out["cst", "option_steps"][1:].tolist() == [[1, 2, 3, 4, 5, 6]] * 3
 
 
 def test_option_state_empty_defaults():

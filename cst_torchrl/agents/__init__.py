@@ -1,10 +1,11 @@
 """Agents: the CST agent (options from a skill tree under an SMDP manager), the flat Sarsa baseline,
-and the training loop they share. Agents take an environment object or a batched step function;
-they import no domain."""
+and the training loop they share on any discrete-action TorchRL env. They import no domain."""
 
 from .config import CSTConfig, FlatConfig, InitiationConfig, ManagerConfig, OptionConfig
 from .cst_agent import CSTAgent
+from .episodes import EpisodeLog
 from .flat import FlatAgent
-from .loop import CHECKPOINT_FORMAT, BatchedStepFn, EnvStepper, TrainResult, train
+from .loop import CHECKPOINT_FORMAT, TrainResult, Trainer, train
 
-__all__ = ["CSTAgent", "CSTConfig", "FlatConfig", "ManagerConfig", "OptionConfig", "InitiationConfig", "FlatAgent", "BatchedStepFn", "EnvStepper", "TrainResult", "train", "CHECKPOINT_FORMAT"]
+__all__ = ["CSTAgent", "CSTConfig", "FlatConfig", "ManagerConfig", "OptionConfig", "InitiationConfig", "FlatAgent",
+           "EpisodeLog", "TrainResult", "Trainer", "train", "CHECKPOINT_FORMAT"]

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from cst_torchrl.agents.config import CSTConfig
+from cst_torchrl.actions import DiscreteActions
 from cst_torchrl.basis import Abstraction
 from cst_torchrl.manager import OptionManager
 from cst_torchrl.skills.option import OptionSet
@@ -60,11 +61,15 @@ class CSTAgent:
                     c.append(torch.as_tensor(v))
         return tuple(torch.stack(c) for c in cols)
 
-    def build(self, runs: int, num_actions: int, generator: torch.Generator, envs_per_run: int = 1,
+    def build(self, runs: int, actions: DiscreteActions | int, generator: torch.Generator, envs_per_run: int = 1,
               device=None) -> OptionManager:
+        """The learners of ``runs`` runs (``envs_per_run`` env rows each) over the env's primitive
+        ``actions`` (:func:`~cst_torchrl.actions.discrete_actions` of its spec, or their number),
+        drawing from ``generator``, on ``device``."""
+        num_actions = actions if isinstance(actions, int) else actions.n
         m = self.config.manager
         options = OptionSet.from_tree(self.tree, runs, num_actions, self.config.options, generator=generator)
-        manager = OptionManager(options, self.abstraction, runs, num_actions=num_actions, order=m.order,
+        manager = OptionManager(options, self.abstraction, runs, actions=actions, order=m.order,
                                 alpha=m.alpha, gamma=m.gamma, epsilon=m.epsilon, envs_per_run=envs_per_run,
                                 generator=generator)
         if m.replay:

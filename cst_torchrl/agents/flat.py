@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import torch
 
 from cst_torchrl.agents.config import FlatConfig
+from cst_torchrl.actions import DiscreteActions
 from cst_torchrl.basis import Abstraction
 from cst_torchrl.manager import OptionManager
 
@@ -22,9 +23,12 @@ class FlatAgent:
     config: FlatConfig = field(default_factory=FlatConfig)
     name: str = "flat"
 
-    def build(self, runs: int, num_actions: int, generator: torch.Generator, envs_per_run: int = 1,
+    def build(self, runs: int, actions: DiscreteActions | int, generator: torch.Generator, envs_per_run: int = 1,
               device=None) -> OptionManager:
+        """The learners of ``runs`` runs (``envs_per_run`` env rows each) over the env's primitive
+        ``actions`` (:func:`~cst_torchrl.actions.discrete_actions` of its spec, or their number),
+        drawing from ``generator``, on ``device``."""
         c = self.config
-        manager = OptionManager(None, self.abstraction, runs, num_actions=num_actions, order=c.order, alpha=c.alpha,
+        manager = OptionManager(None, self.abstraction, runs, actions=actions, order=c.order, alpha=c.alpha,
                                 gamma=c.gamma, epsilon=c.epsilon, envs_per_run=envs_per_run, generator=generator)
         return manager.to(device) if device is not None else manager

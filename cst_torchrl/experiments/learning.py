@@ -5,8 +5,10 @@ set, Q-learning policy initialised by the steps of ``train.cst.options.init``: b
 least-squares value fit plus imitation of the demonstrated actions, the paper's 10 passes of replay
 on request); the manager is SMDP Sarsa over an order-5 Fourier basis, its values first replayed
 from the demonstrations' option chains (``train.cst.manager.replay``); episodes are capped at
-``train.max_actions``. All runs of an agent step together through the batched physics; the
-agents train in parallel processes.
+``train.max_actions``. All runs of an agent step together through one batched ``PinBallEnv``
+(float64 observations, starts drawn by the env's generator seeded with ``seed``); the agents
+train in parallel processes, each logging per episode to a TorchRL ``CSVLogger`` under
+``out/logs/<agent>``.
 """
 
 from __future__ import annotations
@@ -22,25 +24,7 @@ import torch
 
 from cst_torchrl.skills.tree import SkillTree
 
-__all__ = ["learning_curves", "pinball_stepper", "train_agent", "read_log"]
-
-
-def pinball_stepper(layout: str):
-    """The batched PinBall physics as the training loop's :class:`BatchedStepFn` (starts: the
-    layout's, at rest), and the layout."""
-    from envs.pinball import Geometry, load_layout, pinball_step
-
-    from cst_torchrl.agents import BatchedStepFn
-
-    lay = load_layout(layout)
-    geom = Geometry(lay)
-
-    def step_fn(s, a):
-        nxt, goal, r = pinball_step(geom, s, a)
-        return nxt, r, goal
-
-    starts = torch.tensor([[x, y, 0.0, 0.0] for x, y in lay.starts], dtype=torch.float64)
-    return BatchedStepFn(step_fn, starts, 5), lay
+__all__ = ["learning_curves", "train_agent", "read_log"]
 
 
 def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed: int, cap: int, resume: bool,
@@ -49,22 +33,29 @@ def train_agent(name: str, layout: str, out: str, runs: int, episodes: int, seed
     (:class:`CSTConfig` or :class:`FlatConfig`); the CST agent reads the tree saved in ``out``
     (``skill_tree.pt``, with the demonstrations' actions and rewards)."""
     torch.set_num_threads(1)
-    from envs.pinball import PINBALL_ABSTRACTIONS
+    from torchrl.record.loggers import CSVLogger
+
+    from envs.pinball import PINBALL_ABSTRACTIONS, PinBallEnv
 
     from cst_torchrl.agents import CSTAgent, FlatAgent, train
     from cst_torchrl.basis import Abstraction
 
     out = Path(out)
-    stepper, _ = pinball_stepper(layout)
+    env = PinBallEnv(layout, batch_size=(runs,), dtype=torch.float64, seed=seed)
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     if name == "cst":
         agent = CSTAgent(SkillTree.load(out / "skill_tree.pt"), config, ab)
     else:
         agent = FlatAgent(ab, config)
     t = time.time()
-    result = train(agent, stepper, episodes, runs, seed=seed, log_path=out / f"{name}.csv",
+    logger = CSVLogger(exp_name=name, log_dir=str(out / "logs"))
+    result = train(agent, env, episodes, runs, seed=seed, log_path=out / f"{name}.csv", logger=logger,
                    checkpoint_path=out / f"{name}.ckpt", resume=resume, max_episode_steps=cap, progress=True)
-    (out / f"{name}.json").write_text(json.dumps({"seconds": time.time() - t, "counts": result.counts}))
+    log = result.log
+    counts = {"option_starts": log.option_starts.sum((0, 1)).tolist(),
+              "option_successes": log.option_successes.sum((0, 1)).tolist(),
+              "primitive_choices": int(log.primitive_choices.sum()), "choices": int(log.choices.sum())}
+    (out / f"{name}.json").write_text(json.dumps({"seconds": time.time() - t, "counts": counts}))
 
 
 def read_log(path: Path, runs: int, episodes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

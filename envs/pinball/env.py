@@ -144,6 +144,13 @@ class PinBallEnv(EnvBase):
         )
         return self._out(*out)
 
+    def rng_state(self) -> torch.Tensor:
+        """The state of the start-draw generator (for exact checkpoints of a training run)."""
+        return self._generator.get_state()
+
+    def set_rng_state(self, state: torch.Tensor) -> None:
+        self._generator.set_state(state)
+
     def reset_to(self, state: torch.Tensor) -> TensorDictBase:
         """Reset every ball to ``state`` ``(*batch_size, 4)`` (velocity included)."""
         td = TensorDict(state=torch.as_tensor(state, dtype=torch.float64), batch_size=self.batch_size, device=self.device)

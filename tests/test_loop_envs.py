@@ -1,0 +1,115 @@
+"""The training loop on TorchRL envs: action specs (OneHot, Categorical(4), continuous refused),
+unbatched envs, greedy evaluation under DETERMINISTIC exploration, and the per-episode logs."""
+
+import csv
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from cst_torchrl.actions import discrete_actions
+from cst_torchrl.agents import FlatAgent, FlatConfig, train
+from cst_torchrl.basis import Abstraction
+from cst_torchrl.manager import OptionManager
+
+X = Abstraction("x", (0,), (0.0,), (1.0,))
+
+
+class Chain(EnvBase):
+    """A 1-D walk on [0, 1] from 0: action 3 steps +0.1, actions 0-2 step -0.05; the goal x >= 1
+    terminates; reward -1 a step. Records every action it is sent. ``spec="continuous"`` gives it
+    a Bounded action spec instead of Categorical(4)."""
+
+    def __init__(self, batch=4, spec="categorical"):
+        super().__init__(batch_size=torch.Size([batch]))
+        self.observation_spec = Composite(observation=Bounded(0.0, 1.0, (batch, 1), dtype=torch.float64), shape=(batch,))
+        self.action_spec = (Categorical(4, shape=(batch,)) if spec == "categorical"
+                            else Bounded(-1.0, 1.0, (batch, 1)))
+        self.reward_spec = Unbounded((batch, 1), dtype=torch.float64)
+        self.sent = []
+
+    def _reset(self, td):
+        return TensorDict(observation=torch.zeros(*self.batch_size, 1, dtype=torch.float64), batch_size=self.batch_size)
+
+    def _step(self, td):
+        a = td.get("action")
+        self.sent.append(a.clone())
+        x = (td.get("observation") + torch.where(a == 3, 0.1, -0.05).unsqueeze(-1)).clamp(0.0, 1.0)
+        goal = x >= 1.0 - 1e-9
+        return TensorDict(observation=x, reward=-torch.ones_like(x), terminated=goal, done=goal.clone(),
+                          batch_size=self.batch_size)
+
+    def _set_seed(self, seed):
+        pass
+
+
+def test_a_four_action_env_gets_its_own_actions_and_the_agent_learns_to_walk():
+    env = Chain(4)
+    ret = train(FlatAgent(X, FlatConfig(order=3, alpha=0.1)), env, episodes=30, runs=4, max_episode_steps=200,
+                progress=False).returns
+    sent = torch.cat(env.sent)
+    assert sent.dtype == torch.long and set(sent.unique().tolist()) == {0, 1, 2, 3}  # only the env's 4 actions
+    assert ret[:, -5:].mean() > -15  # 10 steps is the best walk; random walks take far longer
+    assert ret[:, :3].mean() < -50
+
+
+def test_a_continuous_action_spec_is_refused_before_any_work():
+    with pytest.raises(ValueError, match="CST agents take discrete actions.*Bounded"):
+        train(FlatAgent(X), Chain(2, spec="continuous"), episodes=1, runs=2, progress=False)
+    assert discrete_actions(Categorical(4)).n == 4
+
+
+def test_pinball_through_gymenv_one_hot_categorical_and_pinballenv_gives_the_same_returns():
+    from torchrl.envs import GymEnv
+
+    import envs  # noqa: F401 - registers PinBall-v0
+    from envs.pinball import PinBallEnv
+
+    from test_agents import FULL, small_cst
+
+    returns = {}
+    for kind in ("one-hot", "categorical", "pinballenv"):
+        if kind == "pinballenv":
+            env = PinBallEnv("pinball_hard_multi")  # unbatched, float32 observations like the gym env
+            env.set_seed(0)
+            env.reset()  # GymEnv.set_seed resets once with the seed: the same draw
+        else:
+            env = GymEnv("PinBall-v0", categorical_action_encoding=kind == "categorical")
+            env.set_seed(0)
+        assert discrete_actions(env.action_spec).one_hot == (kind == "one-hot")
+        for name, agent in (("flat", FlatAgent(FULL, FlatConfig(order=2))), ("cst", small_cst())):
+            returns[kind, name] = train(agent, env, episodes=2, runs=1, seed=1, max_episode_steps=300,
+                                        progress=False).returns
+    for name in ("flat", "cst"):
+        assert torch.equal(returns["one-hot", name], returns["categorical", name]), returns
+        assert torch.equal(returns["one-hot", name], returns["pinballenv", name]), returns
+    assert len(set(returns["one-hot", "flat"].tolist()[0])) > 1  # not one constant thrust
+
+
+def test_deterministic_exploration_is_greedy():
+    man = OptionManager(None, X, 1, actions=4, order=1, epsilon=0.5, envs_per_run=500,
+                        generator=torch.Generator().manual_seed(0))
+    man.q.weight[0, 0, 2, 0] = 1.0  # action 2 best everywhere
+    td = TensorDict(observation=torch.rand(500, 1, generator=torch.Generator().manual_seed(1)), batch_size=[500])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert (man(td.clone())["action"] == 2).all()
+    explored = man(td.clone())["action"]
+    assert 0.3 < float((explored != 2).float().mean()) < 0.45  # epsilon 0.5, 3 of 4 random draws differ
+
+
+def test_per_episode_logs_reach_a_torchrl_logger(tmp_path):
+    from torchrl.record.loggers import CSVLogger
+
+    from test_agents import pinball, small_cst
+
+    logger = CSVLogger(exp_name="run", log_dir=str(tmp_path))
+    train(small_cst(), pinball("pinball_empty", 2), episodes=2, runs=2, max_episode_steps=60, logger=logger,
+          log_path=tmp_path / "episodes.csv", progress=False)
+    for key in ("return", "length", "reached_goal", "primitive_share", "option_0_starts", "option_1_successes"):
+        rows = list(csv.reader(open(tmp_path / "run" / "scalars" / "cst" / f"{key}.csv")))
+        assert len(rows) == 4  # one per episode of each run
+    episodes = list(csv.DictReader(open(tmp_path / "episodes.csv")))
+    assert len(episodes) == 4 and all(int(r["steps"]) <= 60 for r in episodes)
