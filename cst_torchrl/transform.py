@@ -13,7 +13,9 @@ final segment backwards, so the transform works where whole trajectories arrive,
   ``model_id``    (long)  the index of the segment's model in ``detector.models`` (``-1`` on padding),
   ``changepoint`` (bool)  the last step of every segment but the trajectory's final one.
 
-  The keys have the shape of the batch (no trailing feature dimension).
+  The keys have the shape of the batch (no trailing feature dimension). The tree also keeps each
+  trajectory's demonstrated actions (``action_key``, default ``"action"``: indices, or one-hot
+  vectors read by their argmax) and rewards, so ``CSTAgent(transform.tree)`` is an agent at once.
 * :meth:`CSTTransform.segment_batch` does the same on a batch in hand: a ``Collector``'s
   ``trajs_per_batch=N, traj_format="cat"`` (or ``"padded"``) output, a ``[B, T]``
   ``env.rollout(...)``, or a demonstration ``[T]``.
@@ -83,6 +85,8 @@ class CSTTransform(Transform):
         reward_key: the reward per step (``[..., T]`` or ``[..., T, 1]``); the regression target is
             the detector's discounted return.
         motor_key: optional integer motor abstraction per step (see ``ChangepointDetector.segment``).
+        action_key: the demonstrated action per step, kept in the tree with the rewards (``None``,
+            or absent from the data: the tree keeps neither).
         done_key: marks the last step of a trajectory.
         traj_key: trajectory ids, when present (TorchRL collectors write them).
         mask_key: valid steps of a padded batch, when present.
@@ -103,6 +107,7 @@ class CSTTransform(Transform):
         observation_key: NestedKey = "observation",
         reward_key: NestedKey = ("next", "reward"),
         motor_key: NestedKey | None = None,
+        action_key: NestedKey | None = "action",
         done_key: NestedKey = ("next", "done"),
         traj_key: NestedKey = ("collector", "traj_ids"),
         mask_key: NestedKey = ("collector", "mask"),
@@ -142,6 +147,7 @@ class CSTTransform(Transform):
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.detector = detector
         self.observation_key, self.reward_key, self.motor_key = observation_key, reward_key, motor_key
+        self.action_key = action_key
         self.done_key, self.traj_key, self.mask_key = done_key, traj_key, mask_key
         self.skill_key, self.model_key, self.changepoint_key = skill_key, model_key, changepoint_key
         self.tree = tree
@@ -199,6 +205,7 @@ class CSTTransform(Transform):
         obs = self._per_step(tensordict, self.observation_key, n, feature=True)
         reward = self._per_step(tensordict, self.reward_key, n)
         motor = self._per_step(tensordict, self.motor_key, n) if self.motor_key is not None else None
+        action = self._action_index(tensordict, n)
         starts, lengths, complete = self._split(tensordict, n)
 
         skill = torch.full((n,), -1, dtype=torch.long)
@@ -224,7 +231,9 @@ class CSTTransform(Transform):
                 obs[index], reward[index], lengths=lengths, motor=None if motor is None else motor[index],
                 alignment=self._alignment(), generator=self.generator,
             )
-            ids = self._merge(chains, [obs[s : s + l] for s, l in zip(starts.tolist(), lengths.tolist())])
+            cut = [slice(s, s + l) for s, l in zip(starts.tolist(), lengths.tolist())]
+            ids = self._merge(chains, [obs[c] for c in cut], None if action is None else [action[c] for c in cut],
+                              None if action is None else [reward[c] for c in cut])
             at = index[valid]  # flat steps in trajectory order, matching the concatenated labels
             skill[at] = torch.cat([torch.repeat_interleave(torch.tensor(i), torch.tensor([s.length for s in c]))
                                    for i, c in zip(ids, chains)])
@@ -252,6 +261,17 @@ class CSTTransform(Transform):
             raise ValueError(f"CSTTransform: {key!r} must hold one value per step, got per-step shape "
                              f"{tuple(td.get(key).shape[td.batch_dims:])}")
         return x
+
+    def _action_index(self, td: TensorDictBase, n: int) -> Tensor | None:
+        """The demonstrated actions as indices ``[N]`` (long; a one-hot action is read by its
+        argmax), or ``None`` when the data has no ``action_key``."""
+        if self.action_key is None or self.action_key not in td.keys(include_nested=True):
+            return None
+        x = td.get(self.action_key).detach().cpu()
+        x = x.reshape(n, *x.shape[td.batch_dims :])
+        if x.ndim == 2 and x.shape[1] > 1:
+            return x.argmax(-1)
+        return x.reshape(n).long()
 
     def _split(self, td: TensorDictBase, n: int) -> tuple[Tensor, Tensor, Tensor]:
         """``starts [K]`` (flat), ``lengths [K]`` and ``complete [K]`` of the trajectories in ``td``."""
@@ -289,14 +309,16 @@ class CSTTransform(Transform):
         centers = torch.cat([ab(o[c.changepoints]) for o, c in zip(self.tree.observations, self.tree.chains)])
         return AlignmentBias(centers, self.alignment_variance, ab)
 
-    def _merge(self, chains: Sequence[SkillChain], observations: Sequence[Tensor]) -> list[list[int]]:
+    def _merge(self, chains: Sequence[SkillChain], observations: Sequence[Tensor],
+               actions: Sequence[Tensor] | None, rewards: Sequence[Tensor] | None) -> list[list[int]]:
         if self.tree is None:
             d = self.detector
             self.tree = SkillTree(list(d.models), d.merge_order, d.prior, self.overlap)
         ids = []
-        for chain, obs in zip(chains, observations):
+        for k, (chain, obs) in enumerate(zip(chains, observations)):
             self.tree_indices.append(len(self.tree.chains))
-            ids.append(self.tree.add_chain(chain, obs))
+            ids.append(self.tree.add_chain(chain, obs, None if actions is None else actions[k],
+                                           None if rewards is None else rewards[k]))
             self.chains.append(chain)
         return ids
 

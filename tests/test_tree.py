@@ -94,7 +94,7 @@ def test_save_load_round_trips_exactly(tmp_path):
 
 def test_corrupt_foreign_and_future_files_are_refused_clearly(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a tree at all")
-    with pytest.raises(ValueError, match="not a cst-torchrl skill tree"):
+    with pytest.raises(ValueError, match="not a readable cst-torchrl skill tree"):
         SkillTree.load(tmp_path / "junk.pt")
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
     with pytest.raises(ValueError, match="not a cst-torchrl skill tree"):
@@ -105,8 +105,23 @@ def test_corrupt_foreign_and_future_files_are_refused_clearly(tmp_path):
     with pytest.raises(ValueError, match="version 99"):
         SkillTree.load(tmp_path / "future.pt")
     torch.save(payload | {"meta": "{}"}, tmp_path / "broken.pt")
-    with pytest.raises(ValueError, match="corrupt skill tree"):
+    with pytest.raises(ValueError, match="fails its checksum"):
         SkillTree.load(tmp_path / "broken.pt")
+
+
+def test_a_flipped_byte_or_a_truncated_file_is_refused(tmp_path):
+    tree = build([trajectory(0)])
+    path = tree.save(tmp_path / "t.pt")
+    data = bytearray(path.read_bytes())
+    at = bytes(data).find(tree.observations[0][3].numpy().tobytes())  # a stored observation's bytes
+    assert at > 0
+    data[at + 3] ^= 0x01
+    (tmp_path / "flipped.pt").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="fails its checksum"):
+        SkillTree.load(tmp_path / "flipped.pt")
+    (tmp_path / "short.pt").write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        SkillTree.load(tmp_path / "short.pt")
 
 
 def test_chains_without_merge_statistics_are_refused():

@@ -5,7 +5,9 @@ from .config import CSTConfig, FlatConfig, InitiationConfig, ManagerConfig, Opti
 from .cst_agent import CSTAgent
 from .episodes import EpisodeLog
 from .flat import FlatAgent
-from .loop import CHECKPOINT_FORMAT, TrainResult, Trainer, train
+from .loop import CHECKPOINT_FORMAT, EvalResult, TrainResult, Trainer, evaluate, train
+from .saved import load_agent, save_agent
 
 __all__ = ["CSTAgent", "CSTConfig", "FlatConfig", "ManagerConfig", "OptionConfig", "InitiationConfig", "FlatAgent",
-           "EpisodeLog", "TrainResult", "Trainer", "train", "CHECKPOINT_FORMAT"]
+           "EpisodeLog", "TrainResult", "Trainer", "train", "evaluate", "EvalResult", "save_agent", "load_agent",
+           "CHECKPOINT_FORMAT"]

@@ -62,17 +62,19 @@ class CSTAgent:
         return tuple(torch.stack(c) for c in cols)
 
     def build(self, runs: int, actions: DiscreteActions | int, generator: torch.Generator, envs_per_run: int = 1,
-              device=None) -> OptionManager:
+              device=None, initialise: bool = True) -> OptionManager:
         """The learners of ``runs`` runs (``envs_per_run`` env rows each) over the env's primitive
         ``actions`` (:func:`~cst_torchrl.actions.discrete_actions` of its spec, or their number),
-        drawing from ``generator``, on ``device``."""
+        drawing from ``generator``, on ``device``; ``initialise=False`` skips the initiation fits, the
+        init steps and the manager's replay (for loading saved weights)."""
         num_actions = actions if isinstance(actions, int) else actions.n
         m = self.config.manager
-        options = OptionSet.from_tree(self.tree, runs, num_actions, self.config.options, generator=generator)
+        options = OptionSet.from_tree(self.tree, runs, num_actions, self.config.options, generator=generator,
+                                      initialise=initialise)
         manager = OptionManager(options, self.abstraction, runs, actions=actions, order=m.order,
                                 alpha=m.alpha, gamma=m.gamma, epsilon=m.epsilon, envs_per_run=envs_per_run,
                                 generator=generator)
-        if m.replay:
+        if m.replay and initialise:
             # last segments first: one pass carries the goal's value back to the demonstrations' starts
             manager.replay(*(v.flip(0) for v in self.demonstrated_choices(num_actions)), passes=m.replay)
         return manager.to(device) if device is not None else manager

@@ -24,10 +24,10 @@ class FlatAgent:
     name: str = "flat"
 
     def build(self, runs: int, actions: DiscreteActions | int, generator: torch.Generator, envs_per_run: int = 1,
-              device=None) -> OptionManager:
+              device=None, initialise: bool = True) -> OptionManager:
         """The learners of ``runs`` runs (``envs_per_run`` env rows each) over the env's primitive
         ``actions`` (:func:`~cst_torchrl.actions.discrete_actions` of its spec, or their number),
-        drawing from ``generator``, on ``device``."""
+        drawing from ``generator``, on ``device`` (zero weights; ``initialise`` has nothing to do)."""
         c = self.config
         manager = OptionManager(None, self.abstraction, runs, actions=actions, order=c.order, alpha=c.alpha,
                                 gamma=c.gamma, epsilon=c.epsilon, envs_per_run=envs_per_run, generator=generator)

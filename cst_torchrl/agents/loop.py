@@ -53,7 +53,7 @@ from cst_torchrl.actions import discrete_actions
 from cst_torchrl.agents.episodes import EpisodeLog
 from cst_torchrl.manager import OptionManager
 
-__all__ = ["TrainResult", "train", "CHECKPOINT_FORMAT"]
+__all__ = ["TrainResult", "Trainer", "train", "evaluate", "EvalResult", "CHECKPOINT_FORMAT"]
 
 CHECKPOINT_FORMAT = "cst-torchrl/training-checkpoint"
 CHECKPOINT_VERSION = 2
@@ -97,6 +97,23 @@ def _flat(td, key, B: int, *tail) -> Tensor:
     return td.get(key).reshape(B, *tail)
 
 
+def _reset_rows(env, td, done: Tensor):
+    """Partial reset (``"_reset"``) of the env rows ``done [B]``. The env's reset zeroes the keys it
+    does not own, so the manager's state is put back, with no option and no choice in the rows that
+    start a new episode."""
+    B = done.shape[0]
+    kept = td.get("cst").clone()
+    td.set("_reset", done.reshape(*env.batch_size, 1).to(td.device))
+    td = env.reset(td)
+    td.pop("_reset", None)
+    d = done.to(td.device).reshape(env.batch_size)
+    for key in ("option", "option_steps", "choice"):
+        old = kept.get(key)
+        kept.set(key, torch.where(d, torch.full_like(old, 0 if key == "option_steps" else -1), old))
+    td.set("cst", kept)
+    return td
+
+
 class Trainer:
     """One training run of ``agent`` on ``env`` (see the module docstring); :func:`train` drives it."""
 
@@ -120,7 +137,6 @@ class Trainer:
         self.rows = _Rows(self.B, self.device)
         self.total = 0
         self.td = env.reset()
-        self._reset_mask = self.td.get("done").new_zeros(self.td.get("done").shape)
 
     @property
     def finished(self) -> bool:
@@ -195,17 +211,7 @@ class Trainer:
         td = step_mdp(td, keep_other=True)
         if bool(done.any()):
             rows.clear(done)
-            # the env's partial reset zeroes the keys it does not own: the manager's state is put
-            # back, with no option and no choice in the rows that start a new episode
-            kept = td.get("cst").clone()
-            td.set("_reset", done.reshape(self._reset_mask.shape).to(td.device))
-            td = self.env.reset(td)
-            td.pop("_reset", None)
-            z = torch.zeros_like(option)
-            for key, v in (("option", z - 1), ("option_steps", z), ("choice", z - 1)):
-                old = kept.get(key).reshape(B).to(self.device)
-                kept.set(key, torch.where(done, v, old).reshape(td.batch_size).to(td.device))
-            td.set("cst", kept)
+            td = _reset_rows(self.env, td, done)
         self.td = td
 
     # ------------------------------------------------------------------ checkpoints
@@ -315,3 +321,52 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
     if bar is not None:
         bar.close()
     return TrainResult(tr.log.returns, tr.manager, tr.log)
+
+
+class EvalResult(NamedTuple):
+    """What :func:`evaluate` returns, per env row and episode ``[B, episodes]``: ``returns``
+    (float64), ``steps`` (long) and ``reached`` (bool: the episode ended at the goal)."""
+
+    returns: Tensor
+    steps: Tensor
+    reached: Tensor
+
+
+@torch.no_grad()
+def evaluate(manager: OptionManager, env, episodes: int, max_episode_steps: int = 10000,
+             observation_key="observation") -> EvalResult:
+    """Run ``episodes`` greedy episodes (``set_exploration_type(DETERMINISTIC)``: epsilon 0 at both
+    levels) in every row of ``env`` with the trained ``manager`` (``train(...).manager`` or
+    :func:`~cst_torchrl.agents.load_agent`'s), learning nothing. The env's batch is the manager's
+    ``num_runs * envs_per_run`` rows (or unbatched for one); seed it for reproducible starts."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+    B = manager.num_runs * manager.envs_per_run
+    if tuple(env.batch_size) not in ((B,),) and not (tuple(env.batch_size) == () and B == 1):
+        raise ValueError(f"env batch size {tuple(env.batch_size)}: this agent acts in {B} rows "
+                         f"({manager.num_runs} runs x {manager.envs_per_run} envs per run)")
+    discrete_actions(env.action_spec)  # refuse a continuous env before any step
+    dev = manager.q.weight.device
+    returns = torch.full((B, episodes), float("nan"), dtype=torch.float64)
+    steps = torch.zeros(B, episodes, dtype=torch.long)
+    reached = torch.zeros(B, episodes, dtype=torch.bool)
+    count = torch.zeros(B, dtype=torch.long)
+    ret, length = torch.zeros(B, dtype=torch.float64), torch.zeros(B, dtype=torch.long)
+    td = env.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        while bool((count < episodes).any()):
+            td = env.step(manager(td.to(dev)).to(env.device))
+            nxt = td.get("next")
+            ret += _flat(nxt, "reward", B).cpu().double()
+            length += 1
+            goal = _flat(nxt, "terminated", B).cpu().bool()
+            done = goal | _flat(nxt, "done", B).cpu().bool() | (length >= max_episode_steps)
+            td = step_mdp(td, keep_other=True)
+            fin = done & (count < episodes)
+            i = fin.nonzero().squeeze(-1)
+            returns[i, count[i]], steps[i, count[i]], reached[i, count[i]] = ret[i], length[i], goal[i]
+            count += fin.long()
+            if bool(done.any()):
+                ret, length = torch.where(done, 0.0, ret), torch.where(done, 0, length)
+                td = _reset_rows(env, td, done)
+    return EvalResult(returns, steps, reached)

@@ -217,12 +217,13 @@ class OptionSet(nn.Module):
     # ------------------------------------------------------------------ building from a tree
     @classmethod
     def from_tree(cls, tree, num_runs: int, num_actions: int, config: Optional["OptionConfig"] = None,
-                  generator: Optional[torch.Generator] = None, dtype: torch.dtype = torch.float32) -> "OptionSet":
+                  generator: Optional[torch.Generator] = None, dtype: torch.dtype = torch.float32,
+                  initialise: bool = True) -> "OptionSet":
         """Options of every node of ``tree`` (a ``SkillTree``; option ``k`` = node ``k``) for
         ``num_runs`` runs and ``num_actions`` primitive actions, set up as ``config`` says (default :class:`OptionConfig`): the
         initiation sets first fit on the nodes' member states (pseudo-negatives from
         ``generator``), then the ``config.init`` steps applied in order
-        (:mod:`cst_torchrl.skills.option_init`)."""
+        (:mod:`cst_torchrl.skills.option_init`); ``initialise=False``: neither (weights to be loaded)."""
         c = OptionConfig() if config is None else config
         used = sorted({n.model for n in tree.nodes})
         group_of_model = {m: k for k, m in enumerate(used)}
@@ -238,9 +239,10 @@ class OptionSet(nn.Module):
                    termination_reward=c.termination_reward, initiation_kw=dataclasses.asdict(c.initiation),
                    update_inside_only=c.update_inside_only, options=opts, dtype=dtype)
         self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
-        self.fit_initiation([tree.member_states(n.id) for n in tree.nodes], generator=generator)
-        for step in c.init:
-            step.apply(self, tree)
+        if initialise:
+            self.fit_initiation([tree.member_states(n.id) for n in tree.nodes], generator=generator)
+            for step in c.init:
+                step.apply(self, tree)
         return self
 
     @torch.no_grad()

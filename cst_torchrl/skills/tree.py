@@ -10,7 +10,6 @@ not merge become further roots: the tree is a forest under the goal.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -21,12 +20,13 @@ from torch import Tensor
 from cst_torchrl.basis import Abstraction, Model, make_basis
 from cst_torchrl.changepoint import AlignmentBias, ChangepointDetector
 from cst_torchrl.regression import EvidencePrior, SufficientStats
+from cst_torchrl.sealed import read_sealed, write_sealed
 from cst_torchrl.skills.chain import Segment, SkillChain
 
 __all__ = ["SkillNode", "SkillTree", "TREE_FORMAT", "TREE_VERSION", "segment_aligned"]
 
 TREE_FORMAT = "cst-torchrl/skill-tree"
-TREE_VERSION = 1
+TREE_VERSION = 2  # 2: checksummed (cst_torchrl.sealed), demonstrations' actions and rewards
 
 
 @dataclass
@@ -205,8 +205,8 @@ class SkillTree:
         return "\n".join(lines)
 
     # ------------------------------------------------------------------ disk
-    def save(self, path: str | Path) -> Path:
-        """Tensors plus JSON in a ``torch.save`` file that loads with ``weights_only=True``."""
+    def to_payload(self) -> tuple[dict, dict[str, Tensor]]:
+        """The tree as JSON-able metadata and named tensors (:meth:`from_payload` inverts it)."""
         meta = {
             "models": [_model_spec(m) for m in self.models],
             "merge_order": self.merge_order,
@@ -217,52 +217,47 @@ class SkillTree:
             "chains": [c.to_dict() | {"models": [s.model for s in c]} for c in self.chains],
             "assignment": self.assignment,
         }
-        tensors = {f"obs{k}": o.detach().cpu() for k, o in enumerate(self.observations)}
-        tensors |= {f"actions{k}": a.detach().cpu() for k, a in enumerate(self.actions)}
-        tensors |= {f"rewards{k}": r.detach().cpu() for k, r in enumerate(self.rewards)}
+        tensors = {f"obs{k}": o for k, o in enumerate(self.observations)}
+        tensors |= {f"actions{k}": a for k, a in enumerate(self.actions)}
+        tensors |= {f"rewards{k}": r for k, r in enumerate(self.rewards)}
         for n in self.nodes:
             for name, t in n.stats.to_dict().items():
-                tensors[f"node{n.id}.{name}"] = torch.as_tensor(t).detach().cpu()
-        path = Path(path)
-        torch.save({"format": TREE_FORMAT, "version": TREE_VERSION, "meta": json.dumps(meta), "tensors": tensors}, path)
-        return path
+                tensors[f"node{n.id}.{name}"] = torch.as_tensor(t)
+        return meta, tensors
+
+    @classmethod
+    def from_payload(cls, meta: dict, t: dict[str, Tensor]) -> "SkillTree":
+        models = [_model_from_spec(s) for s in meta["models"]]
+        tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"])
+        for n in meta["nodes"]:
+            stats = SufficientStats(*(t[f"node{n['id']}.{k}"] for k in ("A", "b", "S", "n")))
+            tree.nodes.append(SkillNode(n["id"], n["parent"], n["model"], n["model_name"], stats,
+                                        [tuple(m) for m in n["members"]]))
+        for k, c in enumerate(meta["chains"]):
+            segs = [Segment(s["start"], s["end"], q, s["model"], s["log_evidence"])
+                    for s, q in zip(c["segments"], c["models"])]
+            tree.chains.append(SkillChain(segs, c["length"], c["log_prob"]))
+            tree.observations.append(t[f"obs{k}"])
+            if f"actions{k}" in t:
+                tree.actions.append(t[f"actions{k}"])
+            if f"rewards{k}" in t:
+                tree.rewards.append(t[f"rewards{k}"])
+        tree.assignment = meta["assignment"]
+        return tree
+
+    def save(self, path: str | Path) -> Path:
+        """A sealed file (:mod:`cst_torchrl.sealed`: versioned, checksummed, ``weights_only``)."""
+        return write_sealed(path, TREE_FORMAT, TREE_VERSION, *self.to_payload())
 
     @classmethod
     def load(cls, path: str | Path) -> "SkillTree":
-        """Read a tree written by :meth:`save`; no code runs on load. A corrupt or foreign file, or
-        another version, raises ``ValueError`` naming it."""
-        path = Path(path)
+        """Read a tree written by :meth:`save`; no code runs on load. A corrupt, changed or foreign
+        file, or another version, raises ``ValueError`` naming it."""
+        meta, t = read_sealed(path, TREE_FORMAT, TREE_VERSION, "cst-torchrl skill tree")
         try:
-            payload = torch.load(path, weights_only=True, map_location="cpu")
-        except FileNotFoundError:
-            raise
-        except Exception as e:  # noqa: BLE001 - anything unreadable is "not a tree file"
-            raise ValueError(f"{path}: not a cst-torchrl skill tree ({type(e).__name__})") from None
-        if not isinstance(payload, dict) or payload.get("format") != TREE_FORMAT:
-            raise ValueError(f"{path}: not a cst-torchrl skill tree (format {payload.get('format') if isinstance(payload, dict) else type(payload).__name__!r})")
-        if payload.get("version") != TREE_VERSION:
-            raise ValueError(f"{path}: skill tree version {payload.get('version')}, this cst-torchrl reads {TREE_VERSION}")
-        try:
-            meta, t = json.loads(payload["meta"]), payload["tensors"]
-            models = [_model_from_spec(s) for s in meta["models"]]
-            tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"])
-            for n in meta["nodes"]:
-                stats = SufficientStats(*(t[f"node{n['id']}.{k}"] for k in ("A", "b", "S", "n")))
-                tree.nodes.append(SkillNode(n["id"], n["parent"], n["model"], n["model_name"], stats,
-                                            [tuple(m) for m in n["members"]]))
-            for k, c in enumerate(meta["chains"]):
-                segs = [Segment(s["start"], s["end"], q, s["model"], s["log_evidence"])
-                        for s, q in zip(c["segments"], c["models"])]
-                tree.chains.append(SkillChain(segs, c["length"], c["log_prob"]))
-                tree.observations.append(t[f"obs{k}"])
-                if f"actions{k}" in t:
-                    tree.actions.append(t[f"actions{k}"])
-                if f"rewards{k}" in t:
-                    tree.rewards.append(t[f"rewards{k}"])
-            tree.assignment = meta["assignment"]
+            return cls.from_payload(meta, t)
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path}: corrupt skill tree ({type(e).__name__}: {e})") from None
-        return tree
 
 
 def segment_aligned(detector: ChangepointDetector, observations: Sequence[Tensor], rewards: Sequence[Tensor], *,

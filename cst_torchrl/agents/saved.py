@@ -1,0 +1,93 @@
+"""A trained agent in one file: :func:`save_agent` and :func:`load_agent`.
+
+The file is sealed (:mod:`cst_torchrl.sealed`: versioned, checksummed, loads with
+``weights_only=True``, no code runs on load) and holds everything the agent needs to act and to go
+on learning: its kind (``"cst"`` or ``"flat"``), its settings (:class:`CSTConfig` /
+:class:`FlatConfig`, init steps by class name), the manager's abstraction, the number of runs and
+env rows per run, the action encoding, the skill tree (CST) and every learner tensor of the
+manager and its options (``OptionManager.state_dict``). A flipped byte, a truncated file or a file
+of another format or version is a ``ValueError`` of one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+
+from cst_torchrl.actions import DiscreteActions
+from cst_torchrl.agents.config import CSTConfig, FlatConfig, InitiationConfig, ManagerConfig, OptionConfig
+from cst_torchrl.agents.cst_agent import CSTAgent
+from cst_torchrl.agents.flat import FlatAgent
+from cst_torchrl.basis import Abstraction
+from cst_torchrl.manager import OptionManager
+from cst_torchrl.sealed import read_sealed, write_sealed
+from cst_torchrl.skills.option_init import INIT_STEPS
+
+__all__ = ["save_agent", "load_agent", "AGENT_FORMAT", "AGENT_VERSION"]
+
+AGENT_FORMAT = "cst-torchrl/agent"
+AGENT_VERSION = 1
+_STEPS = {c.__name__: c for c in INIT_STEPS}
+
+
+def _config_dict(config) -> dict:
+    d = dataclasses.asdict(config)
+    if isinstance(config, CSTConfig):  # init steps by class name (asdict drops the type)
+        d["options"]["init"] = [{"step": type(s).__name__} | dataclasses.asdict(s) for s in config.options.init]
+    return d
+
+
+def _config_from(kind: str, d: dict):
+    if kind == "flat":
+        return FlatConfig(**d)
+    o = dict(d["options"])
+    unknown = [st["step"] for st in o["init"] if st["step"] not in _STEPS]
+    if unknown:
+        raise ValueError(f"unknown init step {unknown[0]!r}")
+    o["init"] = [_STEPS[st["step"]](**{k: v for k, v in st.items() if k != "step"}) for st in o["init"]]
+    o["initiation"] = InitiationConfig(**o["initiation"])
+    return CSTConfig(ManagerConfig(**d["manager"]), OptionConfig(**o))
+
+
+def save_agent(path: str | Path, agent, manager: OptionManager) -> Path:
+    """Write ``agent`` (a :class:`CSTAgent` or :class:`FlatAgent`) with its trained ``manager``
+    (e.g. ``train(...).manager``) to ``path``."""
+    kind = "cst" if isinstance(agent, CSTAgent) else "flat"
+    ab = agent.abstraction
+    meta = {"kind": kind, "name": agent.name, "config": _config_dict(agent.config),
+            "abstraction": {"name": ab.name, "columns": list(ab.columns), "low": list(ab.low), "high": list(ab.high),
+                            "motor": ab.motor},
+            "runs": manager.num_runs, "envs_per_run": manager.envs_per_run,
+            "actions": {"n": manager.actions.n, "one_hot": manager.actions.one_hot,
+                        "dtype": str(manager.actions.dtype).removeprefix("torch.")}}
+    tensors = {f"manager.{k}": v for k, v in manager.state_dict().items()}
+    if kind == "cst":
+        meta["tree"], tree_tensors = agent.tree.to_payload()
+        tensors |= {f"tree.{k}": v for k, v in tree_tensors.items()}
+    return write_sealed(path, AGENT_FORMAT, AGENT_VERSION, meta, tensors)
+
+
+def load_agent(path: str | Path, device=None) -> tuple[CSTAgent | FlatAgent, OptionManager]:
+    """``(agent, manager)`` from a file written by :func:`save_agent`, the manager's learners on
+    ``device`` (default: CPU), ready to act (``manager(td)``, :func:`~cst_torchrl.agents.evaluate`)
+    or to go on learning."""
+    meta, t = read_sealed(path, AGENT_FORMAT, AGENT_VERSION, "cst-torchrl agent")
+    try:
+        from cst_torchrl.skills.tree import SkillTree
+
+        config = _config_from(meta["kind"], meta["config"])
+        ab = Abstraction.from_dict(meta["abstraction"])
+        if meta["kind"] == "cst":
+            tree = SkillTree.from_payload(meta["tree"], {k[5:]: v for k, v in t.items() if k.startswith("tree.")})
+            agent = CSTAgent(tree, config, ab, name=meta["name"])
+        else:
+            agent = FlatAgent(ab, config, name=meta["name"])
+        a = meta["actions"]
+        actions = DiscreteActions(int(a["n"]), bool(a["one_hot"]), getattr(torch, a["dtype"]))
+        manager = agent.build(meta["runs"], actions, torch.Generator(), meta["envs_per_run"], initialise=False)
+        manager.load_state_dict({k[8:]: v for k, v in t.items() if k.startswith("manager.")})
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{path}: corrupt cst-torchrl agent ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+    return agent, (manager.to(device) if device is not None else manager)
