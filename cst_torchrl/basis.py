@@ -14,7 +14,7 @@ from typing import Mapping
 import torch
 from torch import Tensor
 
-__all__ = ["Abstraction", "FourierBasis", "PolynomialBasis", "Model", "make_basis"]
+__all__ = ["Abstraction", "FourierBasis", "PolynomialBasis", "Model", "make_basis", "abstract_features"]
 
 
 @dataclass(frozen=True)
@@ -156,6 +156,14 @@ def make_basis(kind: str, dim: int, order: int) -> _Basis:
     return _BASES[kind](dim, order)
 
 
+
+def abstract_features(abstraction: "Abstraction", basis, observation: Tensor, dtype: torch.dtype | None = None) -> Tensor:
+    """The features of an abstraction of an observation, ``basis(abstraction(observation))``:
+    ``[..., D]`` -> ``[..., m]``, the observation first cast to ``dtype`` when given (the one place
+    the manager, the options, the policies, the merge statistics and the models compute them)."""
+    return basis(abstraction(observation if dtype is None else observation.to(dtype)))
+
+
 @dataclass(frozen=True)
 class Model:
     """A candidate model for a segment: an abstraction, a basis over it, a prior weight.
@@ -185,8 +193,8 @@ class Model:
     def num_features(self) -> int:
         return self.basis.num_features
 
-    def features(self, observation: Tensor) -> Tensor:
-        return self.basis(self.abstraction(observation))
+    def features(self, observation: Tensor, dtype: torch.dtype | None = None) -> Tensor:
+        return abstract_features(self.abstraction, self.basis, observation, dtype)
 
     def with_basis(self, basis: _Basis) -> "Model":
         """The same abstraction and prior with another basis (e.g. the learner's, for merging)."""

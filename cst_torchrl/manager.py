@@ -43,7 +43,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
 from cst_torchrl.actions import DiscreteActions
-from cst_torchrl.basis import Abstraction, FourierBasis
+from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import LinearQ, epsilon_greedy
 
 __all__ = ["OptionManager", "OptionState", "greedy_now"]
@@ -125,7 +125,7 @@ class OptionManager(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ tensor-level API
     def features(self, obs: Tensor) -> Tensor:
-        return self.basis(self.abstraction(obs.to(self.q.weight.dtype)))
+        return abstract_features(self.abstraction, self.basis, obs, self.q.weight.dtype)
 
     def run_index(self, batch: int, device=None) -> Tensor:
         return torch.arange(batch, device=device) // self.envs_per_run

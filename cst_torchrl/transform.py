@@ -45,12 +45,11 @@ alignment bias toward the changepoint states of every trajectory already in the 
 writes, or the tree passed in), in the space of ``alignment_abstraction`` (default: the first
 model's). Trajectories of the same write do not bias each other, so a write stays one batched
 detector call and a chain does not depend on its batch neighbours; writing trajectories one at a
-time reproduces :func:`cst_torchrl.skills.tree.segment_aligned`.
+time reproduces :func:`cst_torchrl.changepoint.segment_aligned`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Literal, Sequence
 
 import torch
@@ -79,8 +78,7 @@ class CSTTransform(Transform):
     label every step with its skill (see the module docstring for the write path and its rules).
 
     Args:
-        detector: the :class:`ChangepointDetector`; it must carry ``merge_order`` (the learner's
-            basis order used to merge chains), or ``merge_order`` is given here.
+        detector: the :class:`ChangepointDetector`.
         observation_key: the observation per step (``[..., T, D]``).
         reward_key: the reward per step (``[..., T]`` or ``[..., T, 1]``); the regression target is
             the detector's discounted return.
@@ -92,7 +90,7 @@ class CSTTransform(Transform):
         mask_key: valid steps of a padded batch, when present.
         skill_key, model_key, changepoint_key: the out keys.
         tree: a :class:`SkillTree` to extend; by default one is built from the first write.
-        merge_order: for a detector without ``merge_order``.
+        merge_order: the learner's basis order the tree merges with (needed without ``tree``).
         overlap: the tree's overlap distance (ignored when ``tree`` is given).
         generator: the source of the detector's resampling draws.
         alignment_variance: if set, bias segmentation toward earlier changepoints (module docstring).
@@ -124,17 +122,10 @@ class CSTTransform(Transform):
     ) -> None:
         if not isinstance(detector, ChangepointDetector):
             raise TypeError(f"CSTTransform needs a ChangepointDetector, got {type(detector).__name__}")
-        if merge_order is not None and detector.merge_order not in (None, merge_order):
-            raise ValueError(f"merge_order={merge_order} but the detector's is {detector.merge_order}")
-        if merge_order is not None and detector.merge_order is None:
-            detector = dataclasses.replace(detector, merge_order=merge_order)
-        if detector.merge_order is None:
-            raise ValueError("CSTTransform merges chains into a tree: give the detector merge_order=... "
-                             "(or pass merge_order= here)")
+        if tree is None and merge_order is None:
+            raise ValueError("CSTTransform merges chains into a tree: give merge_order= (the learner's basis "
+                             "order) or a tree")
         if tree is not None:
-            if tree.merge_order != detector.merge_order:
-                raise ValueError(f"the tree merges with order {tree.merge_order}, the detector's "
-                                 f"merge_order is {detector.merge_order}")
             if [m.name for m in tree.models] != [m.name for m in detector.models]:
                 raise ValueError(f"the tree's models {[m.name for m in tree.models]} are not the detector's "
                                  f"{[m.name for m in detector.models]}")
@@ -151,6 +142,7 @@ class CSTTransform(Transform):
         self.done_key, self.traj_key, self.mask_key = done_key, traj_key, mask_key
         self.skill_key, self.model_key, self.changepoint_key = skill_key, model_key, changepoint_key
         self.tree = tree
+        self.merge_order = merge_order
         self.overlap = overlap
         self.generator = generator
         self.alignment_variance = alignment_variance
@@ -232,8 +224,8 @@ class CSTTransform(Transform):
                 alignment=self._alignment(), generator=self.generator,
             )
             cut = [slice(s, s + l) for s, l in zip(starts.tolist(), lengths.tolist())]
-            ids = self._merge(chains, [obs[c] for c in cut], None if action is None else [action[c] for c in cut],
-                              None if action is None else [reward[c] for c in cut])
+            ids = self._merge(chains, [obs[c] for c in cut], [reward[c] for c in cut],
+                              None if action is None else [action[c] for c in cut])
             at = index[valid]  # flat steps in trajectory order, matching the concatenated labels
             skill[at] = torch.cat([torch.repeat_interleave(torch.tensor(i), torch.tensor([s.length for s in c]))
                                    for i, c in zip(ids, chains)])
@@ -309,16 +301,16 @@ class CSTTransform(Transform):
         centers = torch.cat([ab(o[c.changepoints]) for o, c in zip(self.tree.observations, self.tree.chains)])
         return AlignmentBias(centers, self.alignment_variance, ab)
 
-    def _merge(self, chains: Sequence[SkillChain], observations: Sequence[Tensor],
-               actions: Sequence[Tensor] | None, rewards: Sequence[Tensor] | None) -> list[list[int]]:
+    def _merge(self, chains: Sequence[SkillChain], observations: Sequence[Tensor], rewards: Sequence[Tensor],
+               actions: Sequence[Tensor] | None) -> list[list[int]]:
         if self.tree is None:
             d = self.detector
-            self.tree = SkillTree(list(d.models), d.merge_order, d.prior, self.overlap)
+            self.tree = SkillTree(list(d.models), self.merge_order, d.prior, self.overlap, d.gamma)
         ids = []
         for k, (chain, obs) in enumerate(zip(chains, observations)):
             self.tree_indices.append(len(self.tree.chains))
-            ids.append(self.tree.add_chain(chain, obs, None if actions is None else actions[k],
-                                           None if rewards is None else rewards[k]))
+            ids.append(self.tree.add_chain(chain, obs, rewards=rewards[k],
+                                           actions=None if actions is None else actions[k]))
             self.chains.append(chain)
         return ids
 

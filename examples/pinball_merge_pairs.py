@@ -19,9 +19,9 @@ from pathlib import Path
 import torch
 
 from cst_torchrl.basis import Abstraction, Model
-from cst_torchrl.changepoint import ChangepointDetector
+from cst_torchrl.changepoint import ChangepointDetector, segment_aligned
 from cst_torchrl.regression import EvidencePrior
-from cst_torchrl.skills.tree import SkillTree, segment_aligned
+from cst_torchrl.skills.tree import SkillTree
 
 # see examples/demo.py for the reading of the paper's parameters
 PRIOR = EvidencePrior(weight_var=1e8, u=100.0, v=1.0)
@@ -31,7 +31,7 @@ BIAS_VARIANCE = 0.5**2
 def pinball_detector(abstraction: Abstraction) -> ChangepointDetector:
     """The paper's PinBall segmentation: k = 100, M = 30, N = 50, order-1 Fourier; merge with order 3."""
     return ChangepointDetector([Model.fourier(abstraction, 1)], expected_length=100, num_kept=30,
-                               max_particles=50, prior=PRIOR, merge_order=3)
+                               max_particles=50, prior=PRIOR)
 
 
 def merge_pair(det: ChangepointDetector, obs: list, rew: list, aligned: bool, seed: int) -> tuple[SkillTree, list]:
@@ -40,7 +40,7 @@ def merge_pair(det: ChangepointDetector, obs: list, rew: list, aligned: bool, se
         chains = segment_aligned(det, obs, rew, variance=BIAS_VARIANCE, generator=gen)
     else:
         chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
-    return SkillTree.from_chains(chains, obs, det.models, merge_order=3, prior=PRIOR), chains
+    return SkillTree.from_chains(chains, obs, det.models, rewards=rew, merge_order=3, prior=PRIOR), chains
 
 
 def main() -> None:

@@ -43,9 +43,9 @@ def main(argv=None) -> None:
 
     model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), 1)
     detector = ChangepointDetector([model], expected_length=100, num_kept=30, max_particles=50,
-                                   prior=EvidencePrior(weight_var=1e8, u=100.0, v=1.0), merge_order=3)
+                                   prior=EvidencePrior(weight_var=1e8, u=100.0, v=1.0))
     transform = CSTTransform(
-        detector, generator=torch.Generator().manual_seed(args.seed),
+        detector, merge_order=3, generator=torch.Generator().manual_seed(args.seed),
         done_key=("next", "done") if args.merge_truncated else ("next", "terminated"),
         incomplete="raise" if args.merge_truncated else "skip",
     )

@@ -97,8 +97,7 @@ def segment_demos(demos: list[TensorDict], models: list[Model], cfg: dict):
     """All demonstrations in one batched call (padded, ``lengths``); returns the chains."""
     d = cfg["detector"]
     det = ChangepointDetector(models, expected_length=float(d["expected_length"]), num_kept=int(d["num_kept"]),
-                              max_particles=int(d["max_particles"]), prior=_prior(d["prior"]),
-                              merge_order=int(cfg["merge"]["order"]))
+                              max_particles=int(d["max_particles"]), prior=_prior(d["prior"]))
     B, T = len(demos), max(len(td) for td in demos)
     D = demos[0]["observation"].shape[-1]
     obs = torch.zeros(B, T, D, dtype=torch.float64)
@@ -139,7 +138,8 @@ def merge_chains(chains, demos, keep: list[int], models: list[Model], cfg: dict)
     demonstrations on it)."""
     m = cfg["merge"]
     obs = [demos[i]["observation"].double() for i in keep]
-    tree = SkillTree.from_chains([chains[i] for i in keep], obs, models, merge_order=int(m["order"]),
+    rew = [demos[i]["next", "reward"].reshape(-1).double() for i in keep]
+    tree = SkillTree.from_chains([chains[i] for i in keep], obs, models, rewards=rew, merge_order=int(m["order"]),
                                  prior=_prior(m["prior"]), overlap=float(m["overlap"]))
     groups = Counter(tuple(a) for a in tree.assignment)
     path, _ = groups.most_common(1)[0]

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from cst_torchrl.agents import CSTAgent, CSTConfig, FlatAgent, FlatConfig, ManagerConfig, OptionConfig, train
-from cst_torchrl.basis import Abstraction, FourierBasis, Model
+from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.skills import Segment, SkillChain
 from cst_torchrl.skills.option_init import Imitation, LeastSquares, Replay
@@ -36,12 +36,11 @@ def small_tree():
         acts.append(a[0])
         rews.append(r[0])
     obs, acts, rews = torch.stack(obs), torch.stack(acts), torch.stack(rews)
-    hi, lo = FourierBasis(4, 3), Model.fourier(FULL, 1)
+    lo = Model.fourier(FULL, 1)
     segs = []
     for st, en in ((0, 29), (30, 59)):
         x, r = obs[st:en + 1], rews[st:en + 1]
-        segs.append(Segment(st, en, 0, "full", 0.0, SufficientStats.from_rewards(lo.features(x), r, 1.0),
-                            SufficientStats.from_rewards(hi(FULL(x)), r, 1.0)))
+        segs.append(Segment(st, en, 0, "full", 0.0, SufficientStats.from_rewards(lo.features(x), r, 1.0)))
     tree = SkillTree.from_chains([SkillChain(segs, 60, 0.0)], [obs], [lo], merge_order=3,
                                  prior=EvidencePrior(1e8, 100.0, 1.0), actions=[acts], rewards=[rews])
     return tree, acts, rews

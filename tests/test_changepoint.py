@@ -199,12 +199,11 @@ def test_motor_switch_forces_a_changepoint_and_restricts_models():
     assert torch.equal(chain.model_ids(), col)
 
 
-def test_merge_statistics_are_kept_per_segment():
+def test_segment_statistics_are_kept_per_segment():
     x, y = figure2(0)
-    det = ChangepointDetector([LINEAR], expected_length=40, merge_order=3)
+    det = ChangepointDetector([LINEAR], expected_length=40)
     chain = det.segment(x, target=y)
     for s in chain:
-        assert s.merge_stats.A.shape == (4, 4) and int(s.merge_stats.n) == s.length
         assert int(s.stats.n) == s.length
 
 

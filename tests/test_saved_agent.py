@@ -64,9 +64,8 @@ def test_a_tree_built_by_the_transform_becomes_an_agent_in_one_call():
     done[-1] = True
     td = TensorDict({"observation": obs, "action": torch.nn.functional.one_hot(acts, 5),
                      "next": {"reward": rews[:, None], "done": done}}, [60])
-    det = ChangepointDetector([Model.fourier(FULL, 1)], expected_length=30, prior=EvidencePrior(1e8, 100.0, 1.0),
-                              merge_order=3)
-    t = CSTTransform(det, generator=torch.Generator().manual_seed(0))
+    det = ChangepointDetector([Model.fourier(FULL, 1)], expected_length=30, prior=EvidencePrior(1e8, 100.0, 1.0))
+    t = CSTTransform(det, merge_order=3, generator=torch.Generator().manual_seed(0))
     t.segment_batch(td)
     assert torch.equal(t.tree.actions[0], acts) and torch.equal(t.tree.rewards[0], rews.double())
     agent = CSTAgent(t.tree)  # the default settings: least squares + imitation + manager replay

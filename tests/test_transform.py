@@ -21,13 +21,13 @@ SEED = 7
 
 
 def detector(**kw):
-    return ChangepointDetector([Model.fourier(XY, 1)], expected_length=40, prior=PRIOR, **({"merge_order": 2} | kw))
+    return ChangepointDetector([Model.fourier(XY, 1)], expected_length=40, prior=PRIOR, **kw)
 
 
 def pinball_detector():
     model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), 1)
     return ChangepointDetector([model], expected_length=100, num_kept=30, max_particles=50,
-                               prior=EvidencePrior(weight_var=1e8, u=100.0, v=1.0), merge_order=3)
+                               prior=EvidencePrior(weight_var=1e8, u=100.0, v=1.0))
 
 
 def trajectory(seed, T):
@@ -77,7 +77,7 @@ def stored(rb):
 
 def test_extend_stores_the_detectors_segmentation():
     det = detector()
-    t = CSTTransform(det, generator=torch.Generator().manual_seed(SEED))
+    t = CSTTransform(det, merge_order=2, generator=torch.Generator().manual_seed(SEED))
     rb = buffer(t)
     rb.extend(torch.cat(TRAJS))
     data = stored(rb)
@@ -86,7 +86,8 @@ def test_extend_stores_the_detectors_segmentation():
     chains = truth(det, TRAJS)
     assert [c.changepoints for c in t.chains] == [c.changepoints for c in chains]
     assert any(c.changepoints for c in chains)  # a non-trivial segmentation
-    tree = SkillTree.from_chains(chains, [x["observation"] for x in TRAJS], det.models, merge_order=2, prior=PRIOR)
+    tree = SkillTree.from_chains(chains, [x["observation"] for x in TRAJS], det.models, merge_order=2, prior=PRIOR,
+                                 rewards=[x["next", "reward"].reshape(-1) for x in TRAJS])
     assert t.tree.assignment == tree.assignment
     lo = 0
     for k, (x, c) in enumerate(zip(TRAJS, chains)):
@@ -100,7 +101,7 @@ def test_extend_stores_the_detectors_segmentation():
 
 
 def test_samples_pass_unchanged_and_never_resegment():
-    t = CSTTransform(detector(), generator=torch.Generator().manual_seed(SEED))
+    t = CSTTransform(detector(), merge_order=2, generator=torch.Generator().manual_seed(SEED))
     rb = buffer(t)
     rb.extend(torch.cat(TRAJS))
     nodes, chains = len(t.tree), len(t.chains)
@@ -117,12 +118,12 @@ def test_samples_pass_unchanged_and_never_resegment():
 
 def test_forward_on_unlabelled_data_raises():
     with pytest.raises(KeyError, match="cannot be segmented"):
-        CSTTransform(detector())(TRAJS[0].clone())
+        CSTTransform(detector(), merge_order=2)(TRAJS[0].clone())
 
 
 def test_flat_batch_equals_padded_batch():
-    flat_t = CSTTransform(detector(), generator=torch.Generator().manual_seed(SEED))
-    pad_t = CSTTransform(detector(), generator=torch.Generator().manual_seed(SEED))
+    flat_t = CSTTransform(detector(), merge_order=2, generator=torch.Generator().manual_seed(SEED))
+    pad_t = CSTTransform(detector(), merge_order=2, generator=torch.Generator().manual_seed(SEED))
     flat = flat_t.segment_batch(torch.cat(TRAJS))
     rb = buffer(pad_t)
     rb.extend(padded(TRAJS))  # a [B, T] write stores B rows of T steps
@@ -139,31 +140,31 @@ def test_trajectory_ids_split_a_flat_batch_without_done():
     data = torch.cat(TRAJS)
     ids = torch.cat([torch.full((x.shape[0],), k) for k, x in enumerate(TRAJS)])
     data.set(("collector", "traj_ids"), ids)
-    ref = CSTTransform(detector(), generator=torch.Generator().manual_seed(SEED)).segment_batch(data.clone())
+    ref = CSTTransform(detector(), merge_order=2, generator=torch.Generator().manual_seed(SEED)).segment_batch(data.clone())
     data["next", "done"][:] = False
-    out = CSTTransform(detector(), generator=torch.Generator().manual_seed(SEED),
+    out = CSTTransform(detector(), merge_order=2, generator=torch.Generator().manual_seed(SEED),
                        incomplete="segment").segment_batch(data)
     assert torch.equal(out["skill_id"], ref["skill_id"])
     shuffled = torch.cat([TRAJS[0][:40], TRAJS[1], TRAJS[0][40:]])
     shuffled.set(("collector", "traj_ids"), torch.cat([torch.zeros(40), torch.ones(120), torch.zeros(50)]).long())
     with pytest.raises(ValueError, match="two separate runs"):
-        CSTTransform(detector()).segment_batch(shuffled)
+        CSTTransform(detector(), merge_order=2).segment_batch(shuffled)
 
 
 def test_incomplete_trajectories_raise_skip_or_segment():
     data = torch.cat([TRAJS[0], TRAJS[1][:60]])  # the second never ends
     with pytest.raises(ValueError, match="do not end"):
-        CSTTransform(detector()).segment_batch(data.clone())
-    skip = CSTTransform(detector(), incomplete="skip")
+        CSTTransform(detector(), merge_order=2).segment_batch(data.clone())
+    skip = CSTTransform(detector(), merge_order=2, incomplete="skip")
     out = skip.segment_batch(data.clone())
     assert len(skip.chains) == 1 and (out["skill_id"][90:] == -1).all() and (out["skill_id"][:90] >= 0).all()
-    seg = CSTTransform(detector(), incomplete="segment")
+    seg = CSTTransform(detector(), merge_order=2, incomplete="segment")
     seg.segment_batch(data.clone())
     assert [c.length for c in seg.chains] == [90, 60]
 
 
 def test_tree_grows_with_writes_and_extends_a_given_tree():
-    t = CSTTransform(detector(), generator=torch.Generator().manual_seed(SEED))
+    t = CSTTransform(detector(), merge_order=2, generator=torch.Generator().manual_seed(SEED))
     rb = buffer(t)
     assert t.tree is None
     rb.extend(torch.cat(TRAJS[:2]))
@@ -182,7 +183,7 @@ def test_tree_grows_with_writes_and_extends_a_given_tree():
 
 def test_alignment_biases_toward_earlier_changepoints():
     det = detector()
-    t = CSTTransform(det, generator=torch.Generator().manual_seed(SEED), alignment_variance=0.05**2)
+    t = CSTTransform(det, merge_order=2, generator=torch.Generator().manual_seed(SEED), alignment_variance=0.05**2)
     t.segment_batch(TRAJS[0].clone())
     first = truth(det, TRAJS[:1])  # the first write has nothing to align to
     assert t.chains[0].changepoints == first[0].changepoints
@@ -196,19 +197,16 @@ def test_alignment_biases_toward_earlier_changepoints():
 
 def test_construction_errors():
     with pytest.raises(ValueError, match="merge_order"):
-        CSTTransform(detector(merge_order=None))
-    t = CSTTransform(detector(merge_order=None), merge_order=2)
-    assert t.detector.merge_order == 2
-    with pytest.raises(ValueError, match="merge_order"):
-        CSTTransform(detector(), merge_order=3)
+        CSTTransform(detector())  # neither a tree nor the order to build one with
+    assert CSTTransform(detector(), merge_order=2).merge_order == 2
 
 
 def test_cannot_sit_in_an_env():
     env = PinBallEnv(layout="pinball_simple_single", max_steps=5)
     with pytest.raises(ValueError, match="cannot sit in an environment"):
-        TransformedEnv(env, CSTTransform(pinball_detector()))
+        TransformedEnv(env, CSTTransform(pinball_detector(), merge_order=3))
     with pytest.raises(ValueError, match="cannot sit in an environment"):
-        env.append_transform(CSTTransform(pinball_detector()))
+        env.append_transform(CSTTransform(pinball_detector(), merge_order=3))
 
 
 def test_collector_complete_trajectories_and_rollouts():
@@ -221,7 +219,7 @@ def test_collector_complete_trajectories_and_rollouts():
     finally:
         collector.shutdown()
     det = pinball_detector()
-    t = CSTTransform(det, generator=torch.Generator().manual_seed(SEED))
+    t = CSTTransform(det, merge_order=3, generator=torch.Generator().manual_seed(SEED))
     out = t.segment_batch(batch.clone())
     ids = batch["collector", "traj_ids"]
     trajs = [batch[ids == i] for i in ids.unique_consecutive()]
@@ -231,7 +229,7 @@ def test_collector_complete_trajectories_and_rollouts():
     # a [B, T] rollout that never resets: each row is one (truncated, hence done) trajectory
     roll = env.rollout(40, break_when_any_done=False)
     assert roll["next", "done"][:, -1].all()
-    r = CSTTransform(det, generator=torch.Generator().manual_seed(SEED)).segment_batch(roll)
+    r = CSTTransform(det, merge_order=3, generator=torch.Generator().manual_seed(SEED)).segment_batch(roll)
     assert r["skill_id"].shape == (3, 40) and len(r.get("changepoint")) == 3
 
 
@@ -242,7 +240,7 @@ def demos():
 
 def test_pinball_demonstrations_into_a_buffer(demos):
     det = pinball_detector()
-    t = CSTTransform(det, generator=torch.Generator().manual_seed(SEED))
+    t = CSTTransform(det, merge_order=3, generator=torch.Generator().manual_seed(SEED))
     rb = buffer(t)
     for d in demos:
         rb.extend(d)
@@ -262,7 +260,7 @@ def test_motor_key_forces_a_changepoint_at_a_switch():
     motor[50:] = 1
     data.set("motor", motor)
     det = detector()
-    t = CSTTransform(det, motor_key="motor", generator=torch.Generator().manual_seed(SEED))
+    t = CSTTransform(det, merge_order=2, motor_key="motor", generator=torch.Generator().manual_seed(SEED))
     out = t.segment_batch(data)
     assert bool(out["changepoint"][49])
     ref = det.segment(data["observation"], data["next", "reward"].squeeze(-1), motor=motor,

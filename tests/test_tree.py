@@ -29,20 +29,19 @@ def trajectory(seed, pieces=PIECES, offset=0.0, n=40):
 
 
 def chain_of(obs, y, n=40):
-    """The true segmentation, with merge statistics of the order-2 basis (direct target)."""
-    hi = FourierBasis(2, ORDER)
+    """The true segmentation (direct target)."""
     segs = []
     for k in range(obs.shape[0] // n):
         sl = slice(k * n, (k + 1) * n)
         stats = SufficientStats.from_targets(MODELS[0].features(obs[sl]), y[sl])
-        merge = SufficientStats.from_targets(hi(XY(obs[sl])), y[sl])
-        segs.append(Segment(k * n, (k + 1) * n - 1, 0, "xy", float(stats.log_evidence(PRIOR)), stats, merge))
+        segs.append(Segment(k * n, (k + 1) * n - 1, 0, "xy", float(stats.log_evidence(PRIOR)), stats))
     return SkillChain(segs, obs.shape[0], 0.0)
 
 
 def build(trajs):
+    # gamma 0: the rewards are the regression targets themselves
     return SkillTree.from_chains([chain_of(o, y) for o, y in trajs], [o for o, _ in trajs], MODELS,
-                                 merge_order=ORDER, prior=PRIOR, overlap=0.05)
+                                 rewards=[y for _, y in trajs], merge_order=ORDER, prior=PRIOR, overlap=0.05, gamma=0.0)
 
 
 def test_chains_from_the_same_generating_segments_merge_into_one_chain():
@@ -89,7 +88,7 @@ def test_save_load_round_trips_exactly(tmp_path):
     assert back.models[0].abstraction == XY and back.models[0].basis == MODELS[0].basis
     # and the loaded tree keeps merging like the original
     t3 = trajectory(3)
-    assert back.add_chain(chain_of(*t3), t3[0]) == tree.add_chain(chain_of(*t3), t3[0])
+    assert back.add_chain(chain_of(*t3), t3[0], rewards=t3[1]) == tree.add_chain(chain_of(*t3), t3[0], rewards=t3[1])
 
 
 def test_corrupt_foreign_and_future_files_are_refused_clearly(tmp_path):
@@ -124,9 +123,24 @@ def test_a_flipped_byte_or_a_truncated_file_is_refused(tmp_path):
         SkillTree.load(tmp_path / "short.pt")
 
 
-def test_chains_without_merge_statistics_are_refused():
-    o, y = trajectory(0)
-    c = chain_of(o, y)
-    c.segments[0].merge_stats = None
-    with pytest.raises(ValueError, match="merge_order"):
-        SkillTree.from_chains([c], [o], MODELS, merge_order=ORDER)
+def test_the_tree_computes_each_nodes_merge_statistics_from_the_trajectory():
+    # brute force: the learner's order-2 Fourier features of every member state, and the
+    # discounted return to the end of the state's own segment, summed in a Python loop
+    trajs = [trajectory(0), trajectory(1)]
+    rewards = [torch.randn(120, generator=torch.Generator().manual_seed(k), dtype=torch.float64) for k in range(2)]
+    chains = [chain_of(o, y) for o, y in trajs]
+    gamma = 0.9
+    tree = SkillTree.from_chains(chains, [o for o, _ in trajs], MODELS, rewards=rewards, merge_order=ORDER,
+                                 prior=PRIOR, overlap=0.05, gamma=gamma)
+    hi = FourierBasis(2, ORDER)
+    for node in tree.nodes:
+        A, b, S, n = torch.zeros(9, 9, dtype=torch.float64), torch.zeros(9, dtype=torch.float64), 0.0, 0
+        for k, j in node.members:
+            seg = tree.chains[k][j]
+            for t in range(seg.start, seg.end + 1):
+                G = sum(gamma ** (u - t) * float(rewards[k][u]) for u in range(t, seg.end + 1))
+                phi = hi(XY(trajs[k][0][t:t + 1]))[0]
+                A, b, S, n = A + torch.outer(phi, phi), b + phi * G, S + G * G, n + 1
+        torch.testing.assert_close(node.stats.A, A)
+        torch.testing.assert_close(node.stats.b, b)
+        assert node.stats.S.item() == pytest.approx(S) and int(node.stats.n) == n

@@ -20,13 +20,13 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from cst_torchrl.basis import FourierBasis, Model
+from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl.changepoint.alignment import AlignmentBias
 from cst_torchrl.changepoint.blocks import BlockRecursion
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.skills.chain import Segment, SkillChain
 
-__all__ = ["ChangepointDetector", "check_trajectories"]
+__all__ = ["ChangepointDetector", "check_trajectories", "segment_aligned"]
 
 
 
@@ -67,8 +67,6 @@ class ChangepointDetector:
         max_particles: ``N``, the count that triggers a resampling (``N > M``).
         gamma: discount of the return target; ``segment(..., target=y)`` uses ``y`` directly.
         prior: conjugate prior of the segment regression (:class:`EvidencePrior`).
-        merge_order: if set, every result segment also carries the sufficient statistics of an
-            order-``merge_order`` Fourier basis over its model's abstraction (for merging).
         dtype: float dtype of the computation (float64 keeps the rank-one updates exact).
         batch_chunk: trajectories advanced together (bounds the working set; results do not
             depend on it).
@@ -82,7 +80,6 @@ class ChangepointDetector:
     max_particles: int = 50
     gamma: float = 1.0
     prior: EvidencePrior = EvidencePrior()
-    merge_order: int | None = None
     dtype: torch.dtype = torch.float64
     batch_chunk: int = 64
     max_block: int = 24
@@ -226,12 +223,7 @@ class ChangepointDetector:
             model = self.models[q]
             x, r = obs[start:end], y[start:end]
             stats = SufficientStats.from_rewards(model.features(x), r, gamma)
-            merge = None
-            if self.merge_order is not None:
-                hi = model.with_basis(FourierBasis(model.abstraction.dim, self.merge_order))
-                merge = SufficientStats.from_rewards(hi.features(x), r, gamma)
-            segments.append(Segment(start, end - 1, q, model.name, float(stats.log_evidence(self.prior)),
-                                    stats, merge))
+            segments.append(Segment(start, end - 1, q, model.name, float(stats.log_evidence(self.prior)), stats))
         return SkillChain(segments, obs.shape[0], log_prob)
 
 
@@ -260,3 +252,20 @@ def _backtrack(bp: Tensor, length: int) -> list[tuple[int, int]]:
         path.append((j, q))
         t = j
     return path[::-1]
+
+
+def segment_aligned(detector: ChangepointDetector, observations: Sequence[Tensor], rewards: Sequence[Tensor], *,
+                    variance: float, abstraction: Abstraction | None = None,
+                    generator: torch.Generator | None = None) -> list[SkillChain]:
+    """Segment demonstrations in turn, each biased toward the changepoint states of the ones before
+    (the paper's alignment bias; PinBall: ``variance = 0.5**2`` in the normalised state space).
+
+    ``abstraction`` is the space of the bias (default: the first model's).
+    """
+    ab = abstraction or detector.models[0].abstraction
+    chains: list[SkillChain] = []
+    for obs, r in zip(observations, rewards):
+        states = [o[c.changepoints] for o, c in zip(observations, chains)]
+        bias = AlignmentBias(ab(torch.cat(states)) if states else ab(obs[:0]), variance, ab) if chains else None
+        chains.append(detector.segment(obs, r, alignment=bias, generator=generator))
+    return chains

@@ -16,10 +16,10 @@ from pathlib import Path
 import torch
 
 from cst_torchrl.basis import Abstraction, Model
-from cst_torchrl.changepoint import ChangepointDetector
+from cst_torchrl.changepoint import ChangepointDetector, segment_aligned
 from cst_torchrl.experiments.config import PinballConfig
 from cst_torchrl.regression import EvidencePrior
-from cst_torchrl.skills.tree import SkillTree, segment_aligned
+from cst_torchrl.skills.tree import SkillTree
 
 __all__ = ["run", "demonstrations", "build_tree", "figure3"]
 
@@ -46,7 +46,7 @@ def build_tree(cfg: PinballConfig, trajectories) -> SkillTree:
     prior = EvidencePrior(s.weight_var, s.u, s.v)
     model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), s.order)
     det = ChangepointDetector([model], expected_length=s.expected_length, num_kept=s.num_kept,
-                              max_particles=s.max_particles, gamma=s.gamma, prior=prior, merge_order=s.merge_order)
+                              max_particles=s.max_particles, gamma=s.gamma, prior=prior)
     obs = [td["observation"].double() for td in trajectories]
     rew = [td["next", "reward"].squeeze(-1).double() for td in trajectories]
     act = [td["action"].reshape(-1).long() for td in trajectories]
@@ -55,8 +55,8 @@ def build_tree(cfg: PinballConfig, trajectories) -> SkillTree:
         chains = segment_aligned(det, obs, rew, variance=s.alignment_variance, generator=gen)
     else:
         chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
-    return SkillTree.from_chains(chains, obs, det.models, merge_order=s.merge_order, prior=prior, overlap=s.overlap,
-                                actions=act, rewards=rew)
+    return SkillTree.from_chains(chains, obs, det.models, rewards=rew, actions=act, merge_order=s.merge_order,
+                                 prior=prior, overlap=s.overlap, gamma=s.gamma)
 
 
 def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:

@@ -17,8 +17,8 @@ class Segment:
     """One skill segment: steps ``start..end`` (0-based, ``end`` inclusive) fit by ``model``.
 
     ``stats`` are the segmentation model's sufficient statistics (return target to the segment's
-    end); ``merge_stats`` those of the learner's (higher-order) basis over the same abstraction,
-    when the detector was given one. ``log_evidence`` is eq. 3 of ``stats``.
+    end); ``log_evidence`` is eq. 3 of ``stats``. (The merge statistics, under the learner's
+    basis, are the tree's: :meth:`SkillTree.merge_stats`.)
     """
 
     start: int
@@ -27,7 +27,6 @@ class Segment:
     model_name: str
     log_evidence: float
     stats: SufficientStats | None = field(default=None, repr=False)
-    merge_stats: SufficientStats | None = field(default=None, repr=False)
 
     @property
     def length(self) -> int:

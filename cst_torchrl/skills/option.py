@@ -45,7 +45,7 @@ from typing import Any, List, Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-from cst_torchrl.basis import Abstraction, FourierBasis
+from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import InitiationClassifier, LinearQ
 
 __all__ = ["Option", "OptionSet", "OptionConfig", "InitiationConfig"]
@@ -148,7 +148,7 @@ class _Group(nn.Module):
         self.initiation = InitiationClassifier(num_runs, num_options, abstraction, **init_kw)
 
     def features(self, obs: Tensor) -> Tensor:
-        return self.basis(self.abstraction(obs.to(self.q.weight.dtype)))
+        return abstract_features(self.abstraction, self.basis, obs, self.q.weight.dtype)
 
 
 class OptionSet(nn.Module):

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import torch
 
+from cst_torchrl.basis import abstract_features
+
 __all__ = ["InitStep", "LeastSquares", "Imitation", "Replay", "INIT_STEPS"]
 
 
@@ -93,7 +95,7 @@ class Imitation(InitStep):
                 segs = segs + sum((c.segments for c in options.options if c.parent == o.id), ())
             x = torch.cat([tree.observations[k][st:en + 1] for k, st, en in segs]).double()
             a = torch.cat([torch.as_tensor(actions[k]).reshape(-1)[st:en + 1] for k, st, en in segs]).long()
-            phi = grp.basis(grp.abstraction(x))
+            phi = abstract_features(grp.abstraction, grp.basis, x)
             lam = float(self.ridge) * float((phi * phi).sum(-1).mean())
             w = ridge_fit(phi, torch.nn.functional.one_hot(a, options.num_actions).double(), lam)  # [m, A]
             grp.q.weight[:, o.local] += float(self.margin) * w.T.to(grp.q.weight)

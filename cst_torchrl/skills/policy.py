@@ -23,7 +23,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from cst_torchrl.basis import Abstraction, FourierBasis
+from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners.ridge import RidgeFit, ridge_cv
 
 __all__ = ["RegressedPolicy", "fit_policy"]
@@ -61,7 +61,7 @@ class RegressedPolicy:
 
     def features(self, observation: Tensor) -> Tensor:
         """``[..., D]`` -> ``[..., m]``, in the weights' dtype."""
-        return self.basis(self.abstraction(observation.to(self.weight.dtype)))
+        return abstract_features(self.abstraction, self.basis, observation, self.weight.dtype)
 
     def __call__(self, observation: Tensor) -> Tensor:
         """``[..., D]`` -> ``[..., a]`` (clipped to ``[low, high]`` when given)."""
@@ -110,6 +110,6 @@ def fit_policy(
     if n < 2:
         raise ValueError("need at least 2 points to cross-validate a policy")
     basis = FourierBasis(abstraction.dim, order)
-    X = basis(abstraction(observations.double()))
+    X = abstract_features(abstraction, basis, observations, torch.float64)
     fit = ridge_cv(X, Y, lambdas=lambdas, folds=min(folds, n), generator=generator)
     return RegressedPolicy(abstraction, order, fit, low, high)

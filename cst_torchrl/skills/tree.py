@@ -17,13 +17,12 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from cst_torchrl.basis import Abstraction, Model, make_basis
-from cst_torchrl.changepoint import AlignmentBias, ChangepointDetector
+from cst_torchrl.basis import Abstraction, FourierBasis, Model, make_basis
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.sealed import read_sealed, write_sealed
 from cst_torchrl.skills.chain import Segment, SkillChain
 
-__all__ = ["SkillNode", "SkillTree", "TREE_FORMAT", "TREE_VERSION", "segment_aligned"]
+__all__ = ["SkillNode", "SkillTree", "TREE_FORMAT", "TREE_VERSION"]
 
 TREE_FORMAT = "cst-torchrl/skill-tree"
 TREE_VERSION = 2  # 2: checksummed (cst_torchrl.sealed), demonstrations' actions and rewards
@@ -55,16 +54,19 @@ class SkillTree:
         prior: evidence prior of the merge test.
         overlap: two segments overlap when some pair of their states is within this distance
             (Euclidean, in the abstraction's ``[0, 1]^d`` coordinates).
+        gamma: discount of the merge statistics' return target (the segmentation's; 0: the
+            rewards are the regression targets themselves).
 
-    Per demonstration ``k`` the tree keeps ``observations[k] [T_k, D]`` and, when given,
-    ``actions[k] [T_k]`` (long) and ``rewards[k] [T_k]`` (float64): what an agent's option
-    initialisation reads (:mod:`cst_torchrl.skills.option_init`).
+    Per demonstration ``k`` the tree keeps ``observations[k] [T_k, D]``, ``rewards[k] [T_k]``
+    (float64; the merge statistics are computed from them) and, when given, ``actions[k] [T_k]``
+    (long): what an agent's option initialisation reads (:mod:`cst_torchrl.skills.option_init`).
     """
 
     models: list[Model]
     merge_order: int
     prior: EvidencePrior = EvidencePrior()
     overlap: float = 0.05
+    gamma: float = 1.0
     nodes: list[SkillNode] = field(default_factory=list)
     chains: list[SkillChain] = field(default_factory=list)
     observations: list[Tensor] = field(default_factory=list, repr=False)
@@ -75,75 +77,75 @@ class SkillTree:
     # ------------------------------------------------------------------ building
     @classmethod
     def from_chains(cls, chains: Sequence[SkillChain], observations: Sequence[Tensor], models: Sequence[Model],
-                    *, merge_order: int, prior: EvidencePrior = EvidencePrior(), overlap: float = 0.05,
-                    actions: Sequence[Tensor] | None = None, rewards: Sequence[Tensor] | None = None) -> "SkillTree":
-        """Merge ``chains`` (segmented with ``merge_order`` statistics) of ``observations [T_k, D]``
-        (with the demonstrations' ``actions [T_k]`` and ``rewards [T_k]``, if given)."""
+                    *, rewards: Sequence[Tensor], merge_order: int, prior: EvidencePrior = EvidencePrior(),
+                    overlap: float = 0.05, gamma: float = 1.0,
+                    actions: Sequence[Tensor] | None = None) -> "SkillTree":
+        """Merge ``chains`` of ``observations [T_k, D]`` with their ``rewards [T_k]`` (and the
+        demonstrations' ``actions [T_k]``, if given)."""
         n = len(chains)
         if any(x is not None and len(x) != n for x in (observations, actions, rewards)):
-            raise ValueError(f"{n} chains, {len(observations)} observation tensors"
-                             + "".join(f", {len(x)} {name}" for x, name in ((actions, "actions"), (rewards, "rewards"))
-                                       if x is not None))
-        tree = cls(list(models), merge_order, prior, overlap)
+            raise ValueError(f"{n} chains, {len(observations)} observation tensors, {len(rewards)} rewards"
+                             + ("" if actions is None else f", {len(actions)} actions"))
+        tree = cls(list(models), merge_order, prior, overlap, gamma)
         for k, (chain, obs) in enumerate(zip(chains, observations)):
-            tree.add_chain(chain, obs, None if actions is None else actions[k], None if rewards is None else rewards[k])
+            tree.add_chain(chain, obs, rewards=rewards[k], actions=None if actions is None else actions[k])
         return tree
 
-    def add_chain(self, chain: SkillChain, observation: Tensor, actions: Tensor | None = None,
-                  rewards: Tensor | None = None) -> list[int]:
-        """Merge one chain into the tree; returns the node id of each of its segments. ``actions``
-        and ``rewards`` (``[T]``) are kept for every chain or for none."""
-        if observation.shape[0] != chain.length:
-            raise ValueError(f"chain of {chain.length} steps but observation of {observation.shape[0]}")
-        for name, x, kept in (("actions", actions, self.actions), ("rewards", rewards, self.rewards)):
-            if self.chains and (x is None) != (not kept):
-                raise ValueError(f"{name} are kept for every chain of a tree or for none")
-            if x is not None and torch.as_tensor(x).reshape(-1).shape[0] != chain.length:
-                raise ValueError(f"chain of {chain.length} steps but {name} of {torch.as_tensor(x).reshape(-1).shape[0]}")
-        for s in chain:
-            if s.merge_stats is None:
-                raise ValueError("segments carry no merge statistics: segment with ChangepointDetector(merge_order=...)")
-            if s.merge_stats.num_features != self._merge_features(s.model):
-                raise ValueError(f"merge statistics have {s.merge_stats.num_features} features, the tree's "
-                                 f"order-{self.merge_order} basis over {s.model_name!r} has {self._merge_features(s.model)}")
+    def merge_stats(self, model: int, observation: Tensor, rewards: Tensor) -> SufficientStats:
+        """The statistics of one segment (its ``observation [n, D]`` and ``rewards [n]``) under the
+        learner's basis, an order-``merge_order`` Fourier basis over model ``model``'s abstraction,
+        with the return target to the segment's end (discount ``gamma``; float64)."""
+        m = self.models[model]
+        hi = m.with_basis(FourierBasis(m.abstraction.dim, self.merge_order))
+        return SufficientStats.from_rewards(hi.features(observation, torch.float64), rewards.double(), self.gamma)
+
+    def add_chain(self, chain: SkillChain, observation: Tensor, *, rewards: Tensor,
+                  actions: Tensor | None = None) -> list[int]:
+        """Merge one chain of ``observation [T, D]`` with its ``rewards [T]`` into the tree (the
+        merge statistics of each segment are computed here, :meth:`merge_stats`); returns the
+        node id of each of its segments. ``actions [T]`` are kept for every chain or for none."""
+        rewards = torch.as_tensor(rewards).reshape(-1).double()
+        for name, x in (("observation", observation), ("rewards", rewards), ("actions", actions)):
+            if x is not None and x.shape[0] != chain.length:
+                raise ValueError(f"chain of {chain.length} steps but {name} of {x.shape[0]}")
+        if self.chains and (actions is None) != (not self.actions):
+            raise ValueError("actions are kept for every chain of a tree or for none")
         k = len(self.chains)
         self.chains.append(chain)
         self.observations.append(observation)
+        self.rewards.append(rewards)
         if actions is not None:
             self.actions.append(torch.as_tensor(actions).reshape(-1).long())
-        if rewards is not None:
-            self.rewards.append(torch.as_tensor(rewards).reshape(-1).double())
+        stats = [self.merge_stats(s.model, observation[s.start:s.end + 1], rewards[s.start:s.end + 1]) for s in chain]
         ids = [-1] * len(chain)
         parent, candidates = None, self.roots
         i = len(chain) - 1
         while i >= 0:  # from the final segment backwards, as long as segments merge
-            node = self._best_match(chain[i], observation, candidates)
+            node = self._best_match(chain[i], stats[i], observation, candidates)
             if node is None:
                 break
-            node.stats = node.stats + chain[i].merge_stats
+            node.stats = node.stats + stats[i]
             node.members.append((k, i))
             ids[i], parent = node.id, node.id
             candidates = self.children(node.id)
             i -= 1
         for j in range(i, -1, -1):  # the rest branches off
             s = chain[j]
-            node = SkillNode(len(self.nodes), parent, s.model, s.model_name, s.merge_stats, [(k, j)])
+            node = SkillNode(len(self.nodes), parent, s.model, s.model_name, stats[j], [(k, j)])
             self.nodes.append(node)
             ids[j], parent = node.id, node.id
         self.assignment.append(ids)
         return ids
 
-    def _merge_features(self, model: int) -> int:
-        return (self.merge_order + 1) ** self.models[model].abstraction.dim
-
-    def _best_match(self, seg: Segment, obs: Tensor, candidates: list[SkillNode]) -> SkillNode | None:
+    def _best_match(self, seg: Segment, stats: SufficientStats, obs: Tensor,
+                    candidates: list[SkillNode]) -> SkillNode | None:
         """The candidate the segment merges with (overlap, then the largest evidence gain), if any."""
         best, best_gain = None, 0.0
         for node in candidates:
             if node.model != seg.model or not self.overlaps(node, obs[seg.start : seg.end + 1], seg.model):
                 continue
-            merged = (node.stats + seg.merge_stats).log_evidence(self.prior)
-            separate = node.stats.block_diag(seg.merge_stats).log_evidence(self.prior)
+            merged = (node.stats + stats).log_evidence(self.prior)
+            separate = node.stats.block_diag(stats).log_evidence(self.prior)
             gain = float(merged - separate)
             if gain > best_gain:
                 best, best_gain = node, gain
@@ -212,6 +214,7 @@ class SkillTree:
             "merge_order": self.merge_order,
             "prior": [self.prior.weight_var, self.prior.u, self.prior.v],
             "overlap": self.overlap,
+            "gamma": self.gamma,
             "nodes": [{"id": n.id, "parent": n.parent, "model": n.model, "model_name": n.model_name,
                        "members": n.members} for n in self.nodes],
             "chains": [c.to_dict() | {"models": [s.model for s in c]} for c in self.chains],
@@ -228,7 +231,7 @@ class SkillTree:
     @classmethod
     def from_payload(cls, meta: dict, t: dict[str, Tensor]) -> "SkillTree":
         models = [_model_from_spec(s) for s in meta["models"]]
-        tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"])
+        tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"], meta["gamma"])
         for n in meta["nodes"]:
             stats = SufficientStats(*(t[f"node{n['id']}.{k}"] for k in ("A", "b", "S", "n")))
             tree.nodes.append(SkillNode(n["id"], n["parent"], n["model"], n["model_name"], stats,
@@ -240,8 +243,7 @@ class SkillTree:
             tree.observations.append(t[f"obs{k}"])
             if f"actions{k}" in t:
                 tree.actions.append(t[f"actions{k}"])
-            if f"rewards{k}" in t:
-                tree.rewards.append(t[f"rewards{k}"])
+            tree.rewards.append(t[f"rewards{k}"])
         tree.assignment = meta["assignment"]
         return tree
 
@@ -258,23 +260,6 @@ class SkillTree:
             return cls.from_payload(meta, t)
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path}: corrupt skill tree ({type(e).__name__}: {e})") from None
-
-
-def segment_aligned(detector: ChangepointDetector, observations: Sequence[Tensor], rewards: Sequence[Tensor], *,
-                    variance: float, abstraction: Abstraction | None = None,
-                    generator: torch.Generator | None = None) -> list[SkillChain]:
-    """Segment demonstrations in turn, each biased toward the changepoint states of the ones before
-    (the paper's alignment bias; PinBall: ``variance = 0.5**2`` in the normalised state space).
-
-    ``abstraction`` is the space of the bias (default: the first model's).
-    """
-    ab = abstraction or detector.models[0].abstraction
-    chains: list[SkillChain] = []
-    for obs, r in zip(observations, rewards):
-        states = [o[c.changepoints] for o, c in zip(observations, chains)]
-        bias = AlignmentBias(ab(torch.cat(states)) if states else ab(obs[:0]), variance, ab) if chains else None
-        chains.append(detector.segment(obs, r, alignment=bias, generator=generator))
-    return chains
 
 
 def _model_spec(m: Model) -> dict:
