@@ -2,8 +2,10 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_agents.py [--runs 10] [--steps 400]
 
-Each agent: ``train(...)`` on ``pinball_hard_multi`` through ``PinBallEnv`` of ``runs`` rows (one per
-run, float64 observations), stopped after ``steps`` loop steps (``stop_after_steps``); the floor is
+Each agent: ``steps`` steps of the training loop (``agents.Trainer.step``: acting and learning) on
+``pinball_hard_multi`` through ``PinBallEnv`` of ``runs`` rows (one per run, float64 observations),
+the learners' build not counted, the fastest of ``--repeat`` consecutive blocks (the machine is
+shared); the floor is
 the same env stepped alone (``env.step`` + ``step_mdp``, random actions) in the same process. Needs
 a skill tree: built from one planner demonstration pair (about 20 s) unless ``--tree DIR`` holds
 ``skill_tree.pt`` (as `cst-torchrl pinball` writes it). ``--profile`` prints cProfile's top
@@ -27,12 +29,14 @@ def main():
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--tree", default="runs/bench_agents")
+    p.add_argument("--repeat", type=int, default=3, help="blocks of --steps steps; the fastest block counts")
     p.add_argument("--profile", action="store_true")
+    p.add_argument("--sort", default="tottime", help="cProfile order: tottime or cumulative")
     a = p.parse_args()
     torch.set_num_threads(1)
     from torchrl.envs.utils import step_mdp
 
-    from cst_torchrl.agents import CSTAgent, FlatAgent, train
+    from cst_torchrl.agents import CSTAgent, FlatAgent, Trainer
     from cst_torchrl.basis import Abstraction
     from cst_torchrl.cli import load_config
     from cst_torchrl.experiments.pinball import build_tree, demonstrations
@@ -41,7 +45,7 @@ def main():
 
     out = Path(a.tree)
     out.mkdir(parents=True, exist_ok=True)
-    if not (out / "skill_tree.pt").exists() or not SkillTree.load(out / "skill_tree.pt").actions:
+    if not (out / "skill_tree.pt").exists():
         cfg = load_config("pinball", [])
         build_tree(cfg, demonstrations(cfg).trajectories).save(out / "skill_tree.pt")
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
@@ -53,30 +57,34 @@ def main():
     e = env()
     td = e.reset()
     g = torch.Generator().manual_seed(0)
-    t = time.perf_counter()
-    for _ in range(a.steps):
-        td["action"] = torch.randint(0, 5, (a.runs,), generator=g)
-        td = step_mdp(e.step(td), keep_other=True)
-    floor = (time.perf_counter() - t) / a.steps * 1e3
+    floor = float("inf")
+    for _ in range(a.repeat):
+        t = time.perf_counter()
+        for _ in range(a.steps):
+            td["action"] = torch.randint(0, 5, (a.runs,), generator=g)
+            td = step_mdp(e.step(td), keep_other=True)
+        floor = min(floor, (time.perf_counter() - t) / a.steps * 1e3)
     print(f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, "
           f"{time.strftime('%Y-%m-%d')}, B = {a.runs}")
     print(f"PinBallEnv step + step_mdp alone: {floor:.3f} ms/step")
     for name, agent in agents.items():
-        # build cost (options: initiation fits and replay) is excluded: time a 1-step call first
         t = time.perf_counter()
-        train(agent, env(), 1000, a.runs, seed=0, stop_after_steps=1, progress=False)
+        tr = Trainer(agent, env(), 10**6, a.runs, seed=0)  # builds the learners (not timed per step)
         build = time.perf_counter() - t
         prof = cProfile.Profile() if a.profile and name == "cst" else None
-        t = time.perf_counter()
         if prof is not None:
             prof.enable()
-        train(agent, env(), 1000, a.runs, seed=0, stop_after_steps=a.steps, progress=False)
+        ms = float("inf")
+        for _ in range(a.repeat):
+            t = time.perf_counter()
+            for _ in range(a.steps):
+                tr.step()
+            ms = min(ms, (time.perf_counter() - t) / a.steps * 1e3)
         if prof is not None:
             prof.disable()
-        ms = (time.perf_counter() - t - build) / a.steps * 1e3
         print(f"{name}: {ms:.3f} ms/step in all, {ms - floor:.3f} ms beyond the env step; build {build:.1f} s")
         if prof is not None:
-            pstats.Stats(prof).sort_stats("tottime").print_stats(25)
+            pstats.Stats(prof).sort_stats(a.sort).print_stats(30)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ from step to step and reset it, per env, on (partial) resets):
 "option_ended")`` / ``("cst", "option_success")`` (bool: the option executing up to this state
 terminated here / reached its target). A caller that has already evaluated the options'
 termination at this state (the training loop, :mod:`cst_torchrl.agents.loop`) passes it as
-``("cst", "ended_at_obs")`` / ``("cst", "success_at_obs")``, which ``forward`` consumes. Under
+``("cst", "ended_at_obs")`` / ``("cst", "success_at_obs")``, and the options' initiation sets
+there as ``("cst", "inside_at_obs")`` ``[..., O]``, which ``forward`` consumes. Under
 ``torchrl.envs.utils.set_exploration_type(ExplorationType.DETERMINISTIC)`` (or ``MODE``) both the
 manager and the options act greedily (epsilon 0). Rewards are not seen by the policy; the SMDP
 return of a choice is accumulated by the training loop.
@@ -130,39 +131,42 @@ class OptionManager(TensorDictModuleBase):
     def run_index(self, batch: int, device=None) -> Tensor:
         return torch.arange(batch, device=device) // self.envs_per_run
 
-    def mask(self, obs: Tensor, run: Tensor) -> Tensor:
-        """Allowed choices ``[B, A + O]``: every primitive, and the available options."""
+    def mask(self, obs: Tensor, run: Tensor, inside: Optional[Tensor] = None) -> Tensor:
+        """Allowed choices ``[B, A + O]``: every primitive, and the available options (``inside``:
+        the options' initiation sets at ``obs``, if already evaluated)."""
         prim = torch.ones(obs.shape[0], self.num_actions, dtype=torch.bool, device=obs.device)
         if self.options is None:
             return prim
-        return torch.cat([prim, self.options.available(obs, run)], 1)
+        return torch.cat([prim, self.options.available(obs, run, inside)], 1)
 
-    def choose(self, obs: Tensor, run: Tensor, phi: Optional[Tensor] = None, epsilon: Optional[float] = None) -> Tensor:
+    def choose(self, obs: Tensor, run: Tensor, epsilon: Optional[float] = None,
+               inside: Optional[Tensor] = None) -> Tensor:
         """Epsilon-greedy choices among the allowed ones at ``obs [B, D]``: ``[B]`` long."""
-        phi = self.features(obs) if phi is None else phi
-        q = self.q.q_values(phi, run, torch.zeros_like(run))
+        q = self.q.q_values(self.features(obs), run, torch.zeros_like(run))
         eps = self.q.epsilon if epsilon is None else epsilon
-        return epsilon_greedy(q, eps, self.generator, self.mask(obs, run))
+        return epsilon_greedy(q, eps, self.generator, self.mask(obs, run, inside))
 
     def step(self, obs: Tensor, state: OptionState, run: Optional[Tensor] = None,
-             termination: Optional[tuple[Tensor, Tensor]] = None, epsilon: Optional[float] = None) -> StepOut:
+             termination: Optional[tuple[Tensor, Tensor]] = None, epsilon: Optional[float] = None,
+             inside: Optional[Tensor] = None) -> StepOut:
         """One decision for every env at ``obs [B, D]`` given the current per-env state.
 
         Ends options whose termination holds here (target or step cap; ``termination = (ended,
         success)`` passes an :meth:`OptionSet.terminates` result already computed at ``obs``),
         makes a new choice where no option runs, and returns the primitive action (index) of every
-        env. ``epsilon`` overrides both levels' exploration rate (0: greedy)."""
+        env. ``epsilon`` overrides both levels' exploration rate (0: greedy); ``inside [B, O]``
+        passes the options' initiation sets at ``obs``, if already evaluated."""
         B = obs.shape[0]
         run = self.run_index(B, obs.device) if run is None else run
         option, steps, choice, start = state
         if termination is not None:
             ended, success = termination
         elif self.options is not None:
-            ended, success = self.options.terminates(obs, run, option, steps)
+            ended, success = self.options.terminates(obs, run, option, steps, inside=inside)
         else:
             ended = success = torch.zeros(B, dtype=torch.bool, device=obs.device)
         need = (option < 0) | ended
-        new = self.choose(obs, run, epsilon=epsilon)
+        new = self.choose(obs, run, epsilon=epsilon, inside=inside)
         choice = torch.where(need, new, choice)
         is_opt = choice >= self.num_actions
         option = torch.where(need, torch.where(is_opt, choice - self.num_actions, -1), option)
@@ -214,9 +218,10 @@ class OptionManager(TensorDictModuleBase):
             return default if v is None else v.reshape(default.shape).to(default.dtype)
 
         state = OptionState(*(get(k, d) for k, d in zip(STATE_KEYS, empty)))
-        known = [tensordict.pop(("cst", k), None) for k in ("ended_at_obs", "success_at_obs")]
-        termination = None if known[0] is None else tuple(t.reshape(B) for t in known)
-        out = self.step(flat, state, termination=termination, epsilon=0.0 if greedy_now() else None)
+        known = [tensordict.pop(("cst", k), None) for k in ("ended_at_obs", "success_at_obs", "inside_at_obs")]
+        termination = None if known[0] is None else (known[0].reshape(B), known[1].reshape(B))
+        inside = None if known[2] is None else known[2].reshape(B, -1)
+        out = self.step(flat, state, termination=termination, epsilon=0.0 if greedy_now() else None, inside=inside)
         act = self.actions.encode(out.action)
         tensordict.set("action", act.reshape(bs + act.shape[1:]))
         values = (out.action, *out.state, out.decision, out.ended, out.success)

@@ -70,7 +70,9 @@ class TrainResult(NamedTuple):
 
 class _Rows:
     """Per-row loop state ``[B]``: the running choice's return ``G`` and length ``k``, the episode's
-    return and steps, and the options' termination at the current state (from step 3)."""
+    return and steps, and the options' termination at the current state (from step 3). ``inside
+    [B, O]`` holds the options' initiation sets at the current state when still valid (evaluated at
+    step 3 and neither refined nor reset since), else ``None``."""
 
     FIELDS = ("G", "k", "ep_ret", "ep_steps", "ended", "success")
 
@@ -79,6 +81,7 @@ class _Rows:
         self.G, self.ep_ret = (torch.zeros(B, dtype=f, device=device) for _ in range(2))
         self.k, self.ep_steps = (torch.zeros(B, dtype=z, device=device) for _ in range(2))
         self.ended, self.success = (torch.zeros(B, dtype=b, device=device) for _ in range(2))
+        self.inside = None
 
     def clear(self, rows: Tensor) -> None:
         for name in self.FIELDS:
@@ -156,6 +159,9 @@ class Trainer:
         prev_start = td.get(("cst", "choice_start"), None)
         td.set(("cst", "ended_at_obs"), rows.ended.reshape(td.batch_size))
         td.set(("cst", "success_at_obs"), rows.success.reshape(td.batch_size))
+        inside = rows.inside
+        if inside is not None:
+            td.set(("cst", "inside_at_obs"), inside.reshape(*td.batch_size, -1))
         man(td)
         decision = _flat(td, ("cst", "decision"), B).to(self.device)
         choice = _flat(td, ("cst", "choice"), B).to(self.device)
@@ -189,15 +195,17 @@ class Trainer:
         # 3. executing options: Q-learning, termination, initiation refinement
         if opts is not None:
             executing = (option >= 0) & active
-            rows.ended, rows.success = opts.terminates(next_obs, run, option, steps, goal)
+            rows.inside = opts.contains(next_obs, run)
+            rows.ended, rows.success = opts.terminates(next_obs, run, option, steps, goal, inside=rows.inside)
             if bool(executing.any()):
                 i = executing.nonzero().squeeze(-1)
-                u = i[opts.learns_at(obs[i], run[i], option[i])]
+                u = i[opts.learns_at(obs[i], run[i], option[i], None if inside is None else inside[i])]
                 opts.q_update(obs[u], action[u], reward[u], next_obs[u], rows.success[u] | goal[u], run[u], option[u])
                 lab = executing & rows.ended & ~(goal & ~rows.success)
                 if bool(lab.any()):
                     j = lab.nonzero().squeeze(-1)
                     opts.refine(start[j], rows.success[j], run[j], option[j])
+                    rows.inside = None  # the refined sets changed
                     self.log.count_outcomes(j, option[j], rows.success[j])
         # 4. episode ends
         fin = done & active
@@ -211,6 +219,7 @@ class Trainer:
         td = step_mdp(td, keep_other=True)
         if bool(done.any()):
             rows.clear(done)
+            rows.inside = None  # the reset rows are at new states
             td = _reset_rows(self.env, td, done)
         self.td = td
 

@@ -211,10 +211,11 @@ class InitiationClassifier(nn.Module):
             n_sw = torch.clamp(new_counts[pairs] * self.sweeps_per_point, max=self.max_sweeps)
         else:
             n_sw = torch.full_like(new_counts[pairs], int(sweeps))
-        C = self.capacity
-        u = self.store_x[pairs]  # [P, C, d]
-        y = self.store_y[pairs]
-        valid = torch.arange(C, device=u.device) < self.size[pairs].unsqueeze(-1)
+        size = self.size[pairs]
+        C = int(size.max())  # slots at and beyond a pair's size hold no point (the ring fills from 0)
+        u = self.store_x[pairs][:, :C]  # [P, C, d]
+        y = self.store_y[pairs][:, :C]
+        valid = torch.arange(C, device=u.device) < size.unsqueeze(-1)
         feats = self.features_of_unit(u) * valid.unsqueeze(-1).to(u.dtype)
         gram = feats.transpose(1, 2) @ feats
         L = torch.linalg.eigvalsh(gram.double())[..., -1].to(u.dtype) / 4.0 + self.l2

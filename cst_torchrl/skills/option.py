@@ -290,29 +290,33 @@ class OptionSet(nn.Module):
         g = torch.zeros(obs.shape[0], 1, dtype=torch.bool, device=obs.device) if goal is None else goal.reshape(-1, 1).bool()
         return torch.where(root, g.expand_as(hold), hold)
 
-    def available(self, obs: Tensor, run: Tensor) -> Tensor:
+    def available(self, obs: Tensor, run: Tensor, inside: Optional[Tensor] = None) -> Tensor:
         """Options that may start at ``obs``: own initiation set holds and the target does not
-        (an option whose target already holds would end at once): ``[B, O]`` bool."""
-        inside = self.contains(obs, run)
+        (an option whose target already holds would end at once): ``[B, O]`` bool. ``inside``
+        reuses a :meth:`contains` result at ``obs``."""
+        inside = self.contains(obs, run) if inside is None else inside
         return inside & ~self.target_holds(obs, run, inside=inside)
 
     def terminates(self, obs: Tensor, run: Tensor, option: Tensor, steps: Tensor,
-                   goal: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+                   goal: Optional[Tensor] = None, inside: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
         """For rows executing ``option [B]`` (>= 0) after ``steps [B]`` steps, now at ``obs``:
-        ``(ended, success)`` with ``success`` = target reached, ``ended`` = success or time-out."""
+        ``(ended, success)`` with ``success`` = target reached, ``ended`` = success or time-out.
+        ``inside`` reuses a :meth:`contains` result at ``obs``."""
         opt = option.clamp(min=0)
-        inside = self.contains(obs, run)
+        inside = self.contains(obs, run) if inside is None else inside
         hold = self.target_holds(obs, run, goal, inside=inside).gather(1, opt.unsqueeze(1)).squeeze(1)
         success = hold & (option >= 0)
         ended = success | ((option >= 0) & (steps >= self.step_cap[opt]))
         return ended, success
 
-    def learns_at(self, obs: Tensor, run: Tensor, option: Tensor) -> Tensor:
+    def learns_at(self, obs: Tensor, run: Tensor, option: Tensor, inside: Optional[Tensor] = None) -> Tensor:
         """Rows ``[B]`` whose step from ``obs`` updates the executing ``option [B]`` (>= 0): all of
-        them, or with ``update_inside_only`` those inside the option's own initiation set."""
+        them, or with ``update_inside_only`` those inside the option's own initiation set
+        (``inside`` reuses a :meth:`contains` result at ``obs``)."""
         if not self.update_inside_only:
             return torch.ones_like(option, dtype=torch.bool)
-        return self.contains(obs, run).gather(1, option.clamp(min=0).unsqueeze(1)).squeeze(1)
+        inside = self.contains(obs, run) if inside is None else inside
+        return inside.gather(1, option.clamp(min=0).unsqueeze(1)).squeeze(1)
 
     def q_values(self, obs: Tensor, run: Tensor, option: Tensor) -> Tensor:
         """``Q_o(obs, .)`` of each row's option: ``[B, A]``."""
