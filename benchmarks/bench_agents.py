@@ -1,17 +1,23 @@
-"""Steps per second of CST and flat agents acting and learning in the batched PinBall physics.
+"""Per-step cost of CST and flat agents acting and learning on a batched ``PinBallEnv``.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_agents.py [--runs 10] [--steps 400]
 
-Each agent: ``train(...)`` on ``pinball_hard_multi`` with ``runs`` env rows (one per run), stopped
-after ``steps`` loop steps (``stop_after_steps``); the raw physics alone at the same batch is the
-floor. Needs a skill tree: built from one planner demonstration pair (about 20 s) unless
-``--tree DIR`` holds ``skill_tree.pt`` and ``demo_actions.pt`` (as `cst-torchrl pinball` writes them).
+Each agent: ``steps`` steps of the training loop (``agents.Trainer.step``: acting and learning) on
+``pinball_hard_multi`` through ``PinBallEnv`` of ``runs`` rows (one per run, float64 observations),
+the learners' build not counted, the fastest of ``--repeat`` consecutive blocks (the machine is
+shared); the floor is
+the same env stepped alone (``env.step`` + ``step_mdp``, random actions) in the same process. Needs
+a skill tree: built from one planner demonstration pair (about 20 s) unless ``--tree DIR`` holds
+``skill_tree.pt`` (as `cst-torchrl pinball` writes it). ``--profile`` prints cProfile's top
+functions of the CST agent's steps.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import platform
+import pstats
 import time
 from pathlib import Path
 
@@ -23,49 +29,62 @@ def main():
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--tree", default="runs/bench_agents")
+    p.add_argument("--repeat", type=int, default=3, help="blocks of --steps steps; the fastest block counts")
+    p.add_argument("--profile", action="store_true")
+    p.add_argument("--sort", default="tottime", help="cProfile order: tottime or cumulative")
     a = p.parse_args()
     torch.set_num_threads(1)
-    from envs.pinball import PINBALL_ABSTRACTIONS
-    from cst_torchrl.agents import FlatAgent, train
+    from torchrl.envs.utils import step_mdp
+
+    from cst_torchrl.agents import CSTAgent, FlatAgent, Trainer
     from cst_torchrl.basis import Abstraction
-    from cst_torchrl.skills.tree import SkillTree
     from cst_torchrl.cli import load_config
-    from cst_torchrl.experiments.learning import cst_agent, pinball_stepper, save_demo_actions
     from cst_torchrl.experiments.pinball import build_tree, demonstrations
+    from cst_torchrl.skills.tree import SkillTree
+    from envs.pinball import PINBALL_ABSTRACTIONS, PinBallEnv
 
     out = Path(a.tree)
     out.mkdir(parents=True, exist_ok=True)
     if not (out / "skill_tree.pt").exists():
         cfg = load_config("pinball", [])
-        ds = demonstrations(cfg)
-        build_tree(cfg, ds.trajectories).save(out / "skill_tree.pt")
-        save_demo_actions(ds.trajectories, out)
-    stepper, _ = pinball_stepper("pinball_hard_multi")
-    step_fn, starts = stepper.step_fn, stepper.starts
+        build_tree(cfg, demonstrations(cfg).trajectories).save(out / "skill_tree.pt")
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
-    d = torch.load(out / "demo_actions.pt", weights_only=True)
-    cst = dict(load_config("pinball", []).train.cst)  # the experiment's CST settings
-    agents = {"flat": FlatAgent(ab), "cst": cst_agent(SkillTree.load(out / "skill_tree.pt"), d, cst)}
-    s = starts[torch.zeros(a.runs, dtype=torch.long)]
-    step_fn(s, torch.zeros(a.runs, dtype=torch.long))  # the kernel's first call (loads its compiled code) is not timed
-    t = time.perf_counter()
-    for _ in range(a.steps):
-        s, _, _ = step_fn(s, torch.randint(0, 5, (a.runs,)))
-    phys = a.steps / (time.perf_counter() - t)
+    agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "skill_tree.pt"), abstraction=ab)}
+
+    def env():
+        return PinBallEnv("pinball_hard_multi", batch_size=(a.runs,), dtype=torch.float64, seed=0)
+
+    e = env()
+    td = e.reset()
+    g = torch.Generator().manual_seed(0)
+    floor = float("inf")
+    for _ in range(a.repeat):
+        t = time.perf_counter()
+        for _ in range(a.steps):
+            td["action"] = torch.randint(0, 5, (a.runs,), generator=g)
+            td = step_mdp(e.step(td), keep_other=True)
+        floor = min(floor, (time.perf_counter() - t) / a.steps * 1e3)
     print(f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, "
           f"{time.strftime('%Y-%m-%d')}, B = {a.runs}")
-    print(f"raw physics: {phys:.0f} loop steps/s ({phys * a.runs:.0f} ball-actions/s)")
+    print(f"PinBallEnv step + step_mdp alone: {floor:.3f} ms/step")
     for name, agent in agents.items():
-        # build cost (options: initiation fits and replay) is excluded: time a 1-step call first
         t = time.perf_counter()
-        train(agent, stepper, 1000, a.runs, seed=0, stop_after_steps=1, progress=False)
+        tr = Trainer(agent, env(), 10**6, a.runs, seed=0)  # builds the learners (not timed per step)
         build = time.perf_counter() - t
-        t = time.perf_counter()
-        train(agent, stepper, 1000, a.runs, seed=0, stop_after_steps=a.steps, progress=False)
-        dt = time.perf_counter() - t - build
-        sps = a.steps / dt
-        print(f"{name}: {sps:.0f} loop steps/s ({sps * a.runs:.0f} agent-actions/s), build {build:.1f} s, "
-              f"{1e3 / sps:.2f} ms/step vs physics {1e3 / phys:.2f} ms/step")
+        prof = cProfile.Profile() if a.profile and name == "cst" else None
+        if prof is not None:
+            prof.enable()
+        ms = float("inf")
+        for _ in range(a.repeat):
+            t = time.perf_counter()
+            for _ in range(a.steps):
+                tr.step()
+            ms = min(ms, (time.perf_counter() - t) / a.steps * 1e3)
+        if prof is not None:
+            prof.disable()
+        print(f"{name}: {ms:.3f} ms/step in all, {ms - floor:.3f} ms beyond the env step; build {build:.1f} s")
+        if prof is not None:
+            pstats.Stats(prof).sort_stats(a.sort).print_stats(30)
 
 
 if __name__ == "__main__":

@@ -73,8 +73,8 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     env = WaypointsEnv(batch_size=(args.episodes,), seed=args.seed)
     model = Model.fourier(Abstraction("state", (0, 1, 2, 3, 4), (0, 0, -1, -1, 0), (1, 1, 1, 1, 1)), 1)
-    detector = ChangepointDetector([model], expected_length=50, prior=PRIORS[args.prior], merge_order=3)
-    transform = CSTTransform(detector, generator=torch.Generator().manual_seed(args.seed), done_key=("next", "done"))
+    detector = ChangepointDetector([model], expected_length=50, prior=PRIORS[args.prior])
+    transform = CSTTransform(detector, merge_order=3, generator=torch.Generator().manual_seed(args.seed), done_key=("next", "done"))
     rb = ReplayBuffer(storage=LazyTensorStorage(1_000_000), transform=transform)
     collector = Collector(env, Demonstrator(env, 0.1, args.seed), frames_per_batch=args.episodes * env.max_steps,
                           trajs_per_batch=args.episodes, traj_format="cat", total_frames=-1)

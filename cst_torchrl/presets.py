@@ -57,7 +57,7 @@ class Preset:
 
     def detector(self, **overrides) -> ChangepointDetector:
         """A :class:`ChangepointDetector` of the preset; ``overrides`` (``None`` values ignored)
-        replace its settings or add others (``merge_order``, ``prior``, ...)."""
+        replace its settings or add others (``prior``, ``batch_chunk``, ...)."""
         kw = {"prior": self.prior, **self.detector_kw, **{k: v for k, v in overrides.items() if v is not None}}
         return ChangepointDetector(list(self.models), **kw)
 

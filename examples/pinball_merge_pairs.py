@@ -18,9 +18,9 @@ from pathlib import Path
 
 import torch
 
-from cst_torchrl.changepoint import ChangepointDetector
+from cst_torchrl.changepoint import ChangepointDetector, segment_aligned
 from cst_torchrl.presets import load_preset
-from cst_torchrl.skills.tree import SkillTree, segment_aligned
+from cst_torchrl.skills.tree import SkillTree
 
 BIAS_VARIANCE = 0.5**2
 
@@ -31,7 +31,7 @@ def merge_pair(det: ChangepointDetector, obs: list, rew: list, aligned: bool, se
         chains = segment_aligned(det, obs, rew, variance=BIAS_VARIANCE, generator=gen)
     else:
         chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
-    return SkillTree.from_chains(chains, obs, det.models, merge_order=3, prior=det.prior), chains
+    return SkillTree.from_chains(chains, obs, det.models, rewards=rew, merge_order=3, prior=det.prior), chains
 
 
 def main() -> None:
@@ -44,7 +44,7 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    det = load_preset("pinball").detector(merge_order=3)  # the PinBall preset; merge with the learner's order 3
+    det = load_preset("pinball").detector()  # the PinBall preset (the trees merge with the learner's order 3)
     rows, merged = [], {True: 0, False: 0}
     for p in range(args.pairs):
         t0 = time.perf_counter()

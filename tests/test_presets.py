@@ -32,8 +32,8 @@ def test_a_name_is_a_shipped_preset_even_beside_a_folder_of_that_name(tmp_path, 
 
 def test_overrides_replace_only_what_they_name():
     preset = load_preset("pinball")
-    det = preset.with_prior(u=1.0, v=None).detector(num_kept=40, max_particles=None, merge_order=3)
-    assert (det.num_kept, det.max_particles, det.merge_order) == (40, 50, 3)
+    det = preset.with_prior(u=1.0, v=None).detector(num_kept=40, max_particles=None, exact_below=0)
+    assert (det.num_kept, det.max_particles, det.exact_below) == (40, 50, 0)
     assert det.prior == EvidencePrior(1e8, 1.0, 1.0) and preset.prior.u == 100.0
 
 

@@ -10,7 +10,6 @@ not merge become further roots: the tree is a forest under the goal.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -18,15 +17,15 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from cst_torchrl.basis import Abstraction, Model, make_basis
-from cst_torchrl.changepoint import AlignmentBias, ChangepointDetector
+from cst_torchrl.basis import Abstraction, FourierBasis, Model, make_basis
 from cst_torchrl.regression import EvidencePrior, SufficientStats
+from cst_torchrl.sealed import read_sealed, write_sealed
 from cst_torchrl.skills.chain import Segment, SkillChain
 
-__all__ = ["SkillNode", "SkillTree", "TREE_FORMAT", "TREE_VERSION", "segment_aligned"]
+__all__ = ["SkillNode", "SkillTree", "TREE_FORMAT", "TREE_VERSION"]
 
 TREE_FORMAT = "cst-torchrl/skill-tree"
-TREE_VERSION = 1
+TREE_VERSION = 2  # 2: checksummed (cst_torchrl.sealed), demonstrations' actions and rewards
 
 
 @dataclass
@@ -55,73 +54,98 @@ class SkillTree:
         prior: evidence prior of the merge test.
         overlap: two segments overlap when some pair of their states is within this distance
             (Euclidean, in the abstraction's ``[0, 1]^d`` coordinates).
+        gamma: discount of the merge statistics' return target (the segmentation's; 0: the
+            rewards are the regression targets themselves).
+
+    Per demonstration ``k`` the tree keeps ``observations[k] [T_k, D]``, ``rewards[k] [T_k]``
+    (float64; the merge statistics are computed from them) and, when given, ``actions[k] [T_k]``
+    (long): what an agent's option initialisation reads (:mod:`cst_torchrl.skills.option_init`).
     """
 
     models: list[Model]
     merge_order: int
     prior: EvidencePrior = EvidencePrior()
     overlap: float = 0.05
+    gamma: float = 1.0
     nodes: list[SkillNode] = field(default_factory=list)
     chains: list[SkillChain] = field(default_factory=list)
     observations: list[Tensor] = field(default_factory=list, repr=False)
     assignment: list[list[int]] = field(default_factory=list)
+    actions: list[Tensor] = field(default_factory=list, repr=False)
+    rewards: list[Tensor] = field(default_factory=list, repr=False)
 
     # ------------------------------------------------------------------ building
     @classmethod
     def from_chains(cls, chains: Sequence[SkillChain], observations: Sequence[Tensor], models: Sequence[Model],
-                    *, merge_order: int, prior: EvidencePrior = EvidencePrior(), overlap: float = 0.05) -> "SkillTree":
-        """Merge ``chains`` (segmented with ``merge_order`` statistics) of ``observations [T_k, D]``."""
-        if len(chains) != len(observations):
-            raise ValueError(f"{len(chains)} chains but {len(observations)} observation tensors")
-        tree = cls(list(models), merge_order, prior, overlap)
-        for chain, obs in zip(chains, observations):
-            tree.add_chain(chain, obs)
+                    *, rewards: Sequence[Tensor], merge_order: int, prior: EvidencePrior = EvidencePrior(),
+                    overlap: float = 0.05, gamma: float = 1.0,
+                    actions: Sequence[Tensor] | None = None) -> "SkillTree":
+        """Merge ``chains`` of ``observations [T_k, D]`` with their ``rewards [T_k]`` (and the
+        demonstrations' ``actions [T_k]``, if given)."""
+        n = len(chains)
+        if any(x is not None and len(x) != n for x in (observations, actions, rewards)):
+            raise ValueError(f"{n} chains, {len(observations)} observation tensors, {len(rewards)} rewards"
+                             + ("" if actions is None else f", {len(actions)} actions"))
+        tree = cls(list(models), merge_order, prior, overlap, gamma)
+        for k, (chain, obs) in enumerate(zip(chains, observations)):
+            tree.add_chain(chain, obs, rewards=rewards[k], actions=None if actions is None else actions[k])
         return tree
 
-    def add_chain(self, chain: SkillChain, observation: Tensor) -> list[int]:
-        """Merge one chain into the tree; returns the node id of each of its segments."""
-        if observation.shape[0] != chain.length:
-            raise ValueError(f"chain of {chain.length} steps but observation of {observation.shape[0]}")
-        for s in chain:
-            if s.merge_stats is None:
-                raise ValueError("segments carry no merge statistics: segment with ChangepointDetector(merge_order=...)")
-            if s.merge_stats.num_features != self._merge_features(s.model):
-                raise ValueError(f"merge statistics have {s.merge_stats.num_features} features, the tree's "
-                                 f"order-{self.merge_order} basis over {s.model_name!r} has {self._merge_features(s.model)}")
+    def merge_stats(self, model: int, observation: Tensor, rewards: Tensor) -> SufficientStats:
+        """The statistics of one segment (its ``observation [n, D]`` and ``rewards [n]``) under the
+        learner's basis, an order-``merge_order`` Fourier basis over model ``model``'s abstraction,
+        with the return target to the segment's end (discount ``gamma``; float64)."""
+        m = self.models[model]
+        hi = m.with_basis(FourierBasis(m.abstraction.dim, self.merge_order))
+        return SufficientStats.from_rewards(hi.features(observation, torch.float64), rewards.double(), self.gamma)
+
+    def add_chain(self, chain: SkillChain, observation: Tensor, *, rewards: Tensor,
+                  actions: Tensor | None = None) -> list[int]:
+        """Merge one chain of ``observation [T, D]`` with its ``rewards [T]`` into the tree (the
+        merge statistics of each segment are computed here, :meth:`merge_stats`); returns the
+        node id of each of its segments. ``actions [T]`` are kept for every chain or for none."""
+        rewards = torch.as_tensor(rewards).reshape(-1).double()
+        for name, x in (("observation", observation), ("rewards", rewards), ("actions", actions)):
+            if x is not None and x.shape[0] != chain.length:
+                raise ValueError(f"chain of {chain.length} steps but {name} of {x.shape[0]}")
+        if self.chains and (actions is None) != (not self.actions):
+            raise ValueError("actions are kept for every chain of a tree or for none")
         k = len(self.chains)
         self.chains.append(chain)
         self.observations.append(observation)
+        self.rewards.append(rewards)
+        if actions is not None:
+            self.actions.append(torch.as_tensor(actions).reshape(-1).long())
+        stats = [self.merge_stats(s.model, observation[s.start:s.end + 1], rewards[s.start:s.end + 1]) for s in chain]
         ids = [-1] * len(chain)
         parent, candidates = None, self.roots
         i = len(chain) - 1
         while i >= 0:  # from the final segment backwards, as long as segments merge
-            node = self._best_match(chain[i], observation, candidates)
+            node = self._best_match(chain[i], stats[i], observation, candidates)
             if node is None:
                 break
-            node.stats = node.stats + chain[i].merge_stats
+            node.stats = node.stats + stats[i]
             node.members.append((k, i))
             ids[i], parent = node.id, node.id
             candidates = self.children(node.id)
             i -= 1
         for j in range(i, -1, -1):  # the rest branches off
             s = chain[j]
-            node = SkillNode(len(self.nodes), parent, s.model, s.model_name, s.merge_stats, [(k, j)])
+            node = SkillNode(len(self.nodes), parent, s.model, s.model_name, stats[j], [(k, j)])
             self.nodes.append(node)
             ids[j], parent = node.id, node.id
         self.assignment.append(ids)
         return ids
 
-    def _merge_features(self, model: int) -> int:
-        return (self.merge_order + 1) ** self.models[model].abstraction.dim
-
-    def _best_match(self, seg: Segment, obs: Tensor, candidates: list[SkillNode]) -> SkillNode | None:
+    def _best_match(self, seg: Segment, stats: SufficientStats, obs: Tensor,
+                    candidates: list[SkillNode]) -> SkillNode | None:
         """The candidate the segment merges with (overlap, then the largest evidence gain), if any."""
         best, best_gain = None, 0.0
         for node in candidates:
             if node.model != seg.model or not self.overlaps(node, obs[seg.start : seg.end + 1], seg.model):
                 continue
-            merged = (node.stats + seg.merge_stats).log_evidence(self.prior)
-            separate = node.stats.block_diag(seg.merge_stats).log_evidence(self.prior)
+            merged = (node.stats + stats).log_evidence(self.prior)
+            separate = node.stats.block_diag(stats).log_evidence(self.prior)
             gain = float(merged - separate)
             if gain > best_gain:
                 best, best_gain = node, gain
@@ -183,75 +207,59 @@ class SkillTree:
         return "\n".join(lines)
 
     # ------------------------------------------------------------------ disk
-    def save(self, path: str | Path) -> Path:
-        """Tensors plus JSON in a ``torch.save`` file that loads with ``weights_only=True``."""
+    def to_payload(self) -> tuple[dict, dict[str, Tensor]]:
+        """The tree as JSON-able metadata and named tensors (:meth:`from_payload` inverts it)."""
         meta = {
             "models": [_model_spec(m) for m in self.models],
             "merge_order": self.merge_order,
             "prior": [self.prior.weight_var, self.prior.u, self.prior.v],
             "overlap": self.overlap,
+            "gamma": self.gamma,
             "nodes": [{"id": n.id, "parent": n.parent, "model": n.model, "model_name": n.model_name,
                        "members": n.members} for n in self.nodes],
             "chains": [c.to_dict() | {"models": [s.model for s in c]} for c in self.chains],
             "assignment": self.assignment,
         }
-        tensors = {f"obs{k}": o.detach().cpu() for k, o in enumerate(self.observations)}
+        tensors = {f"obs{k}": o for k, o in enumerate(self.observations)}
+        tensors |= {f"actions{k}": a for k, a in enumerate(self.actions)}
+        tensors |= {f"rewards{k}": r for k, r in enumerate(self.rewards)}
         for n in self.nodes:
             for name, t in n.stats.to_dict().items():
-                tensors[f"node{n.id}.{name}"] = torch.as_tensor(t).detach().cpu()
-        path = Path(path)
-        torch.save({"format": TREE_FORMAT, "version": TREE_VERSION, "meta": json.dumps(meta), "tensors": tensors}, path)
-        return path
+                tensors[f"node{n.id}.{name}"] = torch.as_tensor(t)
+        return meta, tensors
+
+    @classmethod
+    def from_payload(cls, meta: dict, t: dict[str, Tensor]) -> "SkillTree":
+        models = [_model_from_spec(s) for s in meta["models"]]
+        tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"], meta["gamma"])
+        for n in meta["nodes"]:
+            stats = SufficientStats(*(t[f"node{n['id']}.{k}"] for k in ("A", "b", "S", "n")))
+            tree.nodes.append(SkillNode(n["id"], n["parent"], n["model"], n["model_name"], stats,
+                                        [tuple(m) for m in n["members"]]))
+        for k, c in enumerate(meta["chains"]):
+            segs = [Segment(s["start"], s["end"], q, s["model"], s["log_evidence"])
+                    for s, q in zip(c["segments"], c["models"])]
+            tree.chains.append(SkillChain(segs, c["length"], c["log_prob"]))
+            tree.observations.append(t[f"obs{k}"])
+            if f"actions{k}" in t:
+                tree.actions.append(t[f"actions{k}"])
+            tree.rewards.append(t[f"rewards{k}"])
+        tree.assignment = meta["assignment"]
+        return tree
+
+    def save(self, path: str | Path) -> Path:
+        """A sealed file (:mod:`cst_torchrl.sealed`: versioned, checksummed, ``weights_only``)."""
+        return write_sealed(path, TREE_FORMAT, TREE_VERSION, *self.to_payload())
 
     @classmethod
     def load(cls, path: str | Path) -> "SkillTree":
-        """Read a tree written by :meth:`save`; no code runs on load. A corrupt or foreign file, or
-        another version, raises ``ValueError`` naming it."""
-        path = Path(path)
+        """Read a tree written by :meth:`save`; no code runs on load. A corrupt, changed or foreign
+        file, or another version, raises ``ValueError`` naming it."""
+        meta, t = read_sealed(path, TREE_FORMAT, TREE_VERSION, "cst-torchrl skill tree")
         try:
-            payload = torch.load(path, weights_only=True, map_location="cpu")
-        except FileNotFoundError:
-            raise
-        except Exception as e:  # noqa: BLE001 - anything unreadable is "not a tree file"
-            raise ValueError(f"{path}: not a cst-torchrl skill tree ({type(e).__name__})") from None
-        if not isinstance(payload, dict) or payload.get("format") != TREE_FORMAT:
-            raise ValueError(f"{path}: not a cst-torchrl skill tree (format {payload.get('format') if isinstance(payload, dict) else type(payload).__name__!r})")
-        if payload.get("version") != TREE_VERSION:
-            raise ValueError(f"{path}: skill tree version {payload.get('version')}, this cst-torchrl reads {TREE_VERSION}")
-        try:
-            meta, t = json.loads(payload["meta"]), payload["tensors"]
-            models = [_model_from_spec(s) for s in meta["models"]]
-            tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"])
-            for n in meta["nodes"]:
-                stats = SufficientStats(*(t[f"node{n['id']}.{k}"] for k in ("A", "b", "S", "n")))
-                tree.nodes.append(SkillNode(n["id"], n["parent"], n["model"], n["model_name"], stats,
-                                            [tuple(m) for m in n["members"]]))
-            for k, c in enumerate(meta["chains"]):
-                segs = [Segment(s["start"], s["end"], q, s["model"], s["log_evidence"])
-                        for s, q in zip(c["segments"], c["models"])]
-                tree.chains.append(SkillChain(segs, c["length"], c["log_prob"]))
-                tree.observations.append(t[f"obs{k}"])
-            tree.assignment = meta["assignment"]
+            return cls.from_payload(meta, t)
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path}: corrupt skill tree ({type(e).__name__}: {e})") from None
-        return tree
-
-
-def segment_aligned(detector: ChangepointDetector, observations: Sequence[Tensor], rewards: Sequence[Tensor], *,
-                    variance: float, abstraction: Abstraction | None = None,
-                    generator: torch.Generator | None = None) -> list[SkillChain]:
-    """Segment demonstrations in turn, each biased toward the changepoint states of the ones before
-    (the paper's alignment bias; PinBall: ``variance = 0.5**2`` in the normalised state space).
-
-    ``abstraction`` is the space of the bias (default: the first model's).
-    """
-    ab = abstraction or detector.models[0].abstraction
-    chains: list[SkillChain] = []
-    for obs, r in zip(observations, rewards):
-        states = [o[c.changepoints] for o, c in zip(observations, chains)]
-        bias = AlignmentBias(ab(torch.cat(states)) if states else ab(obs[:0]), variance, ab) if chains else None
-        chains.append(detector.segment(obs, r, alignment=bias, generator=generator))
-    return chains
 
 
 def _model_spec(m: Model) -> dict:
