@@ -6,7 +6,7 @@ metres). Noise is stereo-like: along the line of sight the standard deviation is
 ``sigma_range0 + sigma_range_k * d**2`` (d = camera-to-marker distance), across it
 ``sigma_bearing * d``; both are multiplied by a per-robot ``noise_scale``. A marker is measured only
 when it is within ``half_fov`` of the torso's heading, within its kind's ``max_range`` (the yellow
-marker is a small disc that the blob detector finds only within 1.5 m), seen from the front of
+marker is a small disc that the blob detector finds only within 1.6 m), seen from the front of
 the surface it is painted on, and no wall or the door leaf is in the way; a visible marker may still
 be missed with probability ``dropout`` (per robot; 0 by default).
 
@@ -36,7 +36,7 @@ class PerceptionParams:
 
     rate_hz: float = 8.0
     half_fov: float = math.radians(40.0)
-    max_range: tuple[float, float, float] = (7.0, 7.0, 1.5)  # per kind; the yellow disc is small
+    max_range: tuple[float, float, float] = (7.0, 7.0, 1.6)  # per kind; the yellow disc is small
     unseen_distance: float = 4.0  # a never-seen marker reads as this far straight ahead
     sigma_range0: float = 0.005  # m
     sigma_range_k: float = 0.004  # 1/m: range std grows with distance squared
