@@ -5,10 +5,13 @@ from .env import UBotEnv
 from .perception import PerceptionParams
 from .robot import RobotParams
 from .world import World
-from .demonstrator import SKILLS, SKILL_ABSTRACTIONS, SKILL_MOTORS, DemoParams, demonstration_set, generate_demonstrations
+from .skills import (MOTOR_ACTION_COLUMNS, PAPER_DEMOS_NEEDED, SKILL_ABSTRACTIONS, SKILL_DESCRIPTIONS, SKILL_MOTORS,
+                     SKILLS, skill_stopped)
+from .demonstrator import DemoParams, demonstration_set, generate_demonstrations
 
 __all__ = [
     "ABSTRACTIONS", "MARKERS", "MOTOR_COL", "OBS_DIM", "VISIBLE_COLS", "abstraction",
     "UBotEnv", "PerceptionParams", "RobotParams", "World",
-    "SKILLS", "SKILL_ABSTRACTIONS", "SKILL_MOTORS", "DemoParams", "demonstration_set", "generate_demonstrations",
+    "SKILLS", "SKILL_ABSTRACTIONS", "SKILL_MOTORS", "SKILL_DESCRIPTIONS", "PAPER_DEMOS_NEEDED", "MOTOR_ACTION_COLUMNS",
+    "skill_stopped", "DemoParams", "demonstration_set", "generate_demonstrations",
 ]

@@ -10,10 +10,9 @@ Skills (label, abstraction, motor)::
     5 f endpoint-purple  hand  press the panel (hand to 6 cm past the panel marker)
 
 Each controller computes its action from its own abstraction's columns of "observation" only
-(a marker out of view is steered by where it was last seen: the held features). Switches happen when the current
-skill's stopping condition holds: a: door within reach; b: the door has swung wide open (the
-operator sees it; read from "door_angle") and the orange marker is in view; c: close enough to the orange marker; d: the panel
-comes into view; e: panel within reach; f: the episode ends at the press.
+(a marker out of view is steered by where it was last seen: the held features). A skill switches
+to the next where its stopping condition holds (``envs.ubot.skills.skill_stopped``, with this
+demonstration's stop distances); the door's wide-open state is read from "door_angle".
 At each switch the label and the motor abstraction change at once, then the operator idles
 (zero action) for a random reaction delay before the new controller acts.
 
@@ -31,12 +30,9 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from .env import UBotEnv
+from .skills import SKILL_MOTORS, skill_stopped
 
-__all__ = ["SKILLS", "SKILL_ABSTRACTIONS", "SKILL_MOTORS", "DemoParams", "Operator", "generate_demonstrations", "demonstration_set"]
-
-SKILLS = ("a", "b", "c", "d", "e", "f")
-SKILL_ABSTRACTIONS = ("torso-purple", "endpoint-purple", "torso-orange", "torso-yellow", "torso-purple", "endpoint-purple")
-SKILL_MOTORS = (0, 1, 0, 0, 0, 1)
+__all__ = ["DemoParams", "Operator", "generate_demonstrations", "demonstration_set"]
 
 
 @dataclass(frozen=True)
@@ -141,18 +137,9 @@ class Operator:
         obs = next_td["observation"].reshape(n, -1)
         door = next_td["door_angle"].reshape(n)
         self.finished |= next_td["done"].reshape(n)
-        vis_p, vis_o = obs[:, 16] > 0.5, obs[:, 17] > 0.5
-        stop = torch.stack(
-            (
-                vis_p & (obs[:, 0] <= self.stop["a"]),
-                (door >= self.env.world.door_open_angle - 1e-4) & vis_o,
-                vis_o & (obs[:, 2] <= self.stop["c"]),
-                vis_p,
-                vis_p & (obs[:, 0] <= self.stop["e"]),
-                torch.zeros_like(vis_p),
-            ),
-            1,
-        ).gather(1, self.skill.unsqueeze(1)).squeeze(1)
+        stop = skill_stopped(self.skill, obs, door, next_td["terminated"].reshape(n), a_door=self.stop["a"],
+                             c_orange=self.stop["c"], e_panel=self.stop["e"],
+                             door_open_angle=self.env.world.door_open_angle)
         acting = self.delay == 0
         switch = stop & acting & ~self.finished
         self.delay = torch.where(acting, self.delay, self.delay - 1)
