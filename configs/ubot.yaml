@@ -1,11 +1,17 @@
-# uBot door-and-panel: segment, flag, merge, regress and replay (examples/ubot_skill_chain.py).
-# Paper: Konidaris et al. 2010, section 5 and appendix B. Lengths in metres, angles in radians,
-# times in control steps of 0.1 s.
+# uBot door-and-panel (the paper's section 5, appendix B): `cst-torchrl ubot [key=value ...]`
+# (cst_torchrl.experiments.ubot): segment, flag, merge, regress and replay. Lengths in metres,
+# angles in radians, times in control steps of 0.1 s.
 seed: 0
+out: outputs/ubot   # JSON and figures; null: write nothing
+threads: 1          # torch intra-op threads (the tensors are small; more threads than free cores slow it down)
 
 demos:
   n: 12            # demonstrations generated (paper: 12) ...
   degraded: 3      # ... of which this many have noisy / dropped-out perception (paper: 3 discarded)
+
+target:            # the segmentation's data (cst_torchrl.experiments.ubot.data)
+  drop_idle: true  # idle steps (all-zero action: the operator's reaction delay) are not regression
+                   # points; their time is added to the next moving step's reward
 
 detector:          # appendix B: k = 50, M = 60, N = 120, order-1 Fourier over each abstraction
   order: 1

@@ -310,6 +310,15 @@ def _pinball(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ubot(args: argparse.Namespace) -> int:
+    from cst_torchrl.experiments.ubot import run
+
+    cfg = load_config("ubot", args.overrides, args.config_dir)
+    torch.set_num_threads(int(cfg.threads))
+    run(cfg)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cst-torchrl", description="CST: skill trees from demonstrations (TorchRL).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -332,6 +341,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/pinball.yaml, e.g. train.runs=4 seed=1")
     p.add_argument("--config-dir", help="directory holding pinball.yaml (default: the installed configs/)")
     p.set_defaults(func=_pinball)
+    u = sub.add_parser("ubot", help="the paper's uBot pipeline: demonstrations, flagging, merged chain, replay, Figure 6")
+    u.add_argument("overrides", nargs="*", help="Hydra overrides of configs/ubot.yaml, e.g. seed=3 demos.n=6")
+    u.add_argument("--config-dir", help="directory holding ubot.yaml (default: the installed configs/)")
+    u.set_defaults(func=_ubot)
     return ap
 
 

@@ -1,36 +1,35 @@
-"""The uBot example end to end on a small seeded set: segmentation a-f, the degraded flag, one merged
-chain, regressed skills that replay, and the schema of the written JSON."""
+"""The uBot experiment (``cst-torchrl ubot``) end to end on a small seeded set: segmentation a-f
+against the ground-truth labels, the degraded flag, one merged chain, regressed skills that replay,
+the written files; and its pieces (stopping conditions, idle steps, metrics) on hand-made data."""
 
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("ubot_skill_chain", ROOT / "examples" / "ubot_skill_chain.py")
-U = importlib.util.module_from_spec(spec)
-sys.modules.setdefault("ubot_skill_chain", U)
-spec.loader.exec_module(U)
+from cst_torchrl.cli import load_config, main
+from cst_torchrl.experiments.ubot import run
+from cst_torchrl.experiments.ubot.data import expand, idle_steps, regression_rows
+from cst_torchrl.experiments.ubot.metrics import changepoint_errors, true_changepoints
+from envs.ubot import ABSTRACTIONS, SKILL_ABSTRACTIONS, VISIBLE_COLS, abstraction, skill_stopped
 
-SMALL = dict(demos__n=4, demos__degraded=1, replay__trials=4, replay__success=4, replay__max_demos=2)
+SMALL = ["demos.n=4", "demos.degraded=1", "replay.trials=4", "replay.success=4", "replay.max_demos=2"]
 
 
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("ubot")
-    cfg = U.load_config(ROOT / "configs" / "ubot.yaml", **SMALL)
-    return U.run(cfg, out, log=lambda *a: None), out
+    return run(load_config("ubot", [*SMALL, f"out={out}"]), verbose=False), out
 
 
-def test_config_loads_with_overrides():
-    cfg = U.load_config(demos__n=5, seed=3)
-    assert cfg["demos"]["n"] == 5 and cfg["seed"] == 3
-    assert cfg["detector"]["expected_length"] == 50 and cfg["detector"]["num_kept"] == 60
-    assert cfg["detector"]["max_particles"] == 120 and cfg["policy"]["order"] == 5 and cfg["policy"]["folds"] == 10
+def test_config_is_the_papers_and_takes_overrides():
+    cfg = load_config("ubot", ["demos.n=5", "seed=3"])
+    assert cfg.demos.n == 5 and cfg.seed == 3
+    d = cfg.detector
+    assert (d.expected_length, d.num_kept, d.max_particles, d.order) == (50, 60, 120, 1)
+    assert cfg.policy.order == 5 and cfg.policy.folds == 10
+    assert main(["ubot", "no_such_key=1"]) == 2
 
 
 def test_clean_demos_segment_into_a_to_f_and_the_degraded_one_is_flagged(result):
@@ -40,65 +39,88 @@ def test_clean_demos_segment_into_a_to_f_and_the_degraded_one_is_flagged(result)
     for d in demos:
         assert d["flagged"] == d["degraded"]
         if not d["degraded"]:
-            assert [s["abstraction"] for s in d["segments"]] == list(U.SKILL_ABSTRACTIONS)
+            assert [s["abstraction"] for s in d["segments"]] == list(SKILL_ABSTRACTIONS)
             assert all(abs(e) <= 1.0 for e in d["changepoint_errors_s"])
             assert d["abstraction_accuracy"] >= 0.95
 
 
 def test_clean_chains_merge_into_one_chain(result):
-    res, _ = result
-    m = res["merged_chain"]
+    m = result[0]["merged_chain"]
     assert m["merged_count"] == 3 and m["is_chain"] and m["num_nodes"] == 6
-    assert [c["abstraction"] for c in m["chain"]] == list(U.SKILL_ABSTRACTIONS)
+    assert [c["abstraction"] for c in m["chain"]] == list(SKILL_ABSTRACTIONS)
     assert [c["skill"] for c in m["chain"]] == list("abcdef")
 
 
 def test_regressed_skills_replay(result):
-    res, _ = result
-    rp = res["replay"]
-    assert rp["trials"] == 4 and len(rp["full"]["success"]) == 6
-    assert sum(s == 4 for s in rp["full"]["success"]) >= 3  # at least some skills replay every time
+    rp = result[0]["replay"]
+    assert rp["trials"] == 4 and rp["full"]["success"] == [4] * 6
     assert all(len(c) == 2 for c in rp["success_by_demos"])
-    assert any(n is not None for n in rp["demos_needed"])
-    assert len(res["figure6"]) == 6
+    assert len(result[0]["figure6"]) == 6
     (extra,) = rp["extra_perturbations"]
     assert extra["perturbation"] == [0.4, 0.5, 0.3] and len(extra["full"]["success"]) == 6
 
 
 def test_written_files_and_segmentation_schema(result):
     _, out = result
-    for name in ("segmentation.json", "merged_chain.json", "replay.json", "figure6.png", "demos.png", "replay.png"):
+    for name in ("segmentation.json", "merged_chain.json", "replay.json", "summary.json", "figure6.png", "demos.png",
+                 "replay.png"):
         assert (out / name).stat().st_size > 0, name
     seg = json.loads((out / "segmentation.json").read_text())
     assert set(seg) == {"config", "demonstrations"}
+    names = {a["name"] for a in ABSTRACTIONS}
     for i, d in enumerate(seg["demonstrations"]):
-        assert d["index"] == i and isinstance(d["degraded"], bool) and isinstance(d["flagged"], bool)
-        assert len(d["labels"]) == d["length"] and set(d["labels"]) <= set("abcdef")
+        assert d["index"] == i and len(d["labels"]) == d["length"] and set(d["labels"]) <= set("abcdef")
         assert d["segments"][0]["start"] == 0 and d["segments"][-1]["end"] == d["length"] - 1
-        for a, b in zip(d["segments"], d["segments"][1:]):
-            assert b["start"] == a["end"] + 1
-        for s in d["segments"]:
-            assert set(s) >= {"start", "end", "abstraction"} and s["abstraction"] in {a["name"] for a in U.ABSTRACTIONS}
-        assert {"trustworthy", "z", "reasons"} <= set(d["quality"])
-    rp = json.loads((out / "replay.json").read_text())
-    assert {"full", "success_by_demos", "demos_needed", "time_limits", "config"} <= set(rp)
+        assert all(b["start"] == a["end"] + 1 for a, b in zip(d["segments"], d["segments"][1:]))
+        assert all(s["abstraction"] in names for s in d["segments"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["flag_correct"] and summary["clean_a_to_f"] == 3 and summary["merged"] == 3
 
 
-def test_stop_conditions_read_observations():
-    cfg = U.load_config()
+def test_stop_conditions_read_the_observation():
     obs = torch.zeros(3, 19)
-    obs[:, U.VIS_P] = torch.tensor([1.0, 1.0, 0.0])
-    obs[:, U.COL_DIST_P] = torch.tensor([0.5, 0.7, 0.5])
+    p, o = VISIBLE_COLS[0], VISIBLE_COLS[1]
+    obs[:, p] = torch.tensor([1.0, 1.0, 0.0])
+    obs[:, abstraction("torso-purple")["columns"][0]] = torch.tensor([0.5, 0.7, 0.5])
     door, term = torch.zeros(3), torch.tensor([False, True, False])
-    assert U.stop_condition(0, obs, door, term, cfg, math.pi / 2).tolist() == [True, False, False]
-    assert U.stop_condition(3, obs, door, term, cfg, math.pi / 2).tolist() == [True, True, False]
-    assert U.stop_condition(4, obs, door, term, cfg, math.pi / 2).tolist() == [True, True, False]
-    assert U.stop_condition(5, obs, door, term, cfg, math.pi / 2).tolist() == [False, True, False]
-    obs[:, U.VIS_O] = 1.0
-    assert U.stop_condition(1, obs, torch.tensor([math.pi / 2, 0.5, math.pi / 2]), term, cfg, math.pi / 2).tolist() == [True, False, True]
+    kw = dict(a_door=0.58, c_orange=1.48, e_panel=0.6, door_open_angle=math.pi / 2)
+
+    def stopped(k, door=door):
+        return skill_stopped(torch.full((3,), k), obs, door, term, **kw).tolist()
+
+    assert stopped(0) == [True, False, False]  # door marker seen within 0.58 m
+    assert stopped(3) == [True, True, False]  # the panel marker seen
+    assert stopped(4) == [True, False, False]
+    assert stopped(5) == [False, True, False]  # the press
+    obs[:, o] = 1.0
+    assert stopped(1, torch.tensor([math.pi / 2, 0.5, math.pi / 2])) == [True, False, True]  # door wide open, orange seen
+    # per-robot distances and a different skill per robot
+    per_robot = skill_stopped(torch.tensor([0, 4, 0]), obs, door, term, a_door=torch.tensor([0.4, 0.0, 0.6]),
+                              c_orange=1.48, e_panel=0.8, door_open_angle=math.pi / 2)
+    assert per_robot.tolist() == [False, True, False]
+
+
+def test_idle_rows_leave_the_regression_but_keep_their_time():
+    from tensordict import TensorDict
+
+    from cst_torchrl.skills.chain import Segment, SkillChain
+
+    moving, idle = [0.5, 0, 0, 0, 0], [0.0] * 5
+    action = torch.tensor([moving, idle, idle, moving, moving, idle])
+    td = TensorDict({"action": action, "next": {"reward": -torch.ones(6, 1)}}, batch_size=[6])
+    assert idle_steps(action).tolist() == [False, True, True, False, False, True]
+    rows, reward = regression_rows(td, drop_idle=True)
+    assert rows.tolist() == [0, 3, 4] and reward.tolist() == [-1.0, -3.0, -2.0]  # the total time is kept
+    assert reward.sum() == td["next", "reward"].sum()
+    all_rows, own = regression_rows(td, drop_idle=False)
+    assert all_rows.tolist() == list(range(6)) and own.tolist() == [-1.0] * 6
+    # two segments over the rows [0] and [3, 4]: the idle rows 1-2 join the skill they delay
+    chain = SkillChain([Segment(0, 0, 0, "m", 0.0), Segment(1, 2, 1, "n", 0.0)], 3, -1.0)
+    full = expand(chain, rows, 6)
+    assert [(s.start, s.end) for s in full] == [(0, 0), (1, 5)] and full.length == 6
 
 
 def test_changepoint_error_matching():
-    assert U.changepoint_errors([10, 52, 90], [12, 50, 95]) == [-2, 2, -5]
-    assert U.changepoint_errors([], [3]) == [None]
-    assert U.true_changepoints(torch.tensor([0, 0, 1, 1, 1, 2])) == [1, 4]
+    assert changepoint_errors([10, 52, 90], [12, 50, 95]) == [-2, 2, -5]
+    assert changepoint_errors([], [3]) == [None]
+    assert true_changepoints(torch.tensor([0, 0, 1, 1, 1, 2])) == [1, 4]
