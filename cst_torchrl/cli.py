@@ -24,6 +24,7 @@ Malformed input gets one error line naming the problem and exit status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from importlib import resources
@@ -257,7 +258,8 @@ def load_config(name: str, overrides: list[str], config_dir: str | None = None):
         with initialize_config_dir(config_dir=str(cdir.resolve()), version_base=None):
             cfg = compose(config_name=name, overrides=overrides)
         _refuse_unknown_keys(cfg)
-        return OmegaConf.to_object(cfg)
+        typed = dataclasses.is_dataclass(OmegaConf.get_type(cfg))  # a config with a schema (pinball)
+        return OmegaConf.to_object(cfg) if typed else cfg
     except (HydraException, OmegaConfBaseException, TypeError, ValueError) as e:
         lines = [str(e).splitlines()[0]] + ([str(e.__cause__).splitlines()[0]] if e.__cause__ else [])
         raise InputError(f"config {name}: " + ": ".join(ln.split(", set env var HYDRA_FULL_ERROR")[0] for ln in lines)) from None
