@@ -94,7 +94,7 @@ def _as_tensor(x, name: str, source: str) -> torch.Tensor:
         raise InputError(f"{source}: array '{name}' is not numeric") from None
 
 
-_DATA = ("observation", "reward", "target", "motor")
+_DATA = ("observation", "reward", "target", "motor", "action")
 _BOUNDARIES = ("episode_start", "is_init", "done")
 
 
@@ -339,6 +339,21 @@ def _pinball(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from cst_torchrl.experiments.train import run
+
+    path = Path(args.config)
+    if path.suffix in (".yaml", ".yml"):  # a config file
+        if not path.exists():
+            raise InputError(f"{path}: no such config file")
+        cfg = load_config(path.stem, args.overrides, str(path.parent))
+    else:  # a shipped config, by name
+        cfg = load_config(args.config, args.overrides, args.config_dir)
+    load_models(cfg.models)
+    run(cfg)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cst-torchrl", description="CST: skill trees from demonstrations (TorchRL).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -361,6 +376,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/pinball.yaml, e.g. train.runs=4 seed=1")
     p.add_argument("--config-dir", help="directory holding pinball.yaml (default: the installed configs/)")
     p.set_defaults(func=_pinball)
+    t = sub.add_parser("train", help="CST from demonstrations on any discrete-action env (gymnasium id or EnvBase "
+                                     "factory): segment, build the tree, train CST (and flat Sarsa), save the agents")
+    t.add_argument("config", help="a config YAML (env, demos, models, segment, train; see configs/mountaincar.yaml) "
+                                  "or a shipped config's name: mountaincar")
+    t.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. train.runs=4 seed=1")
+    t.add_argument("--config-dir", help="directory of a config given by name (default: the installed configs/)")
+    t.set_defaults(func=_train)
     return ap
 
 

@@ -98,12 +98,13 @@ class OptionManager(TensorDictModuleBase):
         envs_per_run: ``E`` (env ``b`` belongs to run ``b // E``).
         observation_key: the observation's key.
         generator: the ``torch.Generator`` of all exploration draws (manager and options).
+        initial_value: every choice's value before learning (paper: 0).
     """
 
     def __init__(self, options, abstraction: Abstraction, num_runs: int, *, actions: DiscreteActions | int, order: int = 5,
                  alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01, envs_per_run: int = 1,
                  observation_key="observation", generator: Optional[torch.Generator] = None,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float32, initial_value: float = 0.0):
         super().__init__()
         self.options = options
         self.abstraction = abstraction
@@ -118,6 +119,7 @@ class OptionManager(TensorDictModuleBase):
             raise ValueError(f"OptionSet has {options.num_runs} runs, the manager {num_runs}")
         self.q = LinearQ.from_basis(self.basis, num_runs, num_actions + self.num_options, 1,
                                     alpha=alpha, gamma=gamma, epsilon=epsilon, dtype=dtype)
+        self.q.weight[..., 0] = initial_value  # the Fourier basis's constant feature: Q = initial_value everywhere
         self.generator = generator if generator is not None else torch.Generator()
         self.observation_key = observation_key
         self.in_keys = [observation_key] + [("cst", k) for k in STATE_KEYS]

@@ -22,15 +22,19 @@ __all__ = ["CSTConfig", "ManagerConfig", "FlatConfig", "OptionConfig", "Initiati
 @dataclass
 class ManagerConfig:
     """The CST agent's SMDP Sarsa manager: Fourier ``order`` (paper: 5), ``alpha`` (0.0005,
-    scaled per feature), ``epsilon`` (0.01), ``gamma`` (1), and ``replay`` passes of experience
+    scaled per feature), ``epsilon`` (0.01), ``gamma`` (1), ``replay`` passes of experience
     replay of the demonstrations' option chains into its values before learning (a deviation;
-    0: none, the paper)."""
+    0: none, the paper), and ``initial_value``, every choice's value before learning (the paper:
+    0; in a domain whose returns are all negative, e.g. MountainCar's -1 a step, zero makes the
+    untried primitives look better than the replayed options, so its example starts them at the
+    return of a failed episode)."""
 
     order: int = 5
     alpha: float = 0.0005
     epsilon: float = 0.01
     gamma: float = 1.0
     replay: int = 100
+    initial_value: float = 0.0
 
 
 @dataclass

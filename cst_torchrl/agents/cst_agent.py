@@ -73,7 +73,7 @@ class CSTAgent:
                                       initialise=initialise)
         manager = OptionManager(options, self.abstraction, runs, actions=actions, order=m.order,
                                 alpha=m.alpha, gamma=m.gamma, epsilon=m.epsilon, envs_per_run=envs_per_run,
-                                generator=generator)
+                                generator=generator, initial_value=m.initial_value)
         if m.replay and initialise:
             # last segments first: one pass carries the goal's value back to the demonstrations' starts
             manager.replay(*(v.flip(0) for v in self.demonstrated_choices(num_actions)), passes=m.replay)

@@ -10,13 +10,14 @@ typed objects (``OmegaConf.to_object``), the agents' settings as :class:`CSTConf
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 
 from cst_torchrl.agents.config import CSTConfig, FlatConfig
 
-__all__ = ["PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig"]
+__all__ = ["PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig", "TrainCommandConfig", "EnvConfig",
+           "DemoSourceConfig"]
 
 
 @dataclass
@@ -71,4 +72,43 @@ class PinballConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
+@dataclass
+class EnvConfig:
+    """The env of ``cst-torchrl train``: a gymnasium ``id`` (through TorchRL's ``GymEnv``, after
+    importing the modules in ``imports``, e.g. one that registers its ids) or a ``factory``
+    (``"module:function"`` returning an unbatched ``EnvBase``), called with ``kwargs``."""
+
+    id: Optional[str] = None
+    factory: Optional[str] = None
+    kwargs: Dict[str, Any] = field(default_factory=dict)
+    imports: List[str] = field(default_factory=list)
+
+
+@dataclass
+class DemoSourceConfig:
+    """The demonstrations of ``cst-torchrl train``: a ``path`` (a saved TensorDict directory or an
+    ``.npz`` set, as ``cst-torchrl segment`` reads them, with ``action``) or a ``demonstrator``
+    (``"module:function"`` returning TensorDicts ``[T]`` with ``observation``, ``action``,
+    ``("next", "reward")``), called with ``kwargs``."""
+
+    path: Optional[str] = None
+    demonstrator: Optional[str] = None
+    kwargs: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class TrainCommandConfig:
+    """``cst-torchrl train``: env, demonstrations, models (a models YAML path or a shipped set's
+    name), segmentation and merging, learning."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    demos: DemoSourceConfig = field(default_factory=DemoSourceConfig)
+    models: str = "???"
+    seed: int = 0
+    out: str = "outputs/train"
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
 ConfigStore.instance().store(name="pinball_schema", node=PinballConfig)
+ConfigStore.instance().store(name="train_schema", node=TrainCommandConfig)

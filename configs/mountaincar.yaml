@@ -1,0 +1,40 @@
+# CST on Gymnasium's MountainCar-v0 (`cst-torchrl train mountaincar [key=value ...]`): 4 energy-
+# pumping demonstrations, one full-state abstraction, CST against flat Sarsa over 10 runs x 20
+# episodes (the env's own 200-step limit). Typed by cst_torchrl.experiments.config.TrainCommandConfig.
+defaults:
+  - train_schema
+  - _self_
+
+env:
+  id: MountainCar-v0           # through torchrl.envs.GymEnv (one-hot actions)
+demos:
+  demonstrator: envs.mountain_car:demonstrate
+  kwargs: {n: 4, seed: 0}
+models: mountaincar            # configs/models/mountaincar.yaml
+seed: 0
+out: outputs/mountaincar
+
+segment:
+  expected_length: 100
+  num_kept: 30
+  max_particles: 50
+  order: 1
+  merge_order: 5               # = the options' Fourier order (the least-squares init needs it)
+  gamma: 1.0
+  weight_var: 1.0e4
+  u: 1000.0                    # a broad noise prior: two segments per demonstration
+  v: 1.0
+  alignment_variance: 0.0625   # 0.25^2 in the normalised state space
+  overlap: 0.1
+
+train:
+  runs: 10
+  episodes: 20
+  max_actions: 200
+  flat_baseline: true
+  cst:
+    manager:
+      replay: 1000             # the demonstrated option chains, replayed to convergence
+      initial_value: -200.0    # every return here is negative: untried choices start at a failed episode's
+    options:
+      order: 5                 # energy pumping switches at velocity 0: order 3 imitated it in 25 of 30 starts, order 5 in 28
