@@ -10,20 +10,12 @@ env:
 demos:
   demonstrator: envs.mountain_car:demonstrate
   kwargs: {n: 4, seed: 0}
-models: mountaincar            # configs/models/mountaincar.yaml
 seed: 0
 out: outputs/mountaincar
 
 segment:
-  expected_length: 100
-  num_kept: 30
-  max_particles: 50
-  order: 1
+  preset: mountaincar          # configs/models/mountaincar.yaml: the model, k, M, N and the prior (u = 1000)
   merge_order: 5               # = the options' Fourier order (the least-squares init needs it)
-  gamma: 1.0
-  weight_var: 1.0e4
-  u: 1000.0                    # a broad noise prior: two segments per demonstration
-  v: 1.0
   alignment_variance: 0.0625   # 0.25^2 in the normalised state space
   overlap: 0.1
 

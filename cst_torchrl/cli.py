@@ -313,7 +313,6 @@ def _train(args: argparse.Namespace) -> int:
         cfg = load_config(path.stem, args.overrides, str(path.parent))
     else:  # a shipped config, by name
         cfg = load_config(args.config, args.overrides, args.config_dir)
-    load_preset(cfg.models)  # a bad models file is one line before any work
     run(cfg)
     return 0
 
@@ -348,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.set_defaults(func=_ubot)
     t = sub.add_parser("train", help="CST from demonstrations on any discrete-action env (gymnasium id or EnvBase "
                                      "factory): segment, build the tree, train CST (and flat Sarsa), save the agents")
-    t.add_argument("config", help="a config YAML (env, demos, models, segment, train; see configs/mountaincar.yaml) "
+    t.add_argument("config", help="a config YAML (env, demos, segment, train; see configs/mountaincar.yaml) "
                                   "or a shipped config's name: mountaincar")
     t.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. train.runs=4 seed=1")
     t.add_argument("--config-dir", help="directory of a config given by name (default: the installed configs/)")

@@ -35,7 +35,7 @@ class SegmentConfig:
     preset (``configs/models/<preset>.yaml``, :mod:`cst_torchrl.presets`); a key set here overrides
     the preset's value."""
 
-    preset: str = "pinball"                 # a shipped preset's name or a YAML path
+    preset: str = "???"                     # a shipped preset's name (pinball, ubot, ...) or a YAML path
     expected_length: Optional[float] = None  # k
     num_kept: Optional[int] = None           # M
     max_particles: Optional[int] = None      # N
@@ -100,12 +100,11 @@ class DemoSourceConfig:
 
 @dataclass
 class TrainCommandConfig:
-    """``cst-torchrl train``: env, demonstrations, models (a models YAML path or a shipped set's
-    name), segmentation and merging, learning."""
+    """``cst-torchrl train``: env, demonstrations, segmentation (its preset: the models, detector
+    settings and prior) and merging, learning."""
 
     env: EnvConfig = field(default_factory=EnvConfig)
     demos: DemoSourceConfig = field(default_factory=DemoSourceConfig)
-    models: str = "???"
     seed: int = 0
     out: str = "outputs/train"
     segment: SegmentConfig = field(default_factory=SegmentConfig)

@@ -15,9 +15,7 @@ from pathlib import Path
 
 import torch
 
-from cst_torchrl.changepoint import segment_aligned
 from cst_torchrl.experiments.config import PinballConfig
-from cst_torchrl.presets import load_preset
 from cst_torchrl.skills.tree import SkillTree
 
 __all__ = ["run", "demonstrations", "build_tree", "figure3"]
@@ -37,22 +35,12 @@ def demonstrations(cfg: PinballConfig):
 
 
 def build_tree(cfg: PinballConfig, trajectories) -> SkillTree:
-    """Segment (aligned in order) and merge the demonstrations' chains into a tree (which keeps
-    their actions and rewards for the CST agent), with the detector of ``segment.preset`` (its
-    unset keys: the preset's values)."""
-    s = cfg.segment
-    det = load_preset(s.preset).with_prior(weight_var=s.weight_var, u=s.u, v=s.v).detector(
-        expected_length=s.expected_length, num_kept=s.num_kept, max_particles=s.max_particles, gamma=s.gamma)
-    obs = [td["observation"].double() for td in trajectories]
-    rew = [td["next", "reward"].squeeze(-1).double() for td in trajectories]
-    act = [td["action"].reshape(-1).long() for td in trajectories]
-    gen = torch.Generator().manual_seed(cfg.seed)
-    if s.alignment_variance:
-        chains = segment_aligned(det, obs, rew, variance=s.alignment_variance, generator=gen)
-    else:
-        chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
-    return SkillTree.from_chains(chains, obs, det.models, rewards=rew, actions=act, merge_order=s.merge_order,
-                                 prior=det.prior, overlap=s.overlap, gamma=det.gamma)
+    """The demonstrations' skill tree (``cst-torchrl train``'s :func:`build_tree`, PinBall's preset)."""
+    from cst_torchrl.experiments.train import build_tree as train_tree
+
+    trajs = [{"observation": td["observation"].double(), "action": td["action"].reshape(-1).long(),
+              "reward": td["next", "reward"].reshape(-1).double()} for td in trajectories]
+    return train_tree(cfg.segment, trajs, cfg.seed)
 
 
 def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:

@@ -1,14 +1,14 @@
 """``cst-torchrl train``: CST from demonstrations on any discrete-action TorchRL environment.
 
 demonstrations (a saved TensorDict directory or ``.npz`` set, or a demonstrator callable) ->
-segmentation with the models of a models YAML (each demonstration biased toward the changepoints
-of the ones before) -> skill tree (with the demonstrations' actions and rewards) -> CST agents,
+segmentation with a preset's models and detector (each demonstration biased toward the
+changepoints of the ones before) -> skill tree (with the demonstrations' actions and rewards) -> CST agents,
 and optionally flat Sarsa agents, trained on the configured env (a gymnasium id through
 ``GymEnv``, or an importable ``EnvBase`` factory; ``runs`` copies in a ``SerialEnv``) ->
 ``learning_curves.png`` / ``goal_rate.png``, per-episode CSVs, TorchRL CSV logs, the saved
 agents (``<agent>_agent.pt``) and ``summary.json`` under ``out``.
 
-This module imports no domain: the env, the demonstrator and the models are named by the config.
+This module imports no domain: the env, the demonstrator and the preset are named by the config.
 """
 
 from __future__ import annotations
@@ -61,16 +61,16 @@ def demonstrations(cfg: TrainCommandConfig) -> list[dict]:
     return out
 
 
-def build_tree(models, s, trajectories: list[dict], seed: int):
-    """Segment the demonstrations with ``models`` (settings ``s``, a :class:`SegmentConfig`),
-    aligned in order when ``s.alignment_variance``, and merge their chains into a tree."""
-    from cst_torchrl.changepoint import ChangepointDetector, segment_aligned
-    from cst_torchrl.regression import EvidencePrior
+def build_tree(s, trajectories: list[dict], seed: int):
+    """Segment the demonstrations with the detector of ``s.preset`` (``s``: a :class:`SegmentConfig`,
+    whose set keys override the preset's), aligned in order when ``s.alignment_variance``, and
+    merge their chains into a tree that keeps their actions and rewards."""
+    from cst_torchrl.changepoint import segment_aligned
+    from cst_torchrl.presets import load_preset
     from cst_torchrl.skills.tree import SkillTree
 
-    prior = EvidencePrior(s.weight_var, s.u, s.v)
-    det = ChangepointDetector(models, expected_length=s.expected_length, num_kept=s.num_kept,
-                              max_particles=s.max_particles, gamma=s.gamma, prior=prior)
+    det = load_preset(s.preset).with_prior(weight_var=s.weight_var, u=s.u, v=s.v).detector(
+        expected_length=s.expected_length, num_kept=s.num_kept, max_particles=s.max_particles, gamma=s.gamma)
     obs = [t["observation"] for t in trajectories]
     rew = [t["reward"] for t in trajectories]
     gen = torch.Generator().manual_seed(seed)
@@ -79,7 +79,7 @@ def build_tree(models, s, trajectories: list[dict], seed: int):
     else:
         chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
     return SkillTree.from_chains(chains, obs, det.models, rewards=rew, actions=[t["action"] for t in trajectories],
-                                 merge_order=s.merge_order, prior=prior, overlap=s.overlap, gamma=s.gamma)
+                                 merge_order=s.merge_order, prior=det.prior, overlap=s.overlap, gamma=det.gamma)
 
 
 def make_env(cfg: TrainCommandConfig, runs: int):
@@ -151,16 +151,16 @@ def learn(cfg: TrainCommandConfig, tree, out: Path) -> dict:
 
 def run(cfg: TrainCommandConfig) -> dict:
     """The whole command; returns the summary (also ``summary.json`` under ``cfg.out``)."""
-    from cst_torchrl.cli import load_models
+    from cst_torchrl.presets import load_preset
 
-    models = load_models(cfg.models)  # refused before any work if malformed
+    load_preset(cfg.segment.preset)  # a malformed preset is refused before any work
     make_env(cfg, 1).close()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     trajs = demonstrations(cfg)
     print(f"[1/3] {len(trajs)} demonstrations: lengths {[len(t['reward']) for t in trajs]}")
-    tree = build_tree(models, cfg.segment, trajs, cfg.seed)
+    tree = build_tree(cfg.segment, trajs, cfg.seed)
     tree.save(out / "skill_tree.pt")
     print(f"[2/3] skill tree: {len(tree)} skills, {len(tree.roots)} root(s)\n{tree.describe()}")
     print(f"[3/3] training: {cfg.train.runs} runs x {cfg.train.episodes} episodes (cap {cfg.train.max_actions})")
