@@ -127,6 +127,13 @@ def test_dense_and_gathered_evaluation_equal_the_per_row_product():
     for limit in (0, 10**6):
         q.dense_limit = limit
         torch.testing.assert_close(q.q_values(phi, run, opt), ref)
+    # one option, row r = run r: the weights as they lie, equal bit for bit to the gathered product
+    q1 = LinearQ(B, A, m, 1, dtype=torch.float32, dense_limit=0)
+    q1.weight.normal_()
+    x = torch.randn(B, m)
+    fast = q1.q_values(x, torch.arange(B))
+    gathered = q1.q_values(x.flip(0), torch.arange(B).flip(0)).flip(0)  # same pairs, another order: the gather path
+    assert torch.equal(fast, gathered)
 
 
 def _chain_step(s, a, n=5):

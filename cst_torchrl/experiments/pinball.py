@@ -16,9 +16,7 @@ from pathlib import Path
 import torch
 
 from cst_torchrl.basis import Abstraction, Model
-from cst_torchrl.changepoint import ChangepointDetector, segment_aligned
 from cst_torchrl.experiments.config import PinballConfig
-from cst_torchrl.regression import EvidencePrior
 from cst_torchrl.skills.tree import SkillTree
 
 __all__ = ["run", "demonstrations", "build_tree", "figure3"]
@@ -39,24 +37,15 @@ def demonstrations(cfg: PinballConfig):
 
 def build_tree(cfg: PinballConfig, trajectories) -> SkillTree:
     """Segment (aligned in order) and merge the demonstrations' chains into a tree (which keeps
-    their actions and rewards for the CST agent)."""
+    their actions and rewards for the CST agent), with PinBall's full-state model."""
     from envs.pinball import PINBALL_ABSTRACTIONS
 
-    s = cfg.segment
-    prior = EvidencePrior(s.weight_var, s.u, s.v)
-    model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), s.order)
-    det = ChangepointDetector([model], expected_length=s.expected_length, num_kept=s.num_kept,
-                              max_particles=s.max_particles, gamma=s.gamma, prior=prior)
-    obs = [td["observation"].double() for td in trajectories]
-    rew = [td["next", "reward"].squeeze(-1).double() for td in trajectories]
-    act = [td["action"].reshape(-1).long() for td in trajectories]
-    gen = torch.Generator().manual_seed(cfg.seed)
-    if s.alignment_variance:
-        chains = segment_aligned(det, obs, rew, variance=s.alignment_variance, generator=gen)
-    else:
-        chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
-    return SkillTree.from_chains(chains, obs, det.models, rewards=rew, actions=act, merge_order=s.merge_order,
-                                 prior=prior, overlap=s.overlap, gamma=s.gamma)
+    from cst_torchrl.experiments.train import build_tree as segment_and_merge
+
+    model = Model.fourier(Abstraction.from_dict(PINBALL_ABSTRACTIONS[0]), cfg.segment.order)
+    trajs = [{"observation": td["observation"].double(), "action": td["action"].reshape(-1).long(),
+              "reward": td["next", "reward"].reshape(-1).double()} for td in trajectories]
+    return segment_and_merge([model], cfg.segment, trajs, cfg.seed)
 
 
 def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:

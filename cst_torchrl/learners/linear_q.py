@@ -168,6 +168,10 @@ class LinearQ(nn.Module):
         if R * O <= self.dense_limit:
             allq = (phi @ W.reshape(R * O * A, m).T).view(-1, R * O, A)
             return allq.gather(1, block.view(-1, 1, 1).expand(-1, 1, A)).squeeze(1)
+        if O == 1 and run_idx.shape[0] == R and torch.equal(run_idx, torch.arange(R, device=run_idx.device)):
+            # row r is run r (a flat learner or a manager over one env per run): the weights as
+            # they lie, no [B, A, m] copy; the same product as below, bit for bit
+            return torch.bmm(W[:, 0], phi.unsqueeze(-1)).squeeze(-1)
         Wg = W.reshape(R * O, A, m)[block]  # [B, A, m]
         return torch.einsum("bam,bm->ba", Wg, phi)
 
