@@ -53,7 +53,6 @@ def run_variant(name: str, tree_path: str, layout: str, runs: int, episodes: int
                 out: str | None) -> tuple:
     torch.set_num_threads(1)
     from cst_torchrl.agents import CSTAgent, CSTConfig, train
-    from cst_torchrl.experiments.learning import read_log
     from envs.pinball import PinBallEnv
     from cst_torchrl.skills.tree import SkillTree
 
@@ -66,7 +65,7 @@ def run_variant(name: str, tree_path: str, layout: str, runs: int, episodes: int
         log.parent.mkdir(parents=True, exist_ok=True)
         env = PinBallEnv(layout, batch_size=(runs,), dtype=torch.float64, seed=seed)
         res = train(agent, env, episodes, runs, seed=seed, log_path=log, max_episode_steps=cap, progress=False)
-        _, steps, reached = read_log(log, runs, episodes)
+        steps, reached = res.log.steps.numpy(), res.log.reached.numpy()
     counts = {"option_starts": res.log.option_starts.sum((0, 1)).tolist(),
               "option_successes": res.log.option_successes.sum((0, 1)).tolist()}
     return name, time.perf_counter() - t, counts, steps, reached

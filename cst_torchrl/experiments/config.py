@@ -76,12 +76,14 @@ class PinballConfig:
 class EnvConfig:
     """The env of ``cst-torchrl train``: a gymnasium ``id`` (through TorchRL's ``GymEnv``, after
     importing the modules in ``imports``, e.g. one that registers its ids) or a ``factory``
-    (``"module:function"`` returning an unbatched ``EnvBase``), called with ``kwargs``."""
+    (``"module:function"`` returning an ``EnvBase``), called with ``kwargs``; ``batched``: the
+    factory takes ``batch_size=(runs,)`` (else ``runs`` unbatched copies run in a ``SerialEnv``)."""
 
     id: Optional[str] = None
     factory: Optional[str] = None
     kwargs: Dict[str, Any] = field(default_factory=dict)
     imports: List[str] = field(default_factory=list)
+    batched: bool = False
 
 
 @dataclass

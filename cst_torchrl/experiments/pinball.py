@@ -3,6 +3,8 @@
 demonstrations (automatic planner, or a recorded set) -> segmentation (the second demonstration
 of each pair biased toward the first's changepoints) -> skill tree -> Figure 3 -> CST agents and
 flat Sarsa agents trained from it -> learning curves (Figure 4 without its skill-chaining curves).
+Segmentation, merging and learning are ``cst-torchrl train``'s (:mod:`cst_torchrl.experiments.train`)
+with PinBall's preset (:func:`preset`).
 
 This is the integration layer: it is the one part of ``cst_torchrl`` that imports a domain.
 """
@@ -16,10 +18,11 @@ from pathlib import Path
 import torch
 
 from cst_torchrl.basis import Abstraction, Model
-from cst_torchrl.experiments.config import PinballConfig
+from cst_torchrl.experiments.config import EnvConfig, PinballConfig, TrainCommandConfig
+from cst_torchrl.experiments.train import learn
 from cst_torchrl.skills.tree import SkillTree
 
-__all__ = ["run", "demonstrations", "build_tree", "figure3"]
+__all__ = ["run", "demonstrations", "build_tree", "figure3", "preset"]
 
 
 def demonstrations(cfg: PinballConfig):
@@ -77,6 +80,14 @@ def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:
     fig.savefig(path, dpi=110)
 
 
+def preset(cfg: PinballConfig) -> TrainCommandConfig:
+    """The ``cst-torchrl train`` settings of the PinBall pipeline's learning stage: the batched
+    ``PinBallEnv`` of the layout (float64 observations), the pinball models, ``cfg.train``."""
+    env = EnvConfig(factory="envs.pinball:PinBallEnv", kwargs={"layout": cfg.layout, "dtype": "float64"}, batched=True)
+    return TrainCommandConfig(env=env, models="pinball", seed=cfg.seed, out=cfg.out, segment=cfg.segment,
+                              train=cfg.train)
+
+
 def run(cfg: PinballConfig) -> dict:
     """The whole pipeline; returns a summary (also written as ``summary.json`` under ``cfg.out``)."""
     out = Path(cfg.out)
@@ -94,9 +105,10 @@ def run(cfg: PinballConfig) -> dict:
     summary = {"demonstrations": [len(td) for td in ds.trajectories], "skills": len(tree),
                "roots": len(tree.roots), "assignment": tree.assignment}
     if cfg.train.episodes > 0:
-        from cst_torchrl.experiments.learning import learning_curves
-
-        summary["learning"] = learning_curves(cfg, tree, out)
+        t = cfg.train
+        print(f"[4/4] training {'CST and flat' if t.flat_baseline else 'CST'} agents: {t.runs} runs x {t.episodes} "
+              f"episodes (cap {t.max_actions} actions)")
+        summary["learning"] = learn(preset(cfg), out, f"PinBall ({cfg.layout}): CST vs flat Sarsa")
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(f"done in {time.perf_counter() - t0:.0f} s; outputs in {out}")
     return summary

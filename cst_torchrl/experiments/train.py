@@ -4,9 +4,11 @@ demonstrations (a saved TensorDict directory or ``.npz`` set, or a demonstrator 
 segmentation with the models of a models YAML (each demonstration biased toward the changepoints
 of the ones before) -> skill tree (with the demonstrations' actions and rewards) -> CST agents,
 and optionally flat Sarsa agents, trained on the configured env (a gymnasium id through
-``GymEnv``, or an importable ``EnvBase`` factory; ``runs`` copies in a ``SerialEnv``) ->
-``learning_curves.png`` / ``goal_rate.png``, per-episode CSVs, TorchRL CSV logs, the saved
-agents (``<agent>_agent.pt``) and ``summary.json`` under ``out``.
+``GymEnv``, or an importable ``EnvBase`` factory, batched or ``runs`` copies in a ``SerialEnv``),
+each agent in its own process -> ``learning_curves.png`` / ``goal_rate.png``, per-episode CSVs,
+TorchRL CSV logs, the saved agents (``<agent>_agent.pt``) and ``summary.json`` under ``out``.
+``cst-torchrl pinball`` is this pipeline with PinBall's preset (its planner's demonstrations, the
+batched ``PinBallEnv``) and Figure 3.
 
 This module imports no domain: the env, the demonstrator and the models are named by the config.
 """
@@ -23,7 +25,7 @@ import torch
 
 from cst_torchrl.experiments.config import TrainCommandConfig
 
-__all__ = ["run", "demonstrations", "build_tree", "make_env", "learn"]
+__all__ = ["run", "demonstrations", "build_tree", "make_env", "learn", "train_agent"]
 
 
 def _import(name: str):
@@ -83,7 +85,9 @@ def build_tree(models, s, trajectories: list[dict], seed: int):
 
 
 def make_env(cfg: TrainCommandConfig, runs: int):
-    """``runs`` copies of the configured env in one ``SerialEnv`` of batch size ``(runs,)``, seeded."""
+    """The configured env for ``runs`` runs, batch size ``(runs,)``, seeded with ``cfg.seed``: a
+    batched factory (``env.batched``) called with ``batch_size=(runs,)``, else ``runs`` copies of
+    the (unbatched) env in one ``SerialEnv``."""
     from torchrl.envs import EnvBase, GymEnv, SerialEnv
 
     e = cfg.env
@@ -93,59 +97,89 @@ def make_env(cfg: TrainCommandConfig, runs: int):
         for m in e.imports:
             importlib.import_module(m)  # e.g. a package that registers its gymnasium ids on import
 
-        def make():
-            return GymEnv(e.id, **e.kwargs)
+        def make(**kw):
+            return GymEnv(e.id, **e.kwargs, **kw)
     else:
         factory = _import(e.factory)
 
-        def make():
-            env = factory(**e.kwargs)
+        def make(**kw):
+            env = factory(**e.kwargs, **kw)
             if not isinstance(env, EnvBase):
                 raise ValueError(f"env factory {e.factory!r} returned a {type(env).__name__}, not a TorchRL EnvBase")
             return env
 
     try:
-        make().close()  # a bad id or factory is one clear line before any work
+        env = make(batch_size=(runs,)) if e.batched else SerialEnv(runs, make)
+        if not e.batched:
+            make().close()  # a bad id or factory is one clear line before any work
     except ValueError:
         raise
     except Exception as err:  # noqa: BLE001 - gymnasium's and the factory's own errors
         raise ValueError(f"env {e.id or e.factory}: {type(err).__name__}: {str(err).splitlines()[0]}") from None
-    env = SerialEnv(runs, make)
     env.set_seed(cfg.seed)
     return env
 
 
-def learn(cfg: TrainCommandConfig, tree, out: Path) -> dict:
-    """Train the CST agent (and the flat one) and write their records; returns the summary."""
+def train_agent(cfg: TrainCommandConfig, name: str, out: str) -> dict:
+    """Train the ``runs`` agents of kind ``name`` ("cst": on the tree saved in ``out``, or
+    "flat"), save the trained agent (``<name>_agent.pt``) and return its record (one process)."""
+    torch.set_num_threads(1)
     from torchrl.record.loggers import CSVLogger
 
     from cst_torchrl.agents import CSTAgent, FlatAgent, save_agent, train
+    from cst_torchrl.skills.tree import SkillTree
+
+    out, t = Path(out), cfg.train
+    tree = SkillTree.load(out / "skill_tree.pt")
+    ab = tree.models[0].abstraction
+    agent = CSTAgent(tree, t.cst, ab) if name == "cst" else FlatAgent(ab, t.flat)
+    t0 = time.perf_counter()
+    res = train(agent, make_env(cfg, t.runs), t.episodes, t.runs, seed=cfg.seed, max_episode_steps=t.max_actions,
+                log_path=out / f"{name}.csv", checkpoint_path=out / f"{name}.ckpt", resume=t.resume,
+                logger=CSVLogger(exp_name=name, log_dir=str(out / "logs")), progress=True)
+    save_agent(out / f"{name}_agent.pt", agent, res.manager)
+    log = res.log
+    return {"returns": res.returns.tolist(), "steps": log.steps.tolist(), "reached": log.reached.tolist(),
+            "seconds": time.perf_counter() - t0, "option_starts": log.option_starts.sum((0, 1)).tolist(),
+            "option_successes": log.option_successes.sum((0, 1)).tolist(),
+            "primitive_share": float(log.primitive_choices.sum()) / max(int(log.choices.sum()), 1)}
+
+
+def learn(cfg: TrainCommandConfig, out: Path, title: str) -> dict:
+    """Train the CST agent on the tree saved in ``out`` (and the flat one), each in its own
+    process; write ``learning_curves.png``, ``goal_rate.png`` and ``<agent>.json``; return the
+    summary (goal rates and returns, overall and from episode 10 on, per episode, per run)."""
+    import multiprocessing as mp
+
     from cst_torchrl.plotting import plot_learning_curves
 
     t = cfg.train
-    ab = tree.models[0].abstraction
-    agents = [CSTAgent(tree, t.cst, ab)] + ([FlatAgent(ab, t.flat)] if t.flat_baseline else [])
+    names = ["cst", "flat"] if t.flat_baseline else ["cst"]
+    with mp.get_context("spawn").Pool(len(names)) as pool:
+        records = pool.starmap(train_agent, [(cfg, n, str(out)) for n in names])
+        pool.close()  # workers exit on their own and release their semaphores (tqdm's lock): the
+        pool.join()   # `with` alone terminates them, and the resource tracker reports a leak at exit
     curves, goals, summary = {}, {}, {}
-    late = slice(min(9, t.episodes - 1), None)
-    for agent in agents:
-        t0 = time.perf_counter()
-        res = train(agent, make_env(cfg, t.runs), t.episodes, t.runs, seed=cfg.seed,
-                    max_episode_steps=t.max_actions, log_path=out / f"{agent.name}.csv",
-                    checkpoint_path=out / f"{agent.name}.ckpt", resume=t.resume,
-                    logger=CSVLogger(exp_name=agent.name, log_dir=str(out / "logs")), progress=True)
-        save_agent(out / f"{agent.name}_agent.pt", agent, res.manager)
-        ret, goal = res.returns.numpy(), res.log.reached.numpy()
-        curves[agent.name], goals[agent.name] = ret, goal.astype(float)
-        summary[agent.name] = {"goal_rate": float(goal.mean()), "goal_rate_late": float(goal[:, late].mean()),
-                               "goal_rate_per_episode": goal.mean(0).tolist(), "mean_return": float(np.nanmean(ret)),
-                               "mean_return_per_episode": np.nanmean(ret, 0).tolist(),
-                               "seconds": time.perf_counter() - t0}
-        print(f"  {agent.name}: goal rate {summary[agent.name]['goal_rate']:.2f}, mean return "
-              f"{summary[agent.name]['mean_return']:.1f} over {t.runs} runs x {t.episodes} episodes")
-    title = f"{cfg.env.id or cfg.env.factory}: CST vs flat Sarsa"
+    late = slice(min(9, t.episodes - 1), None)  # episode 10 (1-based) on, or the last one of a short run
+    for n, rec in zip(names, records):
+        ret, steps, goal = np.array(rec["returns"]), np.array(rec["steps"]), np.array(rec["reached"], dtype=bool)
+        curves[n], goals[n] = ret, goal.astype(float)
+        per_run = ret[:, late].mean(1)
+        summary[n] = {"goal_rate": float(goal.mean()), "goal_rate_late": float(goal[:, late].mean()),
+                      "first_late_episode": late.start + 1, "mean_return": float(ret.mean()),
+                      "mean_return_late": float(per_run.mean()),
+                      "std_over_runs": float(per_run.std(ddof=1)) if t.runs > 1 else 0.0,
+                      "mean_steps": float(steps.mean()), "goal_rate_per_episode": goal.mean(0).tolist(),
+                      "mean_return_per_episode": ret.mean(0).tolist(), "seconds": rec["seconds"]}
+        (out / f"{n}.json").write_text(json.dumps({k: rec[k] for k in ("seconds", "option_starts", "option_successes",
+                                                                        "primitive_share")}))
+        print(f"  {n}: goal rate {summary[n]['goal_rate']:.2f}, mean return {summary[n]['mean_return']:.1f}; from "
+              f"episode {late.start + 1}: goal rate {summary[n]['goal_rate_late']:.2f}, mean return "
+              f"{per_run.mean():.0f} (std over runs {summary[n]['std_over_runs']:.0f})")
     plot_learning_curves(curves, path=out / "learning_curves.png", title=title)
     plot_learning_curves(goals, path=out / "goal_rate.png", ylabel="runs reaching the goal (fraction)", title=title,
                          band=False)
+    print(f"  wrote {out / 'learning_curves.png'} and {out / 'goal_rate.png'}")
     return summary
 
 
@@ -154,7 +188,7 @@ def run(cfg: TrainCommandConfig) -> dict:
     from cst_torchrl.cli import load_models
 
     models = load_models(cfg.models)  # refused before any work if malformed
-    make_env(cfg, 1).close()
+    make_env(cfg, cfg.train.runs).close()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -165,7 +199,8 @@ def run(cfg: TrainCommandConfig) -> dict:
     print(f"[2/3] skill tree: {len(tree)} skills, {len(tree.roots)} root(s)\n{tree.describe()}")
     print(f"[3/3] training: {cfg.train.runs} runs x {cfg.train.episodes} episodes (cap {cfg.train.max_actions})")
     summary = {"demonstrations": [len(t["reward"]) for t in trajs], "skills": len(tree),
-               "assignment": tree.assignment, "learning": learn(cfg, tree, out)}
+               "assignment": tree.assignment,
+               "learning": learn(cfg, out, f"{cfg.env.id or cfg.env.factory}: CST vs flat Sarsa")}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(f"done in {time.perf_counter() - t0:.0f} s; outputs in {out}")
     return summary

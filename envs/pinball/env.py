@@ -50,7 +50,8 @@ class PinBallEnv(EnvBase):
         layout: a shipped layout name (``"pinball_hard_multi"``), a ``.cfg`` path, or a ``Layout``.
         batch_size: ``()`` for one ball, ``(B,)`` (or any shape) for many.
         max_steps: truncate after this many actions (``None``: never).
-        dtype: dtype of ``"observation"`` and the reward (the simulation is float64 regardless).
+        dtype: dtype of ``"observation"`` and the reward (the simulation is float64 regardless), or
+            its name (``"float64"``).
         device: torch device.
         seed: optional seed for the env's ``torch.Generator`` (start choice).
     """
@@ -62,11 +63,12 @@ class PinBallEnv(EnvBase):
         layout: str | Path | Layout = "pinball_hard_multi",
         batch_size=(),
         max_steps: int | None = None,
-        dtype: torch.dtype = torch.float32,
+        dtype: torch.dtype | str = torch.float32,
         device="cpu",
         seed: int | None = None,
     ):
         super().__init__(device=device, batch_size=torch.Size(batch_size))
+        dtype = getattr(torch, dtype) if isinstance(dtype, str) else dtype  # "float64" from a config file
         self.layout = load_layout(layout)
         self.geometry = Geometry(self.layout)
         self.max_steps = max_steps
