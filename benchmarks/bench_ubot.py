@@ -78,30 +78,40 @@ def _dist(values: list[int]) -> str:
     return f"{min(values)} / {statistics.median(values):g} / {max(values)}"
 
 
-def table(rows: list[dict], replay: bool) -> list[str]:
-    """Markdown: one line per seed, then the targets met over the seeds."""
-    head = "| seed | flags right | clean a-f (of 9) | a-f, changepoints within 1 s | merged into the chain |"
-    rule = "|---:|:---:|---:|---:|---:|"
-    if replay:
-        head += " replay success a-f (of 10) | demonstrations needed a-f |"
-        rule += "---|---|"
-    lines = [head, rule]
-    for r in rows:
-        line = (f"| {r['seed']} | {'yes' if r['flag_correct'] else 'NO'} | {r['clean_a_to_f']} | "
-                f"{r['clean_a_to_f_within_1s']} | {r['merged']} |")
-        if replay:
-            line += f" {r['replay_success'] or '-'} | {r['demos_needed'] or '-'} |"
-        lines.append(line)
+def _met(rows: list[dict]) -> dict:
+    """Seeds meeting each target, and the distributions behind them."""
     n = len(rows)
-    met = [f"flags right on {sum(r['flag_correct'] for r in rows)}/{n} seeds",
-           f"a-f >= 8 on {sum(r['clean_a_to_f'] >= 8 for r in rows)}/{n} (min / median / max "
-           f"{_dist([r['clean_a_to_f'] for r in rows])}; within 1 s {_dist([r['clean_a_to_f_within_1s'] for r in rows])})",
-           f"merged >= 8 on {sum(r['merged'] >= 8 for r in rows)}/{n} ({_dist([r['merged'] for r in rows])})"]
-    if replay:
-        worst = [min(r["replay_success"]) if r["replay_success"] else 0 for r in rows]
-        met.append(f"every skill >= 9/10 on {sum(w >= 9 for w in worst)}/{n} (worst skill per seed "
-                   f"{_dist(worst)})")
-    return lines + ["", "Targets met: " + "; ".join(met) + "."]
+    return {"flags": f"{sum(r['flag_correct'] for r in rows)}/{n}",
+            "a_to_f": f"{sum(r['clean_a_to_f'] >= 8 for r in rows)}/{n} ({_dist([r['clean_a_to_f'] for r in rows])})",
+            "within": _dist([r["clean_a_to_f_within_1s"] for r in rows]),
+            "merged": f"{sum(r['merged'] >= 8 for r in rows)}/{n} ({_dist([r['merged'] for r in rows])})"}
+
+
+def table(rows: list[dict]) -> list[str]:
+    """Markdown: one line per seed, then the targets met over the seeds."""
+    lines = ["| seed | flags right | clean a-f (of 9) | a-f, changepoints within 1 s | merged into the chain | "
+             "replay success a-f (of 10) | demonstrations needed a-f |", "|---:|:---:|---:|---:|---:|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['seed']} | {'yes' if r['flag_correct'] else 'NO'} | {r['clean_a_to_f']} | "
+                     f"{r['clean_a_to_f_within_1s']} | {r['merged']} | {r['replay_success'] or '-'} | "
+                     f"{r['demos_needed'] or '-'} |")
+    m = _met(rows)
+    worst = [min(r["replay_success"]) if r["replay_success"] else 0 for r in rows]
+    return lines + ["", f"Targets met over {len(rows)} seeds: flags right on {m['flags']}; a-f >= 8 of 9 on "
+                    f"{m['a_to_f']} (min / median / max); of those, changepoints within 1 s {m['within']}; merged "
+                    f">= 8 on {m['merged']}; every skill >= 9/10 on {sum(w >= 9 for w in worst)}/{len(rows)} "
+                    f"(worst skill per seed {_dist(worst)})."]
+
+
+def variant_table(variants: list[tuple[str, list[str], list[dict]]]) -> list[str]:
+    """Markdown: one line per variant (segmentation and merging only), the seeds meeting each target."""
+    lines = ["| variant | overrides | flags right | a-f >= 8 of 9 (min / median / max) | a-f within 1 s "
+             "(min / median / max) | merged >= 8 (min / median / max) |", "|---|---|---:|---:|---:|---:|"]
+    for name, overrides, rows in variants:
+        m = _met(rows)
+        lines.append(f"| {name} | {' '.join(f'`{o}`' for o in overrides) or '(the config)'} | {m['flags']} | "
+                     f"{m['a_to_f']} | {m['within']} | {m['merged']} |")
+    return lines
 
 
 def write_results(text: str) -> None:
@@ -136,12 +146,14 @@ def main(argv: list[str] | None = None) -> None:
     lines = [SECTION, "", f"`OMP_NUM_THREADS=1 .venv/bin/python {cmd}`, {t0.date().isoformat()}; "
              f"`{u.system} {u.release} {u.machine}`, nproc {os.cpu_count()}, torch {torch.__version__}, 1 thread; "
              f"{(datetime.datetime.now() - t0).total_seconds() / len(seeds):.0f} s a seed with replay.", "",
-             "Default config (`configs/ubot.yaml`):", "", *table(rows, True)]
-    for v in args.variant:
-        name, _, spec = v.partition("=")
-        overrides = [o for o in spec.split(",") if o]
-        lines += ["", f"Variant `{name}` ({', '.join(f'`{o}`' for o in overrides)}; segmentation and merging only):", "",
-                  *table(seed_rows(seeds, overrides, False, name), False)]
+             "Default config (`configs/ubot.yaml`):", "", *table(rows)]
+    if args.variant:
+        variants = [("default", [], rows)]
+        for v in args.variant:
+            name, _, spec = v.partition("=")
+            overrides = [o for o in spec.split(",") if o]
+            variants.append((name, overrides, seed_rows(seeds, overrides, False, name)))
+        lines += ["", "Variants, segmentation and merging only:", "", *variant_table(variants)]
     lines += ["", "Merge evidence on segment pairs (`configs/ubot.yaml` merge prior but for u):", "",
               *pair_gains(list(range(6)), [100.0, 1e3, 1e4, 1e5])]
     text = "\n".join(lines) + "\n"
