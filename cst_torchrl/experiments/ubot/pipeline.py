@@ -27,7 +27,7 @@ from cst_torchrl.experiments.ubot.policies import skill_data
 from cst_torchrl.experiments.ubot.replay import replay_experiment
 from envs.ubot import PAPER_DEMOS_NEEDED, SKILL_ABSTRACTIONS, SKILL_DESCRIPTIONS, SKILLS
 
-__all__ = ["run", "merge", "score"]
+__all__ = ["run", "merge", "score", "merged_doc"]
 
 DT = 0.1  # s per control step
 
@@ -57,6 +57,23 @@ def score(i: int, td, chain, degraded: bool, quality) -> dict:
         "segments": [{"start": s.start, "end": s.end, "abstraction": s.model_name, "log_evidence": s.log_evidence}
                      for s in chain],
         "labels": "".join(SKILLS[int(k)] for k in labels),
+    }
+
+
+def merged_doc(tree: SkillTree, path: list[int], keep: list[int], on_path: list[int]) -> dict:
+    """The merged tree as JSON: its chain (skill letters), every node and each kept chain's node ids,
+    with demonstrations named by their index in the full set (``keep[k]`` for tree chain k)."""
+    def members(node):
+        return [[keep[k], j] for k, j in node.members]
+
+    return {
+        "demonstrations_kept": keep, "num_nodes": len(tree), "num_roots": len(tree.roots), "is_chain": tree.is_chain(),
+        "single_chain_demos": on_path, "merged_count": len(on_path),
+        "chain": [{"skill": SKILLS[p] if p < len(SKILLS) else str(p), "node": n, "abstraction": tree.nodes[n].model_name,
+                   "members": members(tree.nodes[n])} for p, n in enumerate(path)],
+        "nodes": [{"id": n.id, "parent": n.parent, "abstraction": n.model_name, "members": members(n)}
+                  for n in tree.nodes],
+        "assignment": {str(keep[k]): a for k, a in enumerate(tree.assignment)},
     }
 
 
@@ -101,16 +118,7 @@ def run(cfg: DictConfig, *, with_replay: bool = True, figures_out: bool = True, 
          f"{len(on_path)}/{len(keep)} share one chain {chain_names}")
     node_letter = {(i, j): path.index(nid) for k, i in enumerate(keep)
                    for j, nid in enumerate(tree.assignment[k]) if nid in path}
-    merged = {
-        "demonstrations_kept": keep, "num_nodes": len(tree), "num_roots": len(tree.roots), "is_chain": tree.is_chain(),
-        "single_chain_demos": on_path, "merged_count": len(on_path),
-        "chain": [{"skill": SKILLS[p] if p < len(SKILLS) else str(p), "node": n, "abstraction": tree.nodes[n].model_name,
-                   "members": [[keep[k], j] for k, j in tree.nodes[n].members]} for p, n in enumerate(path)],
-        "nodes": [{"id": n.id, "parent": n.parent, "abstraction": n.model_name,
-                   "members": [[keep[k], j] for k, j in n.members]} for n in tree.nodes],
-        "assignment": {str(keep[k]): a for k, a in enumerate(tree.assignment)},
-        "merge": OmegaConf.to_container(cfg.merge),
-    }
+    merged = merged_doc(tree, path, keep, on_path) | {"merge": OmegaConf.to_container(cfg.merge)}
 
     replay, rows = {"error": "merged chain is not a-f", "chain": chain_names}, []
     if not with_replay:
