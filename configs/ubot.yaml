@@ -29,11 +29,11 @@ quality:           # cst_torchrl.skills.quality.assess_chains
 merge:             # cst_torchrl.skills.tree.SkillTree.from_chains
   order: 5         # the uBot's learner basis (appendix B: order-5 Fourier for the policies)
   overlap: 0.05
-  # Noise floor of the merge test. Operators drive at different speeds (+-17%), so two
-  # demonstrations' returns over the same states differ by ~10-30 steps: over a node's ~1000
-  # points that is a residual sum of squares ~1e5, which u = 1e5 does not tell apart from a fit.
-  # With the segmentation prior (u = 100) the test splits nearly every pair; with u = 1e4, 4-9 of
-  # 9 chains merge depending on the seed; with u = 1e5, 8-9 of 9 (seeds 0-5).
+  # Noise floor of the merge test (docs/deviations.md, item 3). Two demonstrations' returns over
+  # the same states differ by about 1.2 steps rms, which the segmentation's prior (u = 100) does
+  # not accept as one skill. Seeds 0-29 (benchmarks/bench_ubot.py), chains merged of 9, min /
+  # median: u = 100: 1 / 1; 1e3: 2 / 2; 1e4: 4 / 6; 1e5: 8 / 9. At 1e5 the evidence test also
+  # merges skills a and e: the overlap test, abstraction matching and the successor rule decide.
   prior: {weight_var: 10000.0, u: 100000.0, v: 1.0}
 
 policy:            # appendix B: ridge over an order-5 Fourier basis, lambda by 10-fold CV
