@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 from cst_torchrl.cli import load_config
 from cst_torchrl.experiments.ubot import data, metrics, run
 from cst_torchrl.regression import EvidencePrior
+from cst_torchrl.skills.tree import SkillTree
 
 SECTION = "## uBot across seeds"
 
@@ -52,15 +53,19 @@ def pair_gains(seeds: list[int], noise_priors: list[float]) -> list[str]:
     for seed in seeds:
         cfg = load_config("ubot", [f"seed={seed}"])
         demos, degraded = data.demonstrations(cfg)
-        chains = data.segment(demos, data.make_models(cfg), cfg, torch.Generator().manual_seed(seed))
-        ok = [c for c, d in zip(chains, degraded) if not d and metrics.is_a_to_f(c)]
+        det = data.detector(cfg)
+        row_chains, picked = data.segment(demos, det, cfg, torch.Generator().manual_seed(seed))
+        stats = SkillTree(det.models, int(cfg.merge.order))  # for its merge statistics alone
+        ok = [[stats.merge_stats(s.model, demos[i]["observation"][rows][s.start:s.end + 1], r[s.start:s.end + 1])
+               for s in c] for i, (c, (rows, r)) in enumerate(zip(row_chains, picked))
+              if not degraded[i] and metrics.is_a_to_f(data.expand(c, rows, len(demos[i])))]
         for u in noise_priors:
             prior = EvidencePrior(float(cfg.merge.prior.weight_var), u, float(cfg.merge.prior.v))
             for x in range(len(ok)):
                 for y in range(x + 1, len(ok)):
                     for kind, pairs in PAIRS.items():
                         for i, j in pairs:
-                            a, b = ok[x][i].merge_stats, ok[y][j].merge_stats
+                            a, b = ok[x][i], ok[y][j]
                             g = (a + b).log_evidence(prior) - a.block_diag(b).log_evidence(prior)
                             gains.setdefault((u, kind), []).append(float(g))
     lines = ["| noise prior u | " + " | ".join(f"{k}: merged (median gain, nats)" for k in PAIRS) + " |",

@@ -14,11 +14,8 @@ target:            # the segmentation's data (cst_torchrl.experiments.ubot.data)
                    # points; their time is added to the next moving step's reward
 
 detector:          # appendix B: k = 50, M = 60, N = 120, order-1 Fourier over each abstraction
-  order: 1
-  expected_length: 50
-  num_kept: 60
-  max_particles: 120
-  prior: {weight_var: 10000.0, u: 100.0, v: 1.0}
+  preset: ubot     # configs/models/ubot.yaml: the six abstractions, those settings, the exact MAP
+                   # below 1,000 steps (the demonstrations) and the segmentation prior s2 = 1e4, u = 100
 
 quality:           # cst_torchrl.skills.quality.assess_chains
   z_threshold: 3.5         # flag a chain whose per-step log-prob is this many robust SDs below the median

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from cst_torchrl.cli import load_config, main
-from cst_torchrl.experiments.ubot import run
+from cst_torchrl.experiments.ubot import data, run
 from cst_torchrl.experiments.ubot.data import expand, idle_steps, regression_rows
 from cst_torchrl.experiments.ubot.metrics import changepoint_errors, true_changepoints
 from envs.ubot import ABSTRACTIONS, SKILL_ABSTRACTIONS, VISIBLE_COLS, abstraction, skill_stopped
@@ -26,8 +26,9 @@ def result(tmp_path_factory):
 def test_config_is_the_papers_and_takes_overrides():
     cfg = load_config("ubot", ["demos.n=5", "seed=3"])
     assert cfg.demos.n == 5 and cfg.seed == 3
-    d = cfg.detector
-    assert (d.expected_length, d.num_kept, d.max_particles, d.order) == (50, 60, 120, 1)
+    det = data.detector(cfg)  # the uBot preset
+    assert (det.expected_length, det.num_kept, det.max_particles, det.exact_below) == (50, 60, 120, 1000)
+    assert len(det.models) == 6 and {m.num_features for m in det.models} == {4, 8}  # order-1 Fourier, 2-D and 3-D
     assert cfg.policy.order == 5 and cfg.policy.folds == 10
     assert main(["ubot", "no_such_key=1"]) == 2
 

@@ -19,13 +19,13 @@ from omegaconf import DictConfig
 from tensordict import TensorDict
 from torch import Tensor
 
-from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl.changepoint import ChangepointDetector
+from cst_torchrl.presets import load_preset
 from cst_torchrl.regression import EvidencePrior
 from cst_torchrl.skills.chain import SkillChain
-from envs.ubot import ABSTRACTIONS, demonstration_set
+from envs.ubot import demonstration_set
 
-__all__ = ["demonstrations", "idle_steps", "regression_rows", "expand", "make_models", "prior", "segment"]
+__all__ = ["demonstrations", "detector", "idle_steps", "regression_rows", "expand", "prior", "segment"]
 
 
 def demonstrations(cfg: DictConfig) -> tuple[list[TensorDict], Tensor]:
@@ -62,9 +62,10 @@ def expand(chain: SkillChain, rows: Tensor, length: int) -> SkillChain:
     return SkillChain(segs, length, chain.log_prob)
 
 
-def make_models(cfg: DictConfig) -> list[Model]:
-    """The six sensorimotor abstractions, each with an order-``detector.order`` Fourier basis."""
-    return [Model.fourier(Abstraction.from_dict(a), int(cfg.detector.order)) for a in ABSTRACTIONS]
+def detector(cfg: DictConfig) -> ChangepointDetector:
+    """The detector of ``detector.preset`` (the uBot preset: the six sensorimotor abstractions,
+    order-1 Fourier, k = 50, M = 60, N = 120, the exact MAP below 1,000 steps, its prior)."""
+    return load_preset(cfg.detector.preset).detector()
 
 
 def prior(d: DictConfig) -> EvidencePrior:
@@ -72,15 +73,12 @@ def prior(d: DictConfig) -> EvidencePrior:
     return EvidencePrior(weight_var=float(d.weight_var), u=float(d.u), v=float(d.v))
 
 
-def segment(demos: list[TensorDict], models: list[Model], cfg: DictConfig,
-            generator: torch.Generator) -> list[SkillChain]:
+def segment(demos: list[TensorDict], det: ChangepointDetector, cfg: DictConfig,
+            generator: torch.Generator) -> tuple[list[SkillChain], list[tuple[Tensor, Tensor]]]:
     """All demonstrations in one batched call (their regression rows, padded to the longest, with
-    ``lengths`` and the motor constraint); chains over every step, each segment carrying the
-    order-``merge.order`` merge statistics of its regression rows."""
-    d = cfg.detector
-    det = ChangepointDetector(models, expected_length=float(d.expected_length), num_kept=int(d.num_kept),
-                              max_particles=int(d.max_particles), prior=prior(d.prior),
-                              merge_order=int(cfg.merge.order))
+    ``lengths`` and the motor constraint). Returns the chains over each demonstration's regression
+    rows and those rows with their rewards (:func:`regression_rows`); :func:`expand` gives the
+    chains over every step."""
     picked = [regression_rows(td, bool(cfg.target.drop_idle)) for td in demos]
     lengths = torch.tensor([len(rows) for rows, _ in picked])
     B, T, D = len(demos), int(lengths.max()), demos[0]["observation"].shape[-1]
@@ -93,5 +91,4 @@ def segment(demos: list[TensorDict], models: list[Model], cfg: DictConfig,
         rew[i, :n] = r
         motor[i, :n] = td["motor"][rows]
         motor[i, n:] = motor[i, n - 1]
-    chains = det.segment(obs, rew, motor=motor, lengths=lengths, generator=generator)
-    return [expand(c, rows, len(td)) for c, td, (rows, _) in zip(chains, demos, picked)]
+    return det.segment(obs, rew, motor=motor, lengths=lengths, generator=generator), picked

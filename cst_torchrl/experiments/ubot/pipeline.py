@@ -32,12 +32,15 @@ __all__ = ["run", "merge", "score", "merged_doc"]
 DT = 0.1  # s per control step
 
 
-def merge(chains, demos, keep: list[int], models, cfg: DictConfig) -> tuple[SkillTree, list[int], list[int]]:
-    """The tree of the kept chains, its main path (node ids, first segment first) and the kept
-    demonstrations on that path (the largest group sharing one node path)."""
+def merge(row_chains, demos, picked, keep: list[int], models, cfg: DictConfig) -> tuple[SkillTree, list[int], list[int]]:
+    """The tree of the kept chains over their regression rows (``picked``: rows and rewards per
+    demonstration, so the merge statistics are the segmentation's data), its main path (node ids,
+    first segment first) and the kept demonstrations on that path (the largest group sharing one
+    node path)."""
     m = cfg.merge
-    tree = SkillTree.from_chains([chains[i] for i in keep], [demos[i]["observation"].double() for i in keep], models,
-                                 merge_order=int(m.order), prior=data.prior(m.prior), overlap=float(m.overlap))
+    tree = SkillTree.from_chains([row_chains[i] for i in keep], [demos[i]["observation"][picked[i][0]].double() for i in keep],
+                                 models, rewards=[picked[i][1] for i in keep], merge_order=int(m.order),
+                                 prior=data.prior(m.prior), overlap=float(m.overlap))
     path, _ = Counter(tuple(a) for a in tree.assignment).most_common(1)[0]
     return tree, list(path), [keep[k] for k, a in enumerate(tree.assignment) if tuple(a) == path]
 
@@ -92,9 +95,11 @@ def run(cfg: DictConfig, *, with_replay: bool = True, figures_out: bool = True, 
     demos, degraded = data.demonstrations(cfg)
     _log(verbose, f"[1/6] {len(demos)} demonstrations ({int(degraded.sum())} degraded: "
          f"{degraded.nonzero().squeeze(-1).tolist()}), {min(map(len, demos))}-{max(map(len, demos))} steps")
-    models = data.make_models(cfg)
+    det = data.detector(cfg)
+    models = det.models
     t0 = time.perf_counter()
-    chains = data.segment(demos, models, cfg, torch.Generator().manual_seed(int(cfg.seed)))
+    row_chains, picked = data.segment(demos, det, cfg, torch.Generator().manual_seed(int(cfg.seed)))
+    chains = [data.expand(c, rows, len(td)) for c, td, (rows, _) in zip(row_chains, demos, picked)]
     q = cfg.quality
     quality = assess_chains(chains, z_threshold=float(q.z_threshold), min_scale=float(q.min_scale),
                             expected_segments=q.expected_segments, min_segment_length=q.min_segment_length)
@@ -112,7 +117,7 @@ def run(cfg: DictConfig, *, with_replay: bool = True, figures_out: bool = True, 
          f"{sum(f == bool(g) for f, g in zip(flagged, degraded))}/{len(demos)}; clean demos giving a-f: "
          f"{len(a_to_f)}/{len(clean)}")
 
-    tree, path, on_path = merge(chains, demos, keep, models, cfg)
+    tree, path, on_path = merge(row_chains, demos, picked, keep, models, cfg)
     chain_names = [tree.nodes[n].model_name for n in path]
     _log(verbose, f"[4/6] merged {len(keep)} kept chains into {len(tree)} nodes ({len(tree.roots)} roots); "
          f"{len(on_path)}/{len(keep)} share one chain {chain_names}")
@@ -124,7 +129,7 @@ def run(cfg: DictConfig, *, with_replay: bool = True, figures_out: bool = True, 
     if not with_replay:
         replay = {"error": "replay not run"}
     elif chain_names == list(SKILL_ABSTRACTIONS):
-        skills = [skill_data(tree, n, keep, demos, models) for n in path]
+        skills = [skill_data(tree, n, keep, demos, chains, models) for n in path]
         t0 = time.perf_counter()
         replay = replay_experiment(skills, cfg, list(cfg.replay.perturbation), progress=verbose)
         replay["extra_perturbations"] = [

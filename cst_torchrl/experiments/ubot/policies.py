@@ -11,6 +11,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from cst_torchrl.basis import Abstraction, Model
+from cst_torchrl.skills.chain import SkillChain
 from cst_torchrl.skills.policy import RegressedPolicy, fit_policy
 from cst_torchrl.skills.tree import SkillTree
 from cst_torchrl.experiments.ubot.data import idle_steps
@@ -46,14 +47,15 @@ class SkillData:
 
 
 def skill_data(tree: SkillTree, node_id: int, keep: list[int], demos: list[TensorDict],
-               models: list[Model]) -> SkillData:
-    """The rows of the segments assigned to ``node_id`` (``keep[k]``: demonstration of tree chain k)."""
+               chains: list[SkillChain], models: list[Model]) -> SkillData:
+    """The steps of the segments assigned to ``node_id`` (``keep[k]``: demonstration of tree chain
+    k; ``chains``: every demonstration's chain over all its steps)."""
     node = tree.nodes[node_id]
     ab = models[node.model].abstraction
     cols = list(MOTOR_ACTION_COLUMNS[ab.motor])
     obs, act, idle, who = [], [], [], []
     for k, j in sorted(node.members):
-        seg, td = tree.chains[k][j], demos[keep[k]]
+        seg, td = chains[keep[k]][j], demos[keep[k]]
         rows = slice(seg.start, seg.end + 1)
         obs.append(td["observation"][rows].double())
         act.append(td["action"][rows][:, cols].double())
