@@ -1,4 +1,5 @@
-"""The ``cst-torchrl`` command.
+"""The ``cst-torchrl`` command: ``segment``, ``train`` (CST from demonstrations on a configured env,
+:mod:`cst_torchrl.experiments.train`) and ``pinball`` (the paper's pipeline).
 
 ``cst-torchrl segment DATA --models MODELS [options]`` segments trajectories and writes their
 chains as JSON (and, with ``--plot``, a figure). ``DATA`` is
