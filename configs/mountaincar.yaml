@@ -19,7 +19,7 @@ segment:
   num_kept: 30
   max_particles: 50
   order: 1
-  merge_order: 5               # = the options' Fourier order (the least-squares init needs it)
+  merge_order: 9               # = the options' Fourier order (the least-squares init needs it)
   gamma: 1.0
   weight_var: 1.0e4
   u: 1000.0                    # a broad noise prior: two segments per demonstration
@@ -37,4 +37,8 @@ train:
       replay: 1000             # the demonstrated option chains, replayed to convergence
       initial_value: -200.0    # every return here is negative: untried choices start at a failed episode's
     options:
-      order: 5                 # energy pumping switches at velocity 0: order 3 imitated it in 25 of 30 starts, order 5 in 28
+      order: 9                 # energy pumping switches at velocity 0: a sharper imitation (benchmarks/RESULTS.md)
+      init:
+        - _target_: cst_torchrl.skills.option_init.LeastSquares
+        - _target_: cst_torchrl.skills.option_init.Imitation
+          ridge: 1.0e-6
