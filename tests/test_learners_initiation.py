@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from cst_torchrl.basis import Abstraction
-from cst_torchrl.learners import InitiationClassifier, logistic_loss_grad
+from cst_torchrl.learners import InitiationClassifier, logistic_grad
 
 
 def _disc_data(n, seed, centre=(0.5, 0.5), r2=0.1, margin=0.03):
@@ -43,20 +43,18 @@ def test_gradient_matches_finite_differences():
     feats = torch.randn(P, C, F, generator=g, dtype=torch.float64)
     y = torch.rand(P, C, generator=g) < 0.5
     valid = torch.rand(P, C, generator=g) < 0.8
-    loss, grad = logistic_loss_grad(w, feats, y, valid, l2=0.3)
+    def loss(w):  # the plain summed cross-entropy, with the ridge
+        p = torch.sigmoid(torch.einsum("pcf,pf->pc", feats, w))
+        return (-(y * p.log() + (~y) * (1 - p).log()) * valid).sum(-1) + 0.15 * (w * w).sum(-1)
+
+    grad = logistic_grad(w, feats, y, valid, l2=0.3)
     eps = 1e-6
     fd = torch.zeros_like(w)
     for j in range(F):
         e = torch.zeros_like(w)
         e[:, j] = eps
-        fd[:, j] = (logistic_loss_grad(w + e, feats, y, valid, 0.3)[0]
-                    - logistic_loss_grad(w - e, feats, y, valid, 0.3)[0]) / (2 * eps)
+        fd[:, j] = (loss(w + e) - loss(w - e)) / (2 * eps)
     torch.testing.assert_close(grad, fd, atol=1e-7, rtol=1e-6)
-    # the loss is the plain cross-entropy
-    z = torch.einsum("pcf,pf->pc", feats, w)
-    p = torch.sigmoid(z)
-    ce = -(y * p.log() + (~y) * (1 - p).log())
-    torch.testing.assert_close(loss, (ce * valid).sum(-1) + 0.15 * (w * w).sum(-1))
 
 
 def test_one_point_one_sweep_uses_the_paper_learning_rate():

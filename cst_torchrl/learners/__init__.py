@@ -3,7 +3,7 @@
 Imports only ``cst_torchrl.basis`` (and may import ``cst_torchrl.regression``).
 """
 
-from .initiation import InitiationClassifier, logistic_loss_grad
+from .initiation import InitiationClassifier, logistic_grad
 from .linear_q import LinearQ, discounted_sum, epsilon_greedy
 from .ridge import RidgeFit, default_lambdas, kfold_assignment, ridge, ridge_cv
 
@@ -12,7 +12,7 @@ __all__ = [
     "discounted_sum",
     "epsilon_greedy",
     "InitiationClassifier",
-    "logistic_loss_grad",
+    "logistic_grad",
     "RidgeFit",
     "default_lambdas",
     "kfold_assignment",

@@ -51,27 +51,20 @@ from torch import Tensor, nn
 
 from cst_torchrl.basis import Abstraction, PolynomialBasis
 
-__all__ = ["InitiationClassifier", "logistic_loss_grad"]
+__all__ = ["InitiationClassifier", "logistic_grad"]
 
 
-def logistic_loss_grad(w: Tensor, feats: Tensor, labels: Tensor, valid: Tensor, l2: float = 0.0):
-    """Summed cross-entropy of a batch of logistic models and its gradient.
+def logistic_grad(w: Tensor, feats: Tensor, labels: Tensor, valid: Tensor, l2: float = 0.0) -> Tensor:
+    """Gradient ``[P, F]`` of the summed cross-entropy of a batch of logistic models,
+    ``sum_c valid (softplus(z) - y z) + l2/2 ||w||^2`` with ``z = feats . w``.
 
     Args:
-        w: ``[P, F]`` weights; feats: ``[P, C, F]``; labels: ``[P, C]`` in ``{0, 1}``;
-        valid: ``[P, C]`` bool (which points count); l2: penalty ``l2/2 ||w||^2``.
-
-    Returns:
-        ``(loss [P], grad [P, F])``.
+        w: ``[P, F]`` weights; feats: ``[P, C, F]``; labels: ``[P, C]`` in ``{0, 1}`` (bool or
+        ``w``'s dtype); valid: ``[P, C]`` (which points count; bool or ``w``'s dtype); l2: the penalty.
     """
     z = torch.einsum("pcf,pf->pc", feats, w)
-    y = labels.to(z.dtype)
-    v = valid.to(z.dtype)
-    # -[y log s(z) + (1-y) log(1-s(z))] = softplus(z) - y z
-    loss = ((torch.nn.functional.softplus(z) - y * z) * v).sum(-1) + 0.5 * l2 * (w * w).sum(-1)
-    resid = (torch.sigmoid(z) - y) * v
-    grad = torch.einsum("pc,pcf->pf", resid, feats) + l2 * w
-    return loss, grad
+    resid = (torch.sigmoid(z) - labels.to(z.dtype)) * valid.to(z.dtype)
+    return torch.einsum("pc,pcf->pf", resid, feats) + l2 * w
 
 
 class InitiationClassifier(nn.Module):
@@ -221,8 +214,9 @@ class InitiationClassifier(nn.Module):
         L = torch.linalg.eigvalsh(gram.double())[..., -1].to(u.dtype) / 4.0 + self.l2
         step = torch.clamp(1.0 / L.clamp_min(1e-12), max=self.lr).unsqueeze(-1)  # [P, 1]
         w = self.weight[pairs].clone()
+        yf, vf = y.to(w.dtype), valid.to(w.dtype)
         for it in range(int(n_sw.max())):
-            _, g = logistic_loss_grad(w, feats, y, valid, self.l2)
+            g = logistic_grad(w, feats, yf, vf, self.l2)
             w = w - (step * (it < n_sw).unsqueeze(-1).to(step.dtype)) * g
         self.weight[pairs] = w
         self.fitted[pairs] = True
