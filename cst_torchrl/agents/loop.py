@@ -131,9 +131,14 @@ class Trainer:
                              + (" (or an unbatched env for one run of one env)" if self.B == 1 else ""))
         self.actions = discrete_actions(env.action_spec)
         self.max_episode_steps = int(max_episode_steps)
-        self.device = torch.device(device) if device is not None else env.device
-        self.generator = torch.Generator(device=self.device).manual_seed(self.seed)
-        self.manager: OptionManager = agent.build(self.R, self.actions, self.generator, self.E, device=self.device)
+        self.device = torch.device(device if device is not None else (env.device or "cpu"))
+        # the learners are built on the CPU (their first fits draw from a CPU generator), then moved;
+        # on another device the exploration draws come from a generator there, seeded alike
+        build_gen = torch.Generator().manual_seed(self.seed)
+        self.manager: OptionManager = agent.build(self.R, self.actions, build_gen, self.E, device=self.device)
+        if self.device.type != "cpu":
+            self.manager.generator = torch.Generator(device=self.device).manual_seed(self.seed)
+        self.generator = self.manager.generator
         self.run = self.manager.run_index(self.B, self.device)
         O = self.manager.num_options
         self.log = EpisodeLog(self.R, self.episodes, O, self.B, self.E)
@@ -162,7 +167,13 @@ class Trainer:
         inside = rows.inside
         if inside is not None:
             td.set(("cst", "inside_at_obs"), inside.reshape(*td.batch_size, -1))
-        man(td)
+        if self.device.type != "cpu" and td.device != self.device:  # learners on another device: act there
+            acted = man(td.to(self.device)).select("action", "cst").to(td.device)
+            for key in ("ended_at_obs", "success_at_obs", "inside_at_obs"):  # consumed by the manager
+                td.pop(("cst", key), None)
+            td.update(acted)
+        else:
+            man(td)
         decision = _flat(td, ("cst", "decision"), B).to(self.device)
         choice = _flat(td, ("cst", "choice"), B).to(self.device)
         option = _flat(td, ("cst", "option"), B).to(self.device)
@@ -302,7 +313,8 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
         log_path: a per-episode CSV (run, episode, return, steps, reached_goal), rewritten from
             the checkpoint on resume.
         observation_key: the observation's key.
-        device: of the learners (default: the env's).
+        device: of the learners (default: the env's; built on the CPU, then moved; not exercised on
+            a GPU in this project's tests).
     """
     tr = Trainer(agent, env, episodes, runs, seed, envs_per_run, max_episode_steps, observation_key, device)
     ckpt = Path(checkpoint_path) if checkpoint_path is not None else None
