@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cst_torchrl.changepoint import exact_map_segmentation  # noqa: E402
 from cst_torchrl.presets import load_preset  # noqa: E402
+from results import write_section  # noqa: E402
 
 SECTION = "## Exact MAP on demonstrations"
 
@@ -100,14 +101,7 @@ def main(argv=None) -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.no_write:
-        path = Path(__file__).with_name("RESULTS.md")
-        old = path.read_text()
-        start = old.find("\n" + SECTION + "\n")
-        if start >= 0:
-            nxt = old.find("\n## ", start + 1)
-            old = old[:start] + (old[nxt:] if nxt >= 0 else "\n")
-        path.write_text(old.rstrip("\n") + "\n\n" + text)
-
+        write_section(SECTION, text)
 
 if __name__ == "__main__":
     main()

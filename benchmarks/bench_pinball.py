@@ -28,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 from envs.pinball.kernel import DRAG, GOAL_REWARD, IMPULSES, KAPPA2, NONE_ACTION, SUBSTEPS, edge_table  # noqa: E402
 from envs.pinball.layout import load_layout  # noqa: E402
 from envs.pinball.reference import ScalarPinBall  # noqa: E402
+from results import write_section  # noqa: E402
 
 LAYOUT = "pinball_hard_multi"
 
@@ -331,17 +332,6 @@ def bench_demonstrator(seeds) -> tuple[float, list[int]]:
     return statistics.median(per_solution), lengths
 
 
-def _write_results(text: str) -> None:
-    """Replace this benchmark's own "## PinBall" section of RESULTS.md, or append it."""
-    path = Path(__file__).with_name("RESULTS.md")
-    old = path.read_text() if path.exists() else "# Benchmark results\n"
-    start = old.find("\n## PinBall\n")
-    if start >= 0:
-        nxt = old.find("\n## ", start + 1)
-        old = old[:start] + (old[nxt:] if nxt >= 0 else "\n")
-    path.write_text(old.rstrip("\n") + "\n\n" + text)
-
-
 def main(argv=None) -> None:
     import argparse
     import datetime
@@ -391,7 +381,7 @@ def main(argv=None) -> None:
     uname = subprocess.run(["uname", "-a"], capture_output=True, text=True).stdout.strip()
     print(text + f"\nuname -a: {uname}")
     if not args.no_write:
-        _write_results(text.replace("\n\n| B", f"\n\n`uname -a`: `{uname}`\n\n| B", 1))
+        write_section("## PinBall", text.replace("\n\n| B", f"\n\n`uname -a`: `{uname}`\n\n| B", 1))
 
 
 if __name__ == "__main__":

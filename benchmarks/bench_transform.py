@@ -31,6 +31,7 @@ from cst_torchrl.changepoint import ChangepointDetector  # noqa: E402
 from cst_torchrl.regression import EvidencePrior  # noqa: E402
 from cst_torchrl.transform import CSTTransform  # noqa: E402
 from envs.waypoints import WaypointsEnv, scripted_action  # noqa: E402
+from results import write_section  # noqa: E402
 
 SECTION = "## CSTTransform at scale"
 PRIORS = {"default": EvidencePrior(), "pinball": EvidencePrior(1e8, 100.0, 1.0)}
@@ -120,14 +121,7 @@ def main(argv=None) -> None:
         ax.legend()
     fig.tight_layout()
     fig.savefig(Path(__file__).with_name("transform_scale.png"), dpi=110)
-    path = Path(__file__).with_name("RESULTS.md")
-    old = path.read_text()
-    start = old.find("\n" + SECTION + "\n")
-    if start >= 0:
-        nxt = old.find("\n## ", start + 1)
-        old = old[:start] + (old[nxt:] if nxt >= 0 else "\n")
-    path.write_text(old.rstrip("\n") + "\n\n" + text)
-
+    write_section(SECTION, text)
 
 if __name__ == "__main__":
     main()

@@ -26,6 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 from cst_torchrl.cli import load_config
+from results import write_section
 from cst_torchrl.experiments.ubot import data, metrics, run
 from cst_torchrl.regression import EvidencePrior
 from cst_torchrl.skills.tree import SkillTree
@@ -119,17 +120,6 @@ def variant_table(variants: list[tuple[str, list[str], list[dict]]]) -> list[str
     return lines
 
 
-def write_results(text: str) -> None:
-    """Replace this benchmark's section of RESULTS.md, or append it."""
-    path = Path(__file__).with_name("RESULTS.md")
-    old = path.read_text() if path.exists() else "# Benchmark results\n"
-    start = old.find(f"\n{SECTION}")
-    if start >= 0:
-        nxt = old.find("\n## ", start + 1)
-        old = old[:start] + (old[nxt:] if nxt >= 0 else "\n")
-    path.write_text(old.rstrip("\n") + "\n\n" + text)
-
-
 def _seeds(spec: str) -> list[int]:
     lo, _, hi = spec.partition("-")
     return list(range(int(lo), int(hi or lo) + 1))
@@ -164,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.no_write:
-        write_results(text)
+        write_section(SECTION, text)
 
 
 if __name__ == "__main__":
