@@ -33,6 +33,8 @@ def test_cst_beats_flat_sarsa_on_mountain_car(tmp_path, capsys):
     ("env.id=NoSuchEnv-v0", "env NoSuchEnv-v0"),
     ("train.runs=abc", "could not be converted to Integer"),
     ("+train.cst.foo=1", "unknown key train.cst.foo"),
+    ("train.logger=foo", "Invalid value 'foo'"),
+    ("train.logger=wandb", "needs the wandb package"),
 ])
 def test_bad_train_settings_are_one_line_before_any_work(tmp_path, capsys, override, message):
     assert main(["train", "mountaincar", f"out={tmp_path / 'out'}", override]) == 2

@@ -10,13 +10,14 @@ typed objects (``OmegaConf.to_object``), the agents' settings as :class:`CSTConf
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 
 from cst_torchrl.agents.config import CSTConfig, FlatConfig
 
-__all__ = ["PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig", "TrainCommandConfig", "EnvConfig",
+__all__ = ["Logger", "PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig", "TrainCommandConfig", "EnvConfig",
            "DemoSourceConfig"]
 
 
@@ -48,16 +49,29 @@ class SegmentConfig:
     overlap: float = 0.05             # merge overlap test distance in the abstraction's [0, 1]^d
 
 
+class Logger(str, Enum):
+    """The TorchRL logger of the per-episode records (``torchrl.record.loggers.get_logger``; the
+    CSV files of each agent are written whatever this says)."""
+
+    csv = "csv"
+    tensorboard = "tensorboard"
+    wandb = "wandb"
+    mlflow = "mlflow"
+    none = "none"
+
+
 @dataclass
 class TrainConfig:
     """Learning: ``runs`` agents per method for ``episodes`` episodes each, capped at
-    ``max_actions`` actions; the CST agent's settings ``cst`` and the flat baseline's ``flat``."""
+    ``max_actions`` actions; the CST agent's settings ``cst`` and the flat baseline's ``flat``;
+    ``logger`` the TorchRL logger (under ``out/logs``)."""
 
     runs: int = 4
     episodes: int = 4
     max_actions: int = 10000
     flat_baseline: bool = True
     resume: bool = False
+    logger: Logger = Logger.csv
     cst: CSTConfig = field(default_factory=CSTConfig)
     flat: FlatConfig = field(default_factory=FlatConfig)
 

@@ -16,6 +16,7 @@ This module imports no domain: the env, the demonstrator and the preset are name
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import json
 import time
 from pathlib import Path
@@ -120,12 +121,31 @@ def make_env(cfg: TrainCommandConfig, runs: int):
     return env
 
 
+_LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def logger_kind(kind) -> str:
+    """``kind`` (a :class:`~cst_torchrl.experiments.config.Logger`) as TorchRL's name; a backend
+    whose package is missing is one clear error."""
+    kind = getattr(kind, "value", kind)
+    package = _LOGGER_PACKAGES.get(kind)
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise ValueError(f"train.logger={kind} needs the {package} package (pip install {package})")
+    return kind
+
+
+def make_logger(kind, log_dir: Path, name: str):
+    """The TorchRL logger ``kind`` writing under ``log_dir`` as experiment ``name`` (``None`` for ``none``)."""
+    from torchrl.record.loggers import get_logger
+
+    kind = logger_kind(kind)
+    return None if kind == "none" else get_logger(kind, logger_name=str(log_dir), experiment_name=name)
+
+
 def train_agent(cfg: TrainCommandConfig, name: str, out: str) -> dict:
     """Train the ``runs`` agents of kind ``name`` ("cst": on the tree saved in ``out``, or
     "flat"), save the trained agent (``<name>_agent.pt``) and return its record (one process)."""
     torch.set_num_threads(1)
-    from torchrl.record.loggers import CSVLogger
-
     from cst_torchrl.agents import CSTAgent, FlatAgent, save_agent, train
     from cst_torchrl.skills.tree import SkillTree
 
@@ -136,7 +156,7 @@ def train_agent(cfg: TrainCommandConfig, name: str, out: str) -> dict:
     t0 = time.perf_counter()
     res = train(agent, make_env(cfg, t.runs), t.episodes, t.runs, seed=cfg.seed, max_episode_steps=t.max_actions,
                 log_path=out / f"{name}.csv", checkpoint_path=out / f"{name}.ckpt", resume=t.resume,
-                logger=CSVLogger(exp_name=name, log_dir=str(out / "logs")), progress=True)
+                logger=make_logger(t.logger, out / "logs", name), progress=True)
     save_agent(out / f"{name}_agent.pt", agent, res.manager)
     log = res.log
     return {"returns": res.returns.tolist(), "steps": log.steps.tolist(), "reached": log.reached.tolist(),
@@ -188,6 +208,7 @@ def run(cfg: TrainCommandConfig) -> dict:
     from cst_torchrl.presets import load_preset
 
     load_preset(cfg.segment.preset)  # a malformed preset is refused before any work
+    logger_kind(cfg.train.logger)  # likewise a logger whose backend is not installed
     make_env(cfg, cfg.train.runs).close()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
