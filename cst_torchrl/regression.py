@@ -126,13 +126,18 @@ class SufficientStats:
 
     def log_evidence(self, prior: EvidencePrior) -> Tensor:
         """Eq. 3 by a Cholesky factorisation of ``P = A + I / s2`` (batched over leading dims)."""
+        return prior.log_evidence(*self.terms(prior), self.n, self.num_features)
+
+    def terms(self, prior: EvidencePrior) -> tuple[Tensor, Tensor]:
+        """``(log|P|, resid)`` with ``P = A + I / s2`` and ``resid = S - b^T P^-1 b``: what eq. 3
+        needs of the data. Two groups of features that are zero on each other's data (the
+        block-diagonal model of :meth:`block_diag`) have the sums of their groups' terms."""
         m = self.num_features
         eye = torch.eye(m, dtype=self.A.dtype, device=self.A.device)
         chol = torch.linalg.cholesky(self.A + eye / prior.weight_var)
         logdet = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
         sol = torch.cholesky_solve(self.b.unsqueeze(-1), chol).squeeze(-1)
-        resid = self.S - (self.b * sol).sum(-1)
-        return prior.log_evidence(logdet, resid, self.n, m)
+        return logdet, self.S - (self.b * sol).sum(-1)
 
     def weights(self, prior: EvidencePrior) -> Tensor:
         """Posterior mean weights ``P^{-1} b`` (a least-squares value fit of the segment), ``[..., m]``."""

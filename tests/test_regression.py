@@ -85,3 +85,16 @@ def test_discounted_returns_blocks_match_a_plain_loop():
 def test_prior_validation():
     with pytest.raises(ValueError):
         EvidencePrior(weight_var=0.0)
+
+
+def test_block_diagonal_terms_are_the_sums_of_the_groups_terms():
+    """What the merge test uses instead of factorising the 2m x 2m block model."""
+    g = torch.Generator().manual_seed(2)
+    p1, p2 = torch.rand(9, 4, generator=g), torch.rand(6, 4, generator=g)
+    s1 = SufficientStats.from_targets(p1, torch.randn(9, generator=g))
+    s2 = SufficientStats.from_targets(p2, torch.randn(6, generator=g))
+    prior = EvidencePrior(1e3, 0.3, 1.0)
+    (l1, r1), (l2, r2) = s1.terms(prior), s2.terms(prior)
+    block = s1.block_diag(s2)
+    torch.testing.assert_close(block.terms(prior), (l1 + l2, r1 + r2))
+    torch.testing.assert_close(prior.log_evidence(l1 + l2, r1 + r2, s1.n + s2.n, 8), block.log_evidence(prior))

@@ -42,6 +42,8 @@ class SkillNode:
     model_name: str
     stats: SufficientStats = field(repr=False)
     members: list[tuple[int, int]] = field(default_factory=list)
+    #: ``stats.terms(prior)`` under the tree's prior, kept from the last merge test (not saved)
+    terms: tuple[Tensor, Tensor] | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass
@@ -121,10 +123,10 @@ class SkillTree:
         parent, candidates = None, self.roots
         i = len(chain) - 1
         while i >= 0:  # from the final segment backwards, as long as segments merge
-            node = self._best_match(chain[i], stats[i], observation, candidates)
+            node, terms = self._best_match(chain[i], stats[i], observation, candidates)
             if node is None:
                 break
-            node.stats = node.stats + stats[i]
+            node.stats, node.terms = node.stats + stats[i], terms
             node.members.append((k, i))
             ids[i], parent = node.id, node.id
             candidates = self.children(node.id)
@@ -138,18 +140,28 @@ class SkillTree:
         return ids
 
     def _best_match(self, seg: Segment, stats: SufficientStats, obs: Tensor,
-                    candidates: list[SkillNode]) -> SkillNode | None:
-        """The candidate the segment merges with (overlap, then the largest evidence gain), if any."""
-        best, best_gain = None, 0.0
+                    candidates: list[SkillNode]) -> tuple[SkillNode | None, tuple[Tensor, Tensor] | None]:
+        """The candidate the segment merges with (overlap, then the largest evidence gain), if any,
+        and the terms of their merged statistics. The separate model's evidence comes from the two
+        sides' own terms (the block-diagonal model factorises), each factorised once."""
+        best, best_gain, best_terms, seg_terms = None, 0.0, None, None
+        m = stats.num_features
         for node in candidates:
             if node.model != seg.model or not self.overlaps(node, obs[seg.start : seg.end + 1], seg.model):
                 continue
-            merged = (node.stats + stats).log_evidence(self.prior)
-            separate = node.stats.block_diag(stats).log_evidence(self.prior)
+            if seg_terms is None:
+                seg_terms = stats.terms(self.prior)
+            if node.terms is None:
+                node.terms = node.stats.terms(self.prior)
+            merged_stats = node.stats + stats
+            merged_terms = merged_stats.terms(self.prior)
+            merged = self.prior.log_evidence(*merged_terms, merged_stats.n, m)
+            separate = self.prior.log_evidence(node.terms[0] + seg_terms[0], node.terms[1] + seg_terms[1],
+                                               merged_stats.n, 2 * m)
             gain = float(merged - separate)
             if gain > best_gain:
-                best, best_gain = node, gain
-        return best
+                best, best_gain, best_terms = node, gain, merged_terms
+        return best, best_terms
 
     def overlaps(self, node: SkillNode, states: Tensor, model: int) -> bool:
         """The fast test: is some state of ``states [n, D]`` within ``overlap`` of the node's states?"""
