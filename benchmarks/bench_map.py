@@ -103,5 +103,6 @@ def main(argv=None) -> None:
     if not args.no_write:
         write_section(SECTION, text)
 
+
 if __name__ == "__main__":
     main()

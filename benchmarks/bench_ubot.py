@@ -20,7 +20,6 @@ import datetime
 import os
 import platform
 import statistics
-from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm

@@ -4,9 +4,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from cst_torchrl.agents import (CSTAgent, CSTConfig, FlatAgent, FlatConfig, OptionConfig, evaluate, load_agent,
+from cst_torchrl.agents import (CSTAgent, FlatAgent, FlatConfig, evaluate, load_agent,
                                 save_agent, train)
-from cst_torchrl.basis import Abstraction, Model
+from cst_torchrl.basis import Model
 from cst_torchrl.changepoint import ChangepointDetector
 from cst_torchrl.regression import EvidencePrior
 from cst_torchrl.skills.option_init import Imitation, Replay

@@ -14,7 +14,7 @@ from cst_torchrl.presets import load_preset
 from cst_torchrl.regression import EvidencePrior
 from cst_torchrl.skills.tree import SkillTree
 from cst_torchrl.transform import CSTTransform
-from envs.pinball import PINBALL_ABSTRACTIONS, PinBallEnv, demonstrate
+from envs.pinball import PinBallEnv, demonstrate
 
 XY = Abstraction("xy", (0, 1), (0.0, 0.0), (1.0, 1.0))
 PRIOR = EvidencePrior(1e4, 1e-2, 1.0)

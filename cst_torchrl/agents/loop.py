@@ -104,7 +104,6 @@ def _reset_rows(env, td, done: Tensor):
     """Partial reset (``"_reset"``) of the env rows ``done [B]``. The env's reset zeroes the keys it
     does not own, so the manager's state is put back, with no option and no choice in the rows that
     start a new episode."""
-    B = done.shape[0]
     kept = td.get("cst").clone()
     td.set("_reset", done.reshape(*env.batch_size, 1).to(td.device))
     td = env.reset(td)

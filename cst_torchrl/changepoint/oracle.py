@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from cst_torchrl.basis import Model
-from cst_torchrl.regression import EvidencePrior, SufficientStats, discounted_returns
+from cst_torchrl.regression import EvidencePrior, discounted_returns
 
 __all__ = ["exact_map_segmentation", "map_path", "segment_log_evidence_table", "segment_terms"]
 
