@@ -22,7 +22,8 @@ segment:
                          #   segment.expected_length, num_kept, max_particles, gamma, weight_var, u, v to override
   merge_order: 3         # the learner's basis, used for merging
   alignment_variance: 0.25   # 0.5^2 isotropic Gaussians at the first demonstration's changepoints; 0: none
-  overlap: 0.05              # merge overlap test: closest states within this distance in [0,1]^4
+  overlap: 0.05              # merge overlap test: a share overlap_share of each segment's states within
+  overlap_share: 0.1         #   this distance (in [0,1]^4) of the other's; 0: any pair of states (touching)
 
 train:                # the default is a short run (minutes); the paper's experiment:
   runs: 4             #   train.runs=10 train.episodes=20

@@ -25,7 +25,8 @@ quality:           # cst_torchrl.skills.quality.assess_chains
 
 merge:             # cst_torchrl.skills.tree.SkillTree.from_chains
   order: 5         # the uBot's learner basis (appendix B: order-5 Fourier for the policies)
-  overlap: 0.05
+  overlap: 0.05         # the overlap test: a share overlap_share of each segment's states within
+  overlap_share: 0.1    # overlap (in the abstraction's [0, 1]^d) of the other's
   # Noise floor of the merge test (docs/deviations.md, item 3). Two demonstrations' returns over
   # the same states differ by about 1.2 steps rms, which the segmentation's prior (u = 100) does
   # not accept as one skill. Seeds 0-29 (benchmarks/bench_ubot.py), chains merged of 9, min /

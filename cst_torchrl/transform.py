@@ -94,7 +94,8 @@ class CSTTransform(Transform):
         skill_key, model_key, changepoint_key: the out keys.
         tree: a :class:`SkillTree` to extend; by default one is built from the first write.
         merge_order: the learner's basis order the tree merges with (needed without ``tree``).
-        overlap: the tree's overlap distance (ignored when ``tree`` is given).
+        overlap, overlap_share: the tree's overlap test (:class:`SkillTree`; ignored when ``tree``
+            is given).
         generator: the source of the detector's resampling draws.
         alignment_variance: if set, bias segmentation toward earlier changepoints (module docstring).
         alignment_abstraction: the space of that bias (default: the first model's abstraction).
@@ -118,6 +119,7 @@ class CSTTransform(Transform):
         tree: SkillTree | None = None,
         merge_order: int | None = None,
         overlap: float = 0.05,
+        overlap_share: float = 0.1,
         generator: torch.Generator | None = None,
         alignment_variance: float | None = None,
         alignment_abstraction: Abstraction | None = None,
@@ -148,7 +150,7 @@ class CSTTransform(Transform):
         self.skill_key, self.model_key, self.changepoint_key = skill_key, model_key, changepoint_key
         self.tree = tree
         self.merge_order = merge_order
-        self.overlap = overlap
+        self.overlap, self.overlap_share = overlap, overlap_share
         self.generator = generator
         self.alignment_variance = alignment_variance
         self.alignment_abstraction = alignment_abstraction or detector.models[0].abstraction
@@ -310,7 +312,7 @@ class CSTTransform(Transform):
                actions: Sequence[Tensor] | None) -> list[list[int]]:
         if self.tree is None:
             d = self.detector
-            self.tree = SkillTree(list(d.models), self.merge_order, d.prior, self.overlap, d.gamma)
+            self.tree = SkillTree(list(d.models), self.merge_order, d.prior, self.overlap, d.gamma, self.overlap_share)
         ids = []
         for k, (chain, obs) in enumerate(zip(chains, observations)):
             self.tree_indices.append(len(self.tree.chains))

@@ -1,5 +1,7 @@
 """Merging chains into a skill tree, and its file format."""
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 
@@ -72,6 +74,52 @@ def test_non_overlapping_segments_never_merge():
     far = trajectory(1, offset=0.5)  # the same functions, in another part of the space
     tree = build([trajectory(0), far])
     assert len(tree.roots) == 2 and len(tree) == 6
+
+
+def one_piece(seed, lo, hi, n=60):
+    """One segment along the diagonal from ``lo`` to ``hi``, value ``2 cos(pi x) - cos(pi y)``: a
+    function of the merge basis, so one model fits any part of the diagonal."""
+    g = torch.Generator().manual_seed(seed)
+    s = torch.linspace(lo, hi, n, dtype=torch.float64)
+    obs = torch.stack([s, s], -1) + 0.005 * torch.randn(n, 2, generator=g, dtype=torch.float64)
+    y = 2 * torch.cos(torch.pi * obs[:, 0]) - torch.cos(torch.pi * obs[:, 1])
+    y = y + 0.01 * torch.randn(n, generator=g, dtype=torch.float64)
+    return obs, y
+
+
+def test_segments_that_only_touch_do_not_merge_but_overlapping_ones_do():
+    first, touching, overlapping = one_piece(0, 0.02, 0.5), one_piece(1, 0.5, 0.98), one_piece(2, 0.1, 0.6)
+
+    def tree(trajs, share):
+        return SkillTree.from_chains([chain_of(o, y, n=60) for o, y in trajs], [o for o, _ in trajs], MODELS,
+                                     rewards=[y for _, y in trajs], merge_order=ORDER, prior=PRIOR, gamma=0.0,
+                                     overlap_share=share)
+
+    assert len(tree([first, touching], 0.0)) == 1       # the touching test merges them: one model fits both
+    assert len(tree([first, touching], 0.1)) == 2       # the default refuses: the regions only meet at a point
+    assert len(tree([first, overlapping], 0.1)) == 1
+
+
+def test_overlap_test_equals_a_direct_count_over_member_segments():
+    g = torch.Generator().manual_seed(0)
+    for trial in range(30):
+        members = [torch.rand(int(torch.randint(5, 30, (1,), generator=g)), 2, generator=g, dtype=torch.float64) * 0.3
+                   + torch.rand(2, generator=g, dtype=torch.float64) * 0.5 for _ in range(3)]
+        seg = torch.rand(20, 2, generator=g, dtype=torch.float64) * 0.3 + torch.rand(2, generator=g, dtype=torch.float64) * 0.5
+        share = [0.0, 0.1, 0.3][trial % 3]
+        tree = SkillTree(MODELS, ORDER, PRIOR, overlap=0.05, gamma=0.0, overlap_share=share)
+        for k, o in enumerate(members):
+            tree.chains.append(SkillChain([Segment(0, len(o) - 1, 0, "xy", 0.0)], len(o), 0.0))
+            tree.observations.append(o)
+        node = SimpleNamespace(id=0, model=0, members=[(k, 0) for k in range(3)], region=None)
+        tree.nodes.append(node)
+        expect = False
+        for o in members:  # brute force: each pair of states by its own distance
+            near = [[float(((a - b) ** 2).sum()) ** 0.5 <= 0.05 for b in o] for a in seg]
+            seg_share = sum(any(r) for r in near) / len(seg)
+            mem_share = sum(any(near[i][j] for i in range(len(seg))) for j in range(len(o))) / len(o)
+            expect |= (seg_share >= share and mem_share >= share) if share > 0 else any(map(any, near))
+        assert tree.overlaps(node, seg, 0) == expect
 
 
 def test_save_load_round_trips_exactly(tmp_path):

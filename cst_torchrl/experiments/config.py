@@ -47,6 +47,7 @@ class SegmentConfig:
     merge_order: int = 3                     # the learner's basis, used for merging
     alignment_variance: float = 0.25  # isotropic Gaussians at the first demonstration's changepoints; 0: none
     overlap: float = 0.05             # merge overlap test distance in the abstraction's [0, 1]^d
+    overlap_share: float = 0.1        # ... and the share of each segment's states that must lie that close
 
 
 class Logger(str, Enum):

@@ -82,7 +82,8 @@ def build_tree(s, trajectories: list[dict], seed: int):
     else:
         chains = [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)]
     return SkillTree.from_chains(chains, obs, det.models, rewards=rew, actions=[t["action"] for t in trajectories],
-                                 merge_order=s.merge_order, prior=det.prior, overlap=s.overlap, gamma=det.gamma)
+                                 merge_order=s.merge_order, prior=det.prior, overlap=s.overlap, overlap_share=s.overlap_share,
+                                 gamma=det.gamma)
 
 
 def make_env(cfg: TrainCommandConfig, runs: int):

@@ -6,6 +6,11 @@ pair: the fast overlap test in state space, then the evidence test with the lear
 one model over the summed statistics against the block-diagonal model of two separate skills. The
 first failure ends the merge; the rest of the chain branches off. Chains whose final segments do
 not merge become further roots: the tree is a forest under the goal.
+
+The overlap test asks that the state regions overlap, not merely touch: a share ``overlap_share``
+of the segment's states lies within ``overlap`` of one of the node's segments, and as large a share
+of that segment's states within ``overlap`` of the new one (docs/deviations.md, "overlap test"). Each node keeps the bounding box of its states in its
+abstraction, so a segment is compared state by state only with the nodes whose padded boxes it meets.
 """
 
 from __future__ import annotations
@@ -44,6 +49,8 @@ class SkillNode:
     members: list[tuple[int, int]] = field(default_factory=list)
     #: ``stats.terms(prior)`` under the tree's prior, kept from the last merge test (not saved)
     terms: tuple[Tensor, Tensor] | None = field(default=None, repr=False, compare=False)
+    #: :meth:`SkillTree.region`: the members' states in the abstraction, their box, their member (not saved)
+    region: tuple[Tensor, Tensor, Tensor] | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass
@@ -54,8 +61,11 @@ class SkillTree:
         models: the segmentation models (their abstractions are the skills' abstractions).
         merge_order: order of the learner's Fourier basis used for the evidence test.
         prior: evidence prior of the merge test.
-        overlap: two segments overlap when some pair of their states is within this distance
+        overlap: a state is inside a region when some state of the region is within this distance
             (Euclidean, in the abstraction's ``[0, 1]^d`` coordinates).
+        overlap_share: a segment and a node overlap when, for one of the node's segments, at least
+            this share of each one's states lies within ``overlap`` of the other's (0: some pair of
+            states within ``overlap``, a test that segments which merely touch pass).
         gamma: discount of the merge statistics' return target (the segmentation's; 0: the
             rewards are the regression targets themselves).
 
@@ -69,6 +79,7 @@ class SkillTree:
     prior: EvidencePrior = EvidencePrior()
     overlap: float = 0.05
     gamma: float = 1.0
+    overlap_share: float = 0.1
     nodes: list[SkillNode] = field(default_factory=list)
     chains: list[SkillChain] = field(default_factory=list)
     observations: list[Tensor] = field(default_factory=list, repr=False)
@@ -80,7 +91,7 @@ class SkillTree:
     @classmethod
     def from_chains(cls, chains: Sequence[SkillChain], observations: Sequence[Tensor], models: Sequence[Model],
                     *, rewards: Sequence[Tensor], merge_order: int, prior: EvidencePrior = EvidencePrior(),
-                    overlap: float = 0.05, gamma: float = 1.0,
+                    overlap: float = 0.05, gamma: float = 1.0, overlap_share: float = 0.1,
                     actions: Sequence[Tensor] | None = None) -> "SkillTree":
         """Merge ``chains`` of ``observations [T_k, D]`` with their ``rewards [T_k]`` (and the
         demonstrations' ``actions [T_k]``, if given)."""
@@ -88,7 +99,7 @@ class SkillTree:
         if any(x is not None and len(x) != n for x in (observations, actions, rewards)):
             raise ValueError(f"{n} chains, {len(observations)} observation tensors, {len(rewards)} rewards"
                              + ("" if actions is None else f", {len(actions)} actions"))
-        tree = cls(list(models), merge_order, prior, overlap, gamma)
+        tree = cls(list(models), merge_order, prior, overlap, gamma, overlap_share)
         for k, (chain, obs) in enumerate(zip(chains, observations)):
             tree.add_chain(chain, obs, rewards=rewards[k], actions=None if actions is None else actions[k])
         return tree
@@ -128,6 +139,7 @@ class SkillTree:
                 break
             node.stats, node.terms = node.stats + stats[i], terms
             node.members.append((k, i))
+            node.region = None
             ids[i], parent = node.id, node.id
             candidates = self.children(node.id)
             i -= 1
@@ -164,11 +176,36 @@ class SkillTree:
         return best, best_terms
 
     def overlaps(self, node: SkillNode, states: Tensor, model: int) -> bool:
-        """The fast test: is some state of ``states [n, D]`` within ``overlap`` of the node's states?"""
-        ab = self.models[model].abstraction
-        a = ab(states.double())
-        b = ab(self.member_states(node.id).double())
-        return bool(torch.cdist(a, b).min() <= self.overlap)
+        """The fast test: do ``states [n, D]`` (a segment, in model ``model``'s abstraction) and one
+        of the node's segments overlap? Each of the two must have a share ``overlap_share`` of its
+        states within ``overlap`` of the other's states; a node whose box lies further than
+        ``overlap`` from the segment's fails at once."""
+        a = self.models[model].abstraction(states.double())
+        b, box, member = self.region(node)
+        r = self.overlap
+        if ((a.amin(0) > box[1] + r) | (a.amax(0) < box[0] - r)).any():
+            return False
+        close = torch.cdist(a, b) <= r  # [n, n_node]
+        if self.overlap_share <= 0:
+            return bool(close.any())
+        k = len(node.members)
+        ends = torch.cumsum(torch.bincount(member, minlength=k), 0)  # members are contiguous runs of columns
+        count = torch.cat([close.new_zeros(len(a), 1, dtype=torch.long), close.long().cumsum(1)], 1)
+        near = (count[:, ends] - count[:, ends - torch.bincount(member, minlength=k)]) > 0  # [n, k]
+        share_seg = near.double().mean(0)                           # [k] the segment's share near member j
+        share_member = (torch.zeros(k, dtype=torch.float64).index_add_(0, member, close.any(0).double())
+                        / torch.bincount(member, minlength=k))      # [k] member j's share near the segment
+        return bool(((share_seg >= self.overlap_share) & (share_member >= self.overlap_share)).any())
+
+    def region(self, node: SkillNode) -> tuple[Tensor, Tensor, Tensor]:
+        """The node's states in its abstraction's coordinates ``[n, d]``, their box ``[2, d]``
+        (low, high) and the member each belongs to ``[n]`` (long), kept until the members change."""
+        if node.region is None:
+            x = self.models[node.model].abstraction(self.member_states(node.id).double())
+            lengths = torch.tensor([self.chains[k][j].length for k, j in node.members])
+            member = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
+            node.region = (x, torch.stack([x.amin(0), x.amax(0)]), member)
+        return node.region
 
     # ------------------------------------------------------------------ reading
     @property
@@ -226,6 +263,7 @@ class SkillTree:
             "merge_order": self.merge_order,
             "prior": [self.prior.weight_var, self.prior.u, self.prior.v],
             "overlap": self.overlap,
+            "overlap_share": self.overlap_share,
             "gamma": self.gamma,
             "nodes": [{"id": n.id, "parent": n.parent, "model": n.model, "model_name": n.model_name,
                        "members": n.members} for n in self.nodes],
@@ -243,7 +281,9 @@ class SkillTree:
     @classmethod
     def from_payload(cls, meta: dict, t: dict[str, Tensor]) -> "SkillTree":
         models = [_model_from_spec(s) for s in meta["models"]]
-        tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"], meta["gamma"])
+        # a version-2 file without "overlap_share" was merged by the touching test (share 0)
+        tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"], meta["gamma"],
+                   meta.get("overlap_share", 0.0))
         for n in meta["nodes"]:
             stats = SufficientStats(*(t[f"node{n['id']}.{k}"] for k in ("A", "b", "S", "n")))
             tree.nodes.append(SkillNode(n["id"], n["parent"], n["model"], n["model_name"], stats,

@@ -40,7 +40,8 @@ def merge(row_chains, demos, picked, keep: list[int], models, cfg: DictConfig) -
     m = cfg.merge
     tree = SkillTree.from_chains([row_chains[i] for i in keep], [demos[i]["observation"][picked[i][0]].double() for i in keep],
                                  models, rewards=[picked[i][1] for i in keep], merge_order=int(m.order),
-                                 prior=data.prior(m.prior), overlap=float(m.overlap))
+                                 prior=data.prior(m.prior), overlap=float(m.overlap),
+                                 overlap_share=float(m.overlap_share))
     path, _ = Counter(tuple(a) for a in tree.assignment).most_common(1)[0]
     return tree, list(path), [keep[k] for k, a in enumerate(tree.assignment) if tuple(a) == path]
 
