@@ -2,7 +2,8 @@
 
 A replay buffer with ``CSTTransform`` (``merge_order=3``) receives writes of 20 complete episodes
 each from a TorchRL ``Collector`` (``trajs_per_batch=20``) on the multi-phase ``WaypointsEnv``
-(visit A, then B, then the goal; the scripted demonstrator with 10% random actions). Per write:
+(visit A, then B, then the goal; the scripted demonstrator with 10% random actions), segmented with
+one order-1 model per distance-to-target abstraction (``envs.waypoints.ABSTRACTIONS``). Per write:
 steps, seconds, steps/s, skills in the tree, and the share of episodes whose changepoints fall
 within 5 steps of the true phase switches (both switches found, no other changepoint).
 
@@ -30,11 +31,12 @@ from cst_torchrl.basis import Abstraction, Model  # noqa: E402
 from cst_torchrl.changepoint import ChangepointDetector  # noqa: E402
 from cst_torchrl.regression import EvidencePrior  # noqa: E402
 from cst_torchrl.transform import CSTTransform  # noqa: E402
-from envs.waypoints import WaypointsEnv, scripted_action  # noqa: E402
+from envs.waypoints import ABSTRACTIONS, WaypointsEnv, scripted_action  # noqa: E402
 from results import write_section  # noqa: E402
 
 SECTION = "## CSTTransform at scale"
-PRIORS = {"default": EvidencePrior(), "pinball": EvidencePrior(1e8, 100.0, 1.0)}
+# the library's default; PinBall's preset; the noise floor that finds Waypoints' switches (u = 100, as uBot's)
+PRIORS = {"default": EvidencePrior(), "pinball": EvidencePrior(1e8, 100.0, 1.0), "waypoints": EvidencePrior(1e4, 100.0, 1.0)}
 
 
 class Demonstrator:
@@ -67,14 +69,16 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--writes", type=int, default=10)
     ap.add_argument("--episodes", type=int, default=20, help="episodes per write")
-    ap.add_argument("--prior", choices=sorted(PRIORS), default="default")
+    ap.add_argument("--prior", default="default", help=f"{sorted(PRIORS)} or WEIGHT_VAR,U,V")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.prior not in PRIORS:
+        PRIORS[args.prior] = EvidencePrior(*map(float, args.prior.split(",")))
     env = WaypointsEnv(batch_size=(args.episodes,), seed=args.seed)
-    model = Model.fourier(Abstraction("state", (0, 1, 2, 3, 4), (0, 0, -1, -1, 0), (1, 1, 1, 1, 1)), 1)
-    detector = ChangepointDetector([model], expected_length=50, prior=PRIORS[args.prior])
+    models = [Model.fourier(Abstraction.from_dict(a), 1) for a in ABSTRACTIONS]
+    detector = ChangepointDetector(models, expected_length=50, prior=PRIORS[args.prior])
     transform = CSTTransform(detector, merge_order=3, generator=torch.Generator().manual_seed(args.seed), done_key=("next", "done"))
     rb = ReplayBuffer(storage=LazyTensorStorage(1_000_000), transform=transform)
     collector = Collector(env, Demonstrator(env, 0.1, args.seed), frames_per_batch=args.episodes * env.max_steps,
@@ -97,8 +101,9 @@ def main(argv=None) -> None:
     lines = [SECTION, "",
              f"`OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_transform.py --writes {args.writes} --prior {args.prior}`, "
              f"{datetime.date.today().isoformat()}; `{u.system} {u.release} {u.machine}`, nproc {os.cpu_count()}, torch "
-             f"{torch.__version__}. WaypointsEnv (5-D observations, three phases), {args.episodes} scripted episodes "
-             f"(10% random actions) a write; order-1 Fourier segmentation (k = 50), order-3 merging (1,024 features); "
+             f"{torch.__version__}. WaypointsEnv (5-D observations: position and distances to the three targets), {args.episodes} scripted episodes "
+             f"(10% random actions) a write; three abstractions (the distance to each target), order-1 Fourier "
+             f"segmentation (k = 50), order-3 merging (4 features); "
              f"prior {PRIORS[args.prior]}.", "",
              "| write | steps | seconds | steps/s | skills in the tree | episodes with the true switches (+-5 steps) |",
              "|---:|---:|---:|---:|---:|---:|",

@@ -7,10 +7,16 @@ goal. ``scripted_action`` demonstrates it (greedy moves toward the current targe
 with probability ``eps``): about 155 steps an episode with the defaults, phases switching near
 steps 52 and 104, so a segmenter should find three skills.
 
-Keys (shapes for ``batch_size = bs``): ``"observation"`` ``(*bs, 5)`` = ``(x, y, dx, dy, phase / 2)``
-(``dx, dy`` the last move in units of ``step``); ``"phase"`` ``(*bs,)`` int64 (0, 1, 2: the
-ground truth of the skill being done); ``"action"`` ``(*bs,)``; ``("next", "reward")`` ``(*bs, 1)``;
-``"done"``, ``"terminated"``, ``"truncated"`` (``max_steps``) ``(*bs, 1)``.
+The observation is the position and the distance to each target, ``(x, y, d_a, d_b, d_goal)``
+(distances over ``sqrt 2``, in ``[0, 1]``); the phase is not observed. :data:`ABSTRACTIONS` are the
+three distances: the return of each phase is (nearly) linear in the distance to its target and in
+no other distance over the whole phase, so each phase is one skill with its own abstraction, as the
+uBot's skills are.
+
+Keys (shapes for ``batch_size = bs``): ``"observation"`` ``(*bs, 5)``; ``"phase"`` ``(*bs,)`` int64
+(0, 1, 2: the ground truth of the skill being done); ``"position"`` ``(*bs, 2)``; ``"action"``
+``(*bs,)``; ``("next", "reward")`` ``(*bs, 1)``; ``"done"``, ``"terminated"``, ``"truncated"``
+(``max_steps``) ``(*bs, 1)``.
 """
 
 from __future__ import annotations
@@ -20,7 +26,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["WaypointsEnv", "scripted_action"]
+__all__ = ["WaypointsEnv", "scripted_action", "ABSTRACTIONS"]
+
+#: The distance to each target (observation columns 2, 3, 4), one abstraction per phase, as plain
+#: data (``cst_torchrl.basis.Abstraction.from_dict`` reads each).
+ABSTRACTIONS = tuple({"name": f"to-{name}", "columns": [col], "low": [-1.0], "high": [1.0], "motor": None}
+                     for col, name in ((2, "a"), (3, "b"), (4, "goal")))
 
 #: Move of actions 0..3 in units of ``step``.
 MOVES = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
@@ -52,8 +63,7 @@ class WaypointsEnv(EnvBase):
         self._generator.seed() if seed is None else self._generator.manual_seed(seed)
         bs = self.batch_size
         self.observation_spec = Composite(
-            observation=Bounded(torch.tensor([0, 0, -1, -1, 0.0]).expand(*bs, 5), torch.ones(*bs, 5),
-                                shape=(*bs, 5), dtype=dtype),
+            observation=Bounded(0.0, 1.0, shape=(*bs, 5), dtype=dtype),
             phase=Bounded(0, 2, shape=bs, dtype=torch.int64),
             position=Unbounded((*bs, 2), dtype=torch.float64),
             step_count=Unbounded((*bs, 1), dtype=torch.int64),
@@ -71,8 +81,9 @@ class WaypointsEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._generator.seed() if seed is None else self._generator.manual_seed(seed)
 
-    def _observe(self, pos, move, phase, count, terminated, truncated) -> TensorDict:
-        obs = torch.cat([pos, move, (phase / 2.0).unsqueeze(-1).to(pos.dtype)], -1).to(self.dtype)
+    def _observe(self, pos, phase, count, terminated, truncated) -> TensorDict:
+        distance = (self.targets - pos.unsqueeze(-2)).norm(dim=-1) / 2**0.5
+        obs = torch.cat([pos, distance], -1).to(self.dtype)
         return TensorDict(observation=obs, phase=phase, position=pos, step_count=count, terminated=terminated,
                           truncated=truncated, done=terminated | truncated, batch_size=self.batch_size,
                           device=self.device)
@@ -82,20 +93,19 @@ class WaypointsEnv(EnvBase):
         jitter = (torch.rand(*bs, 2, generator=self._generator, dtype=torch.float64) * 2 - 1) * self.start_jitter
         pos = self.start + jitter.to(self.device)
         zeros = torch.zeros(*bs, 1, dtype=torch.bool, device=self.device)
-        return self._observe(pos, torch.zeros_like(pos), torch.zeros(bs, dtype=torch.int64, device=self.device),
+        return self._observe(pos, torch.zeros(bs, dtype=torch.int64, device=self.device),
                              torch.zeros(*bs, 1, dtype=torch.int64, device=self.device), zeros, zeros.clone())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         action, phase = tensordict.get("action").long(), tensordict.get("phase")
-        move = self.moves[action]
-        pos = (tensordict.get("position") + self.step_size * move).clamp(0.0, 1.0)
+        pos = (tensordict.get("position") + self.step_size * self.moves[action]).clamp(0.0, 1.0)
         reached = (pos - self.targets[phase]).norm(dim=-1) < self.radius
         terminated = (reached & (phase == 2)).unsqueeze(-1)
         phase = torch.where(reached & (phase < 2), phase + 1, phase)
         count = tensordict.get("step_count") + 1
         truncated = ~terminated & (count >= self.max_steps)
         reward = torch.where(terminated, self.goal_reward, -1.0).to(self.dtype)
-        return self._observe(pos, move, phase, count, terminated, truncated).set("reward", reward)
+        return self._observe(pos, phase, count, terminated, truncated).set("reward", reward)
 
 
 def scripted_action(tensordict: TensorDictBase, env: WaypointsEnv, eps: float = 0.1,

@@ -29,4 +29,8 @@ def test_moves_clip_to_the_unit_square_and_reward_minus_one():
     env = WaypointsEnv(start=(0.99, 0.5), start_jitter=0.0)
     td = env.step(env.reset().set("action", torch.tensor(0)))
     assert td["next", "position"][0] == 1.0 and td["next", "reward"].item() == -1
-    assert td["next", "observation"][2:].tolist() == [1.0, 0.0, 0.0]
+    obs = td["next", "observation"]
+    assert obs[:2].tolist() == [1.0, 0.5]
+    # the distances to A (0.15, 0.85), B (0.85, 0.85) and the goal (0.85, 0.15), over sqrt 2
+    expect = torch.tensor([[0.85, 0.35], [0.15, 0.35], [0.15, 0.35]]).norm(dim=-1) / 2**0.5
+    assert torch.allclose(obs[2:], expect.to(obs.dtype), atol=1e-6)
