@@ -27,12 +27,9 @@ merge:             # cst_torchrl.skills.tree.SkillTree.from_chains
   order: 5         # the uBot's learner basis (appendix B: order-5 Fourier for the policies)
   overlap: 0.05         # the overlap test: a share overlap_share of each segment's states within
   overlap_share: 0.1    # overlap (in the abstraction's [0, 1]^d) of the other's
-  # Noise floor of the merge test (docs/deviations.md, item 3). Two demonstrations' returns over
-  # the same states differ by about 1.2 steps rms, which the segmentation's prior (u = 100) does
-  # not accept as one skill. Seeds 0-29 (benchmarks/bench_ubot.py), chains merged of 9, min /
-  # median: u = 100: 1 / 1; 1e3: 2 / 2; 1e4: 4 / 6; 1e5: 8 / 9. At 1e5 the evidence test also
-  # merges skills a and e: the overlap test, abstraction matching and the successor rule decide.
-  prior: {weight_var: 10000.0, u: 100000.0, v: 1.0}
+  # The segmentation's prior: the merge test's first-difference statistics (docs/deviations.md,
+  # "merge test in first differences") merge the same skill at it (benchmarks/bench_ubot.py).
+  prior: {weight_var: 10000.0, u: 100.0, v: 1.0}
 
 policy:            # appendix B: ridge over an order-5 Fourier basis, lambda by 10-fold CV
   order: 5

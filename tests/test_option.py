@@ -103,7 +103,7 @@ def test_least_squares_init_sets_every_action_to_the_value_fit():
     w = stats.weights(EvidencePrior(1e4, 1.0, 1.0))
     opts = OptionSet(2, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3)
     LeastSquares().apply(opts, demos(obs, merge_order=3, prior=EvidencePrior(1e4, 1.0, 1.0),
-                                     nodes=[SimpleNamespace(id=0, stats=stats)]))
+                                     nodes=[SimpleNamespace(id=0)], value_stats=lambda node: stats))
     q = opts.q_values(obs, torch.ones(19, dtype=torch.long), torch.zeros(19, dtype=torch.long)).double()
     v = basis(X(obs)) @ w
     assert torch.allclose(q, v.unsqueeze(-1).expand(-1, 3), atol=1e-2 * float(v.abs().max()))

@@ -171,24 +171,56 @@ def test_a_flipped_byte_or_a_truncated_file_is_refused(tmp_path):
         SkillTree.load(tmp_path / "short.pt")
 
 
-def test_the_tree_computes_each_nodes_merge_statistics_from_the_trajectory():
-    # brute force: the learner's order-2 Fourier features of every member state, and the
-    # discounted return to the end of the state's own segment, summed in a Python loop
+def test_the_tree_computes_each_nodes_merge_and_value_statistics_from_the_trajectory():
+    # brute force: the learner's order-2 Fourier features of every member state; the merge test's
+    # rows phi(s_t) - gamma phi(s_t+1) (zero past the segment's end) with target r_t, and the value
+    # fit's rows phi(s_t) with the discounted return to the end of the state's own segment
     trajs = [trajectory(0), trajectory(1)]
     rewards = [torch.randn(120, generator=torch.Generator().manual_seed(k), dtype=torch.float64) for k in range(2)]
     chains = [chain_of(o, y) for o, y in trajs]
     gamma = 0.9
     tree = SkillTree.from_chains(chains, [o for o, _ in trajs], MODELS, rewards=rewards, merge_order=ORDER,
-                                 prior=PRIOR, overlap=0.05, gamma=gamma)
+                                 prior=PRIOR, overlap=0.05, gamma=gamma, overlap_share=0.0)
     hi = FourierBasis(2, ORDER)
     for node in tree.nodes:
-        A, b, S, n = torch.zeros(9, 9, dtype=torch.float64), torch.zeros(9, dtype=torch.float64), 0.0, 0
+        merge = [torch.zeros(9, 9, dtype=torch.float64), torch.zeros(9, dtype=torch.float64), 0.0, 0]
+        value = [torch.zeros(9, 9, dtype=torch.float64), torch.zeros(9, dtype=torch.float64), 0.0, 0]
         for k, j in node.members:
             seg = tree.chains[k][j]
             for t in range(seg.start, seg.end + 1):
-                G = sum(gamma ** (u - t) * float(rewards[k][u]) for u in range(t, seg.end + 1))
                 phi = hi(XY(trajs[k][0][t:t + 1]))[0]
-                A, b, S, n = A + torch.outer(phi, phi), b + phi * G, S + G * G, n + 1
-        torch.testing.assert_close(node.stats.A, A)
-        torch.testing.assert_close(node.stats.b, b)
-        assert node.stats.S.item() == pytest.approx(S) and int(node.stats.n) == n
+                nxt = hi(XY(trajs[k][0][t + 1:t + 2]))[0] if t < seg.end else torch.zeros(9, dtype=torch.float64)
+                for acc, x, y in ((merge, phi - gamma * nxt, float(rewards[k][t])),
+                                  (value, phi, sum(gamma ** (u - t) * float(rewards[k][u]) for u in range(t, seg.end + 1)))):
+                    acc[0], acc[1], acc[2], acc[3] = acc[0] + torch.outer(x, x), acc[1] + x * y, acc[2] + y * y, acc[3] + 1
+        for stats, (A, b, S, n) in ((node.stats, merge), (tree.value_stats(node.id), value)):
+            torch.testing.assert_close(stats.A, A)
+            torch.testing.assert_close(stats.b, b)
+            assert stats.S.item() == pytest.approx(S) and int(stats.n) == n
+
+
+def walk(seed, start=0.2, goal=0.8):
+    """A 1-D walk from ``start`` to ``goal``: 0.01 a step toward it, a step back with probability
+    0.2; reward -1 a step. Its value is linear in x; two walks' returns at one x differ by the
+    step-backs each took later, a difference that adds up along the walk."""
+    g = torch.Generator().manual_seed(seed)
+    x, way = [start], 1.0 if goal > start else -1.0
+    while (x[-1] - goal) * way < 0 and len(x) < 400:
+        x.append(x[-1] + way * (-0.01 if torch.rand(1, generator=g).item() < 0.2 else 0.01))
+    obs = torch.tensor(x, dtype=torch.float64)[:, None].repeat(1, 2)
+    return obs, -torch.ones(len(x), dtype=torch.float64)
+
+
+def test_walks_of_one_skill_merge_and_a_different_skill_over_the_same_states_does_not():
+    prior = EvidencePrior(1e4, 1.0, 1.0)
+
+    def gains(a, b):
+        tree = SkillTree(MODELS, 3, prior, gamma=1.0)
+        sa, sb = tree.merge_stats(0, *a), tree.merge_stats(0, *b)
+        m, ta, tb, merged = sa.num_features, sa.terms(prior), sb.terms(prior), sa + sb
+        return float(prior.log_evidence(*merged.terms(prior), merged.n, m)
+                     - prior.log_evidence(ta[0] + tb[0], ta[1] + tb[1], merged.n, 2 * m))
+
+    same = [gains(walk(s), walk(s + 100)) for s in range(10)]
+    other = [gains(walk(s), walk(s + 100, start=0.8, goal=0.2)) for s in range(10)]  # the same states, the other way
+    assert all(g > 0 for g in same) and all(g < 0 for g in other)

@@ -28,7 +28,7 @@ from cst_torchrl.skills.option_init import INIT_STEPS
 __all__ = ["save_agent", "load_agent", "AGENT_FORMAT", "AGENT_VERSION"]
 
 AGENT_FORMAT = "cst-torchrl/agent"
-AGENT_VERSION = 1
+AGENT_VERSION = 2  # 2: the tree of TREE_VERSION 3
 _STEPS = {c.__name__: c for c in INIT_STEPS}
 
 

@@ -51,7 +51,8 @@ class InitStep:
 
 @dataclass
 class LeastSquares(InitStep):
-    """``Q_o(s, a) = V_o(s)``, the least-squares value fit of node ``o``'s merge statistics."""
+    """``Q_o(s, a) = V_o(s)``, the least-squares value fit of node ``o``'s segments to their
+    returns (``SkillTree.value_stats``)."""
 
     @torch.no_grad()
     def apply(self, options, tree) -> None:
@@ -61,7 +62,7 @@ class LeastSquares(InitStep):
         R = options.num_runs
         for n in tree.nodes:
             grp = options.groups[int(options.group[n.id])]
-            w = n.stats.weights(tree.prior).to(grp.q.weight)  # [m]
+            w = tree.value_stats(n.id).weights(tree.prior).to(grp.q.weight)  # [m]
             grp.q.weight[:, int(options.local[n.id])] = w.reshape(1, 1, -1).expand(R, options.num_actions, -1)
 
 

@@ -30,12 +30,15 @@ from cst_torchrl.skills.chain import Segment, SkillChain
 __all__ = ["SkillNode", "SkillTree", "TREE_FORMAT", "TREE_VERSION"]
 
 TREE_FORMAT = "cst-torchrl/skill-tree"
-TREE_VERSION = 2  # 2: checksummed (cst_torchrl.sealed), demonstrations' actions and rewards
+# 2: checksummed (cst_torchrl.sealed), demonstrations' actions and rewards; 3: merge statistics in
+# first differences, the overlap share
+TREE_VERSION = 3
 
 
 @dataclass
 class SkillNode:
-    """One skill: the demonstration segments assigned to it and their summed merge statistics.
+    """One skill: the demonstration segments assigned to it and their summed merge statistics
+    (:meth:`SkillTree.merge_stats`).
 
     ``parent`` is the node whose initiation set this skill targets (``None``: the task goal).
     ``members`` are ``(trajectory, segment)`` index pairs into the tree's chains.
@@ -105,12 +108,36 @@ class SkillTree:
         return tree
 
     def merge_stats(self, model: int, observation: Tensor, rewards: Tensor) -> SufficientStats:
-        """The statistics of one segment (its ``observation [n, D]`` and ``rewards [n]``) under the
-        learner's basis, an order-``merge_order`` Fourier basis over model ``model``'s abstraction,
-        with the return target to the segment's end (discount ``gamma``; float64)."""
+        """The merge test's statistics of one segment (its ``observation [n, D]`` and ``rewards
+        [n]``) under the learner's basis, an order-``merge_order`` Fourier basis ``phi`` over model
+        ``model``'s abstraction, in first-difference form: row ``i`` has the features
+        ``phi(s_i) - gamma phi(s_{i+1})`` (``phi(s_n) = 0`` past the segment's end) and the target
+        ``r_i``, so a value ``V = w . phi`` with ``V(s_i) = r_i + gamma V(s_{i+1})`` fits it. Its
+        residuals are the rewards' own noise, independent from step to step, where those of the
+        return target (:meth:`value_stats`) add up along a trajectory; docs/deviations.md,
+        "merge test in first differences". Float64."""
+        phi = self._features(model, observation)
+        d = phi.clone()
+        d[:-1] -= self.gamma * phi[1:]
+        return SufficientStats.from_targets(d, rewards.double())
+
+    def value_stats(self, node_id: int) -> SufficientStats:
+        """The node's statistics with the return target ``R_i`` (to the end of the state's own
+        segment, discount ``gamma``) under the learner's basis: a least-squares value fit's
+        (``.weights(prior)``, :class:`~cst_torchrl.skills.option_init.LeastSquares`)."""
+        node = self.nodes[node_id]
+        out = None
+        for k, j in node.members:
+            seg = self.chains[k][j]
+            sl = slice(seg.start, seg.end + 1)
+            s = SufficientStats.from_rewards(self._features(node.model, self.observations[k][sl]),
+                                             self.rewards[k][sl].double(), self.gamma)
+            out = s if out is None else out + s
+        return out
+
+    def _features(self, model: int, observation: Tensor) -> Tensor:
         m = self.models[model]
-        hi = m.with_basis(FourierBasis(m.abstraction.dim, self.merge_order))
-        return SufficientStats.from_rewards(hi.features(observation, torch.float64), rewards.double(), self.gamma)
+        return m.with_basis(FourierBasis(m.abstraction.dim, self.merge_order)).features(observation, torch.float64)
 
     def add_chain(self, chain: SkillChain, observation: Tensor, *, rewards: Tensor,
                   actions: Tensor | None = None) -> list[int]:
@@ -281,9 +308,8 @@ class SkillTree:
     @classmethod
     def from_payload(cls, meta: dict, t: dict[str, Tensor]) -> "SkillTree":
         models = [_model_from_spec(s) for s in meta["models"]]
-        # a version-2 file without "overlap_share" was merged by the touching test (share 0)
         tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"], meta["gamma"],
-                   meta.get("overlap_share", 0.0))
+                   meta["overlap_share"])
         for n in meta["nodes"]:
             stats = SufficientStats(*(t[f"node{n['id']}.{k}"] for k in ("A", "b", "S", "n")))
             tree.nodes.append(SkillNode(n["id"], n["parent"], n["model"], n["model_name"], stats,
