@@ -210,6 +210,11 @@ def _segment(args: argparse.Namespace) -> int:
     detector = preset.detector(expected_length=args.expected_length, num_kept=args.num_kept,
                                max_particles=args.max_particles, gamma=args.gamma)
     gen = torch.Generator().manual_seed(args.seed)
+    if detector.prior is None:  # one data-set prior for the whole set (EvidencePrior.from_rewards)
+        direct = all("target" in t and "reward" not in t for t in trajs)
+        detector = dataclasses.replace(detector, prior=detector.prior_for(
+            [t["target"] if direct else t["reward"] for t in trajs], direct=direct))
+        print(f"prior: {detector.prior} (from the data)", file=sys.stderr)
     chains = []
     for traj in trajs:
         direct = "target" in traj and "reward" not in traj

@@ -9,7 +9,8 @@ A preset is a YAML file (``configs/models/<domain>.yaml`` ships one per domain, 
       max_particles: 50     # N
       gamma: 1.0            # discount of the return target
       exact_below: 1000     # the exact MAP (DP) for trajectories shorter than this
-    prior: {weight_var: 1.0e8, u: 100.0, v: 1.0}   # optional: the evidence prior (EvidencePrior)
+    prior: {weight_var: 1.0e8, u: 100.0, v: 1.0}   # optional: the evidence prior (EvidencePrior;
+                                                   # without it, the data-set prior of the rewards)
     models:
       - name: full            # label in the output
         columns: [0, 1, 2, 3] # observation columns of the abstraction
@@ -48,11 +49,12 @@ class PresetError(ValueError):
 
 @dataclass(frozen=True)
 class Preset:
-    """Models, detector settings (``ChangepointDetector`` keyword arguments) and the evidence prior."""
+    """Models, detector settings (``ChangepointDetector`` keyword arguments) and the evidence prior
+    (``None``: the data-set prior of the rewards segmented, ``EvidencePrior.from_rewards``)."""
 
     models: tuple[Model, ...]
     detector_kw: dict = field(default_factory=dict)
-    prior: EvidencePrior = EvidencePrior()
+    prior: EvidencePrior | None = None
     source: str = "<preset>"
 
     def detector(self, **overrides) -> ChangepointDetector:
@@ -62,9 +64,14 @@ class Preset:
         return ChangepointDetector(list(self.models), **kw)
 
     def with_prior(self, **values) -> "Preset":
-        """The preset with some prior fields (``weight_var``, ``u``, ``v``) replaced (``None`` ignored)."""
+        """The preset with some prior fields (``weight_var``, ``u``, ``v``) replaced (``None`` ignored).
+        A preset with the data-set prior gets a fixed one: the given fields, ``EvidencePrior``'s
+        defaults for the others."""
         values = {k: float(v) for k, v in values.items() if v is not None}
-        return dataclasses.replace(self, prior=dataclasses.replace(self.prior, **values))
+        if not values:
+            return self
+        base = self.prior if self.prior is not None else EvidencePrior()
+        return dataclasses.replace(self, prior=dataclasses.replace(base, **values))
 
 
 def shipped_presets() -> dict[str, Path]:
@@ -97,7 +104,7 @@ def load_preset(source: str | Path) -> Preset:
     detector = _mapping(spec, "detector", _DETECTOR_KEYS, path)
     prior = _mapping(spec, "prior", {"weight_var", "u", "v"}, path)
     try:
-        prior = EvidencePrior(**{k: float(v) for k, v in prior.items()})
+        prior = EvidencePrior(**{k: float(v) for k, v in prior.items()}) if prior else None
         detector = {k: (int(v) if k in ("num_kept", "max_particles", "exact_below") else float(v))
                     for k, v in detector.items()}
     except (TypeError, ValueError) as e:

@@ -48,6 +48,25 @@ class EvidencePrior:
         if not (self.weight_var > 0 and self.u > 0 and self.v > 0):
             raise ValueError("EvidencePrior: weight_var, u and v must be positive")
 
+    @classmethod
+    def from_rewards(cls, rewards, gamma: float = 1.0) -> "EvidencePrior":
+        """The data-set prior: scales set from the rewards being segmented (a sequence of ``[T_k]``
+        tensors, one per trajectory). With ``r`` the smallest nonzero absolute reward (the reward's
+        unit: PinBall's -1 of a step without thrust, not its -5 with) and ``R`` the largest
+        absolute return: ``u = (10 r)^2`` (a residual floor of ten steps' rewards) and
+        ``weight_var = max((R / r)^2, 1)`` (weights as large as the returns, in noise units),
+        ``v = 1``. Rewards scaled by ``c`` scale ``u`` by ``c^2`` and leave ``weight_var``, so the
+        segmentation does not depend on the rewards' unit (docs/deviations.md, "data-set prior")."""
+        rewards = [torch.as_tensor(r).reshape(-1).double() for r in rewards]
+        if not rewards or not sum(len(r) for r in rewards):
+            raise ValueError("EvidencePrior.from_rewards needs at least one reward")
+        r = torch.cat(rewards).abs()
+        scale = float(r[r > 0].min()) if (r > 0).any() else 0.0
+        if not scale > 0 or not math.isfinite(scale):
+            raise ValueError(f"EvidencePrior.from_rewards: the rewards' scale is {scale}; give a prior")
+        big = max(float(discounted_returns(x, gamma).abs().max()) for x in rewards if len(x))
+        return cls(max((big / scale) ** 2, 1.0), (10.0 * scale) ** 2, 1.0)
+
     def log_evidence(self, logdet_p: Tensor, resid: Tensor, n: Tensor, m: int | Tensor) -> Tensor:
         """Eq. 3 in log form from ``log|P|``, ``Y`` and ``n`` (all broadcastable)."""
         n = n.to(logdet_p.dtype)

@@ -50,6 +50,8 @@ time reproduces :func:`cst_torchrl.changepoint.segment_aligned`.
 
 from __future__ import annotations
 
+import dataclasses
+
 from pathlib import Path
 from typing import Literal, Sequence
 
@@ -81,7 +83,9 @@ class CSTTransform(Transform):
 
     Args:
         detector: the :class:`ChangepointDetector`, or a preset (a shipped name such as
-            ``"pinball"`` or a YAML path, :mod:`cst_torchrl.presets`) to build it from.
+            ``"pinball"`` or a YAML path, :mod:`cst_torchrl.presets`) to build it from. One
+            without a prior gets the data-set prior of the first write's rewards
+            (``EvidencePrior.from_rewards``), kept for every later write and the tree's merges.
         observation_key: the observation per step (``[..., T, D]``).
         reward_key: the reward per step (``[..., T]`` or ``[..., T, 1]``); the regression target is
             the detector's discounted return.
@@ -226,6 +230,9 @@ class CSTTransform(Transform):
             index = (starts[:, None] + steps).clamp(max=n - 1)
             valid = steps < lengths[:, None]
             index = torch.where(valid, index, starts[:, None])
+            if self.detector.prior is None:  # the first write's data-set prior, kept for the tree's life
+                self.detector = dataclasses.replace(self.detector, prior=self.detector.prior_for(
+                    [reward[s : s + n] for s, n in zip(starts.tolist(), lengths.tolist())]))
             chains = self.detector.segment(
                 obs[index], reward[index], lengths=lengths, motor=None if motor is None else motor[index],
                 alignment=self._alignment(), generator=self.generator,

@@ -52,7 +52,7 @@ def starts_models(chain):
 def test_figure2_three_segments_with_the_right_models():
     for seed in range(3):
         x, y = figure2(seed)
-        det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40, num_kept=30, max_particles=50)
+        det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40, num_kept=30, max_particles=50, prior=EvidencePrior())
         chain = det.segment(x, target=y, generator=torch.Generator().manual_seed(seed))
         assert chain.model_names == ["linear", "quadratic", "linear"]
         assert all(abs(c - e) <= 2 for c, e in zip(chain.changepoints, [39, 79]))
@@ -61,7 +61,7 @@ def test_figure2_three_segments_with_the_right_models():
 def test_per_column_data_gets_the_right_abstraction_per_segment():
     for seed in range(3):
         x, y, col = per_column(seed)
-        det = ChangepointDetector(PER_COLUMN, expected_length=30, num_kept=30, max_particles=50)
+        det = ChangepointDetector(PER_COLUMN, expected_length=30, num_kept=30, max_particles=50, prior=EvidencePrior())
         chain = det.segment(x, target=y, generator=torch.Generator().manual_seed(seed))
         assert chain.model_names == ["x0", "x1", "x0"]
         assert (chain.model_ids() == col).double().mean() > 0.95
@@ -173,7 +173,7 @@ def test_exact_below_gives_short_rows_the_dp_and_leaves_long_rows_alone():
     (x1, y1), (x2, y2) = figure2(0, n=(15, 15, 15), noise=0.3), figure2(1, n=(60, 60, 60), noise=0.3)
     X = torch.stack([torch.nn.functional.pad(x1, (0, 0, 0, 135), value=0.5), x2])
     Y = torch.stack([torch.nn.functional.pad(y1, (0, 135)), y2])
-    kw = dict(expected_length=30, num_kept=2, max_particles=4)
+    kw = dict(expected_length=30, num_kept=2, max_particles=4, prior=EvidencePrior())
     mixed = ChangepointDetector([LINEAR, QUADRATIC], exact_below=100, **kw).segment(
         X, target=Y, lengths=torch.tensor([45, 180]), generator=torch.Generator().manual_seed(2))
     online = ChangepointDetector([LINEAR, QUADRATIC], **kw).segment(
@@ -188,7 +188,7 @@ def test_exact_below_gives_short_rows_the_dp_and_leaves_long_rows_alone():
 
 def test_segment_scores_add_up_to_the_chain_log_prob():
     x, y = figure2(0)
-    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40)
+    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40, prior=EvidencePrior())
     chain = det.segment(x, target=y, generator=torch.Generator().manual_seed(0))
     p = 1 / 40
     total = sum(s.log_evidence + math.log(0.5) + (s.length - 1) * math.log1p(-p) for s in chain)
@@ -204,7 +204,7 @@ def test_batched_equals_one_at_a_time_with_different_lengths():
     X = torch.stack([torch.nn.functional.pad(x, (0, 0, 0, T - x.shape[0]), value=0.5) for x in xs])
     Y = torch.stack([torch.nn.functional.pad(y, (0, T - y.shape[0])) for y in ys])
     lengths = torch.tensor([x.shape[0] for x in xs])
-    kw = dict(expected_length=30, num_kept=4, max_particles=8)
+    kw = dict(expected_length=30, num_kept=4, max_particles=8, prior=EvidencePrior())
     batched = ChangepointDetector([LINEAR, QUADRATIC], **kw).segment(
         X, target=Y, lengths=lengths, generator=torch.Generator().manual_seed(1))
     chunked = ChangepointDetector([LINEAR, QUADRATIC], batch_chunk=1, **kw).segment(
@@ -220,7 +220,7 @@ def test_batched_equals_one_at_a_time_with_different_lengths():
 
 def test_same_seed_same_result_and_resampling_happens():
     x, y = figure2(3, n=(60, 60, 60), noise=0.3)
-    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=50, num_kept=4, max_particles=6)
+    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=50, num_kept=4, max_particles=6, prior=EvidencePrior())
     a = det.segment(x, target=y, generator=torch.Generator().manual_seed(5))
     b = det.segment(x, target=y, generator=torch.Generator().manual_seed(5))
     assert starts_models(a) == starts_models(b) and a.log_prob == b.log_prob
@@ -293,7 +293,7 @@ def test_motor_switch_forces_a_changepoint_and_restricts_models():
     x, y, col = per_column(7, n=(30, 30, 30))
     motor = col.clone()  # model x0 belongs to motor 0, x1 to motor 1
     models = [Model(Abstraction(f"x{i}", (i,), (0.0,), (1.0,), motor=i), PolynomialBasis(1, 1)) for i in range(2)]
-    det = ChangepointDetector(models, expected_length=1000, num_kept=30, max_particles=50)
+    det = ChangepointDetector(models, expected_length=1000, num_kept=30, max_particles=50, prior=EvidencePrior())
     chain = det.segment(x, target=y, motor=motor, generator=torch.Generator().manual_seed(0))
     assert chain.changepoints == [29, 59]  # forced, even with a prior that dislikes changepoints
     assert torch.equal(chain.model_ids(), col)
@@ -301,7 +301,7 @@ def test_motor_switch_forces_a_changepoint_and_restricts_models():
 
 def test_segment_statistics_are_kept_per_segment():
     x, y = figure2(0)
-    det = ChangepointDetector([LINEAR], expected_length=40)
+    det = ChangepointDetector([LINEAR], expected_length=40, prior=EvidencePrior())
     chain = det.segment(x, target=y)
     for s in chain:
         assert int(s.stats.n) == s.length
@@ -318,7 +318,7 @@ def test_segment_statistics_are_kept_per_segment():
     ],
 )
 def test_bad_input_is_refused_clearly(kwargs, match):
-    det = ChangepointDetector([LINEAR])
+    det = ChangepointDetector([LINEAR], prior=EvidencePrior())
     with pytest.raises(ValueError, match=match):
         det.segment(**kwargs)
 
@@ -327,7 +327,7 @@ def test_torchrl_reward_shape_and_padding_without_lengths():
     """``reward [T, 1]`` / ``[B, T, 1]`` is TorchRL's; a batch whose rows end as padding does
     (repeated observation, zero reward) and comes without ``lengths`` draws a warning."""
     x, y = figure2(0, n=(20, 20, 20))
-    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=20)
+    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=20, prior=EvidencePrior())
 
     def g():
         return torch.Generator().manual_seed(0)
@@ -366,7 +366,30 @@ def test_resampling_detector_equals_the_plain_per_particle_reference(gamma, moto
     mot = col if motor else None
     path, lp = reference_segment(models, x, y, gamma=gamma, expected_length=40, num_kept=6, max_particles=12,
                                  motor=mot, generator=torch.Generator().manual_seed(3))
-    det = ChangepointDetector(models, expected_length=40, num_kept=6, max_particles=12, gamma=gamma)
+    det = ChangepointDetector(models, expected_length=40, num_kept=6, max_particles=12, gamma=gamma, prior=EvidencePrior())
     chain = det.segment(x, y, motor=mot, generator=torch.Generator().manual_seed(3))
     assert starts_models(chain) == path
     assert chain.log_prob == pytest.approx(lp, abs=1e-6)
+
+
+def test_data_set_prior_closed_form_and_unit_free_segmentation():
+    # from_rewards: unit r = the smallest nonzero |reward|, R = the largest |return|
+    rewards = [torch.tensor([-1.0, -5.0, 0.0, 10.0]), torch.tensor([-2.0, -1.0])]
+    p = EvidencePrior.from_rewards(rewards, gamma=1.0)
+    assert p == EvidencePrior((10.0 / 1.0) ** 2, 100.0, 1.0)  # returns 4, 5, 10, 10 and -3, -1
+    # segmenting rewards in another unit gives the same chain under the data-set prior (u scales with
+    # the unit squared, weight_var not), and the prior the detector used is the one from_rewards gives
+    g = torch.Generator().manual_seed(3)
+    T = 120
+    x = torch.linspace(0, 1, T, dtype=torch.float64)[:, None]
+    r = torch.where(x[:, 0] < 0.5, -1.0, -3.0) + 0.3 * torch.randn(T, generator=g, dtype=torch.float64)
+    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40, exact_below=1000)
+    for scale in (1.0, 1e-3, 1e4):
+        chain = det.segment(x, scale * r)
+        assert [(s.start, s.model) for s in chain] == [(s.start, s.model) for s in det.segment(x, r)]
+        fixed = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40, exact_below=1000,
+                                    prior=EvidencePrior.from_rewards([scale * r]))
+        assert [s.log_evidence for s in fixed.segment(x, scale * r)] == [s.log_evidence for s in chain]
+    assert det.prior_for([r]) == EvidencePrior.from_rewards([r]) and len(det.segment(x, r)) >= 2
+    with pytest.raises(ValueError, match="scale"):
+        EvidencePrior.from_rewards([torch.zeros(5)])

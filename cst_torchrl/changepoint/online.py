@@ -67,7 +67,9 @@ class ChangepointDetector:
         num_kept: ``M``, particles kept by a resampling.
         max_particles: ``N``, the count that triggers a resampling (``N > M``).
         gamma: discount of the return target; ``segment(..., target=y)`` uses ``y`` directly.
-        prior: conjugate prior of the segment regression (:class:`EvidencePrior`).
+        prior: conjugate prior of the segment regression (:class:`EvidencePrior`); ``None`` (the
+            default): the data-set prior of each ``segment`` call's rewards
+            (:meth:`EvidencePrior.from_rewards`, :meth:`prior_for`).
         dtype: float dtype of the computation (float64 keeps the rank-one updates exact).
         batch_chunk: trajectories advanced together (bounds the working set; results do not
             depend on it).
@@ -84,7 +86,7 @@ class ChangepointDetector:
     num_kept: int = 30
     max_particles: int = 50
     gamma: float = 1.0
-    prior: EvidencePrior = EvidencePrior()
+    prior: EvidencePrior | None = None
     dtype: torch.dtype = torch.float64
     batch_chunk: int = 64
     max_block: int = 24
@@ -102,6 +104,13 @@ class ChangepointDetector:
             raise ValueError("gamma must be in [0, 1]")
 
     # ------------------------------------------------------------------ public API
+    def prior_for(self, rewards: Sequence[Tensor], direct: bool = False) -> EvidencePrior:
+        """The prior a ``segment`` call uses on ``rewards`` (one ``[T_k]`` tensor per trajectory):
+        :attr:`prior`, or the data-set prior of these rewards (``direct``: of these targets)."""
+        if self.prior is not None:
+            return self.prior
+        return EvidencePrior.from_rewards(rewards, 0.0 if direct else self.gamma)
+
     def segment(
         self,
         observation: Tensor,
@@ -157,15 +166,16 @@ class ChangepointDetector:
         valid = torch.arange(T, device=obs.device) < lengths[:, None]
         obs, y = obs * valid[..., None], y * valid  # padding is never read, but keep it finite
         allowed, switch = self._motor_masks(motor, B, T, obs.device)
+        prior = self.prior_for([y[b, : lengths[b]] for b in range(B)], direct=target is not None)
         # one seed per trajectory: its resampling draws do not depend on the rest of the batch
         seeds = torch.randint(0, 2**62, (B,), generator=generator).to(obs.device)
         chains = [None] * B
         for b in torch.nonzero(lengths < self.exact_below).flatten().tolist():
             n = int(lengths[b])
             path, log_prob = exact_map_segmentation(
-                self.models, obs[b, :n], y[b, :n], gamma=gamma, expected_length=self.expected_length, prior=self.prior,
+                self.models, obs[b, :n], y[b, :n], gamma=gamma, expected_length=self.expected_length, prior=prior,
                 motor=None if motor is None else motor[b, :n], log_bias=None if log_bias is None else log_bias[b, :n])
-            chains[b] = self._chain(obs[b, :n], y[b, :n], path, log_prob, gamma)
+            chains[b] = self._chain(obs[b, :n], y[b, :n], path, log_prob, gamma, prior)
         # the particle filter for the rest, longest first: the active ones are always a prefix of the batch
         order = torch.argsort(lengths.cpu(), descending=True, stable=True).to(obs.device)
         order = order[lengths[order] >= self.exact_below]
@@ -176,13 +186,13 @@ class ChangepointDetector:
                 self.features, obs[rows, :Tc], y[rows, :Tc], lengths[rows].tolist(), allowed[rows, :Tc],
                 switch[rows, : Tc + 1], None if log_bias is None else log_bias[rows, :Tc], self._log_priors(obs),
                 gamma, self.expected_length, self.num_kept, self.max_particles,
-                self.prior.weight_var, self.prior.u, self.prior.v, self.max_block,
+                prior.weight_var, prior.u, prior.v, self.max_block,
             )
             bp, log_prob = rec.run(seeds[rows])
             bp = bp.cpu()
             for rank, b in enumerate(rows.tolist()):
                 path = _backtrack(bp[rank], int(lengths[b]))
-                chains[b] = self._chain(obs[b, : lengths[b]], y[b, : lengths[b]], path, log_prob[rank], gamma)
+                chains[b] = self._chain(obs[b, : lengths[b]], y[b, : lengths[b]], path, log_prob[rank], gamma, prior)
         return chains[0] if single else chains
 
     # ------------------------------------------------------------------ internals
@@ -228,7 +238,8 @@ class ChangepointDetector:
         switch[:, 1:T] = motor[:, 1:] != motor[:, :-1]
         return allowed, switch
 
-    def _chain(self, obs: Tensor, y: Tensor, path: list, log_prob: float, gamma: float) -> SkillChain:
+    def _chain(self, obs: Tensor, y: Tensor, path: list, log_prob: float, gamma: float,
+               prior: EvidencePrior) -> SkillChain:
         """A :class:`SkillChain` from a back-tracked path, with each segment's statistics."""
         ends = [p for p, _ in path[1:]] + [obs.shape[0]]
         segments = []
@@ -236,7 +247,7 @@ class ChangepointDetector:
             model = self.models[q]
             x, r = obs[start:end], y[start:end]
             stats = SufficientStats.from_rewards(model.features(x), r, gamma)
-            segments.append(Segment(start, end - 1, q, model.name, float(stats.log_evidence(self.prior)), stats))
+            segments.append(Segment(start, end - 1, q, model.name, float(stats.log_evidence(prior)), stats))
         return SkillChain(segments, obs.shape[0], log_prob)
 
 
