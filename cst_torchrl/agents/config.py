@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from cst_torchrl.skills.option import InitiationConfig, OptionConfig
 
-__all__ = ["CSTConfig", "ManagerConfig", "FlatConfig", "OptionConfig", "InitiationConfig"]
+__all__ = ["CSTConfig", "ManagerConfig", "FlatConfig", "OptionConfig", "InitiationConfig", "SkillChainingConfig"]
 
 
 @dataclass
@@ -54,3 +54,28 @@ class FlatConfig:
     alpha: float = 0.0005
     epsilon: float = 0.01
     gamma: float = 1.0
+
+
+@dataclass
+class SkillChainingConfig:
+    """Skill chaining (Konidaris & Barto 2009; :mod:`cst_torchrl.agents.skill_chaining`): the
+    manager (as CST's, but ``replay`` passes of the whole demonstrated trajectories, 0: none, i.e.
+    skill chaining from scratch), and the options it creates (docs/deviations.md, "Skill chaining",
+    names each value the 2009 paper leaves open): Q-learning over an order-``order`` Fourier basis
+    (``alpha``, ``epsilon``, ``gamma`` as CST's options), ``termination_reward`` on reaching an
+    option target, ``update_inside_only``, an execution fails after ``step_cap`` steps, an option
+    matures after ``gestation`` successful executions, at most ``max_children`` options target one
+    event and ``max_options`` options per run; the initiation classifiers' ``initiation`` settings."""
+
+    manager: ManagerConfig = field(default_factory=lambda: ManagerConfig(replay=0))
+    order: int = 3
+    alpha: float = 0.0005
+    epsilon: float = 0.01
+    gamma: float = 1.0
+    termination_reward: float = 10000.0
+    update_inside_only: bool = True
+    step_cap: int = 250
+    gestation: int = 10
+    max_children: int = 2
+    max_options: int = 12
+    initiation: InitiationConfig = field(default_factory=InitiationConfig)

@@ -23,7 +23,9 @@ unsynchronised (a short episode is followed at once by the run's next one), unti
 3. Executing options: Q-learning on ``(s, a, r, s')`` (only from inside the option's initiation
    set with ``OptionSet.update_inside_only``), terminal where the target holds at ``s'`` (or the
    episode terminated); an execution that reached its target (success) or hit its step cap
-   (failure) adds its start state to the option's initiation data with that label.
+   (failure) adds its start state to the option's initiation data with that label. Options that
+   grow (skill chaining's :class:`~cst_torchrl.skills.growing.GrowingOptionSet`) then see every
+   transition ``s -> s'`` (``grow``) and may create options.
 4. Episode end: the current choice gets a terminal update (goal) or one bootstrapped from ``c'``
    chosen at ``s'`` (truncation); the episode is recorded (:class:`EpisodeLog`) and the row reset.
 
@@ -139,6 +141,8 @@ class Trainer:
             self.manager.generator = torch.Generator(device=self.device).manual_seed(self.seed)
         self.generator = self.manager.generator
         self.run = self.manager.run_index(self.B, self.device)
+        # options that create options from the transitions (skill chaining's GrowingOptionSet.grow)
+        self.grows = callable(getattr(self.manager.options, "grow", None))
         O = self.manager.num_options
         self.log = EpisodeLog(self.R, self.episodes, O, self.B, self.E)
         self.rows = _Rows(self.B, self.device)
@@ -217,6 +221,8 @@ class Trainer:
                     opts.refine(start[j], rows.success[j], run[j], option[j])
                     rows.inside = None  # the refined sets changed
                     self.log.count_outcomes(j, option[j], rows.success[j])
+            if self.grows and opts.grow(obs, next_obs, goal, run, active):
+                rows.inside = None  # a new option (skill chaining)
         # 4. episode ends
         fin = done & active
         if bool(fin.any()):

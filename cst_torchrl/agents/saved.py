@@ -2,10 +2,12 @@
 
 The file is sealed (:mod:`cst_torchrl.sealed`: versioned, checksummed, loads with
 ``weights_only=True``, no code runs on load) and holds everything the agent needs to act and to go
-on learning: its kind (``"cst"`` or ``"flat"``), its settings (:class:`CSTConfig` /
-:class:`FlatConfig`, init steps by class name), the manager's abstraction, the number of runs and
+on learning: its kind (``"cst"``, ``"flat"`` or ``"skill_chaining"``), its settings (:class:`CSTConfig` /
+:class:`FlatConfig` / :class:`SkillChainingConfig`, init steps by class name), the manager's abstraction, the number of runs and
 env rows per run, the action encoding, the skill tree (CST) and every learner tensor of the
-manager and its options (``OptionManager.state_dict``). A flipped byte, a truncated file or a file
+manager and its options (``OptionManager.state_dict``; a skill-chaining agent's options as its
+runs have grown them). A skill-chaining agent loads as a :class:`SkillChainingAgent` without its
+demonstrations: its replay, like a pre-learned start, is in the saved weights. A flipped byte, a truncated file or a file
 of another format or version is a ``ValueError`` of one line.
 """
 
@@ -17,9 +19,11 @@ from pathlib import Path
 import torch
 
 from cst_torchrl.actions import DiscreteActions
-from cst_torchrl.agents.config import CSTConfig, FlatConfig, InitiationConfig, ManagerConfig, OptionConfig
+from cst_torchrl.agents.config import (CSTConfig, FlatConfig, InitiationConfig, ManagerConfig, OptionConfig,
+                                       SkillChainingConfig)
 from cst_torchrl.agents.cst_agent import CSTAgent
 from cst_torchrl.agents.flat import FlatAgent
+from cst_torchrl.agents.skill_chaining import SkillChainingAgent
 from cst_torchrl.basis import Abstraction
 from cst_torchrl.manager import OptionManager
 from cst_torchrl.sealed import read_sealed, write_sealed
@@ -42,6 +46,9 @@ def _config_dict(config) -> dict:
 def _config_from(kind: str, d: dict):
     if kind == "flat":
         return FlatConfig(**d)
+    if kind == "skill_chaining":
+        return SkillChainingConfig(**(d | {"manager": ManagerConfig(**d["manager"]),
+                                           "initiation": InitiationConfig(**d["initiation"])}))
     o = dict(d["options"])
     unknown = [st["step"] for st in o["init"] if st["step"] not in _STEPS]
     if unknown:
@@ -52,9 +59,9 @@ def _config_from(kind: str, d: dict):
 
 
 def save_agent(path: str | Path, agent, manager: OptionManager) -> Path:
-    """Write ``agent`` (a :class:`CSTAgent` or :class:`FlatAgent`) with its trained ``manager``
-    (e.g. ``train(...).manager``) to ``path``."""
-    kind = "cst" if isinstance(agent, CSTAgent) else "flat"
+    """Write ``agent`` (a :class:`CSTAgent`, :class:`FlatAgent` or :class:`SkillChainingAgent`)
+    with its trained ``manager`` (e.g. ``train(...).manager``) to ``path``."""
+    kind = "cst" if isinstance(agent, CSTAgent) else "skill_chaining" if isinstance(agent, SkillChainingAgent) else "flat"
     ab = agent.abstraction
     meta = {"kind": kind, "name": agent.name, "config": _config_dict(agent.config),
             "abstraction": {"name": ab.name, "columns": list(ab.columns), "low": list(ab.low), "high": list(ab.high),
@@ -69,7 +76,7 @@ def save_agent(path: str | Path, agent, manager: OptionManager) -> Path:
     return write_sealed(path, AGENT_FORMAT, AGENT_VERSION, meta, tensors)
 
 
-def load_agent(path: str | Path, device=None) -> tuple[CSTAgent | FlatAgent, OptionManager]:
+def load_agent(path: str | Path, device=None) -> tuple[CSTAgent | FlatAgent | SkillChainingAgent, OptionManager]:
     """``(agent, manager)`` from a file written by :func:`save_agent`, the manager's learners on
     ``device`` (default: CPU), ready to act (``manager(td)``, :func:`~cst_torchrl.agents.evaluate`)
     or to go on learning."""
@@ -82,6 +89,8 @@ def load_agent(path: str | Path, device=None) -> tuple[CSTAgent | FlatAgent, Opt
         if meta["kind"] == "cst":
             tree = SkillTree.from_payload(meta["tree"], {k[5:]: v for k, v in t.items() if k.startswith("tree.")})
             agent = CSTAgent(tree, config, ab, name=meta["name"])
+        elif meta["kind"] == "skill_chaining":
+            agent = SkillChainingAgent(ab, config, name=meta["name"])
         else:
             agent = FlatAgent(ab, config, name=meta["name"])
         a = meta["actions"]

@@ -1,0 +1,100 @@
+"""Skill chaining (Konidaris & Barto 2009), the baseline of the paper's Figure 4, on CST's learners and loop.
+
+The goal is the first target event. When a run first enters a target event from a state outside
+every initiation set of its options, it creates an option to reach it; after a gestation period
+(``gestation`` successful executions) the option's learned initiation set becomes a target event
+in turn, so the options chain back from the goal, and branch into a tree where one event gets
+several options (:class:`~cst_torchrl.skills.growing.GrowingOptionSet`). The options learn by
+Q-learning over an order-3 Fourier basis of their abstraction (PinBall: the full state), the
+manager by SMDP Sarsa over the primitives and the options whose initiation set holds: the same
+:class:`~cst_torchrl.manager.OptionManager` and :func:`~cst_torchrl.agents.train` loop as CST.
+
+With ``config.manager.replay > 0`` the manager first learns from ``replay`` passes of experience
+replay of whole ``demonstrations`` as primitive transitions (Sarsa, last transition first), the
+paper's "experience replay on the overall task value function, then skill chaining".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from cst_torchrl.actions import DiscreteActions
+from cst_torchrl.agents.config import SkillChainingConfig
+from cst_torchrl.basis import Abstraction
+from cst_torchrl.manager import OptionManager
+from cst_torchrl.skills.growing import GrowingOptionSet
+
+__all__ = ["SkillChainingAgent", "demonstrated_transitions"]
+
+
+def demonstrated_transitions(demonstrations: Sequence[dict]) -> tuple[Tensor, ...]:
+    """Whole demonstrations ``[{"observation" [T, D], "action" [T], "reward" [T]}, ...]`` (each
+    ending at the goal) as one-step transitions, last first: ``(obs [n, D], action [n], reward [n],
+    duration [n] (ones), next_obs [n, D], next_action [n], terminal [n])``."""
+    cols = [[] for _ in range(7)]
+    for d in demonstrations:
+        x, a, r = (torch.as_tensor(d[k]) for k in ("observation", "action", "reward"))
+        T = x.shape[0]
+        if a.shape[0] != T or r.reshape(-1).shape[0] != T or T == 0:
+            raise ValueError(f"a demonstration needs as many actions and rewards as observations ({T})")
+        nxt = torch.arange(1, T + 1).clamp(max=T - 1)  # the last step is terminal: its next state is unused
+        vals = (x.double(), a.long(), r.reshape(-1).double(), torch.ones(T, dtype=torch.long), x[nxt].double(),
+                a[nxt].long(), torch.arange(T) == T - 1)
+        for c, v in zip(cols, vals):
+            c.append(v)
+    return tuple(torch.cat(c).flip(0) for c in cols)
+
+
+@dataclass
+class SkillChainingAgent:
+    """Skill-chaining agents of ``config`` over ``abstraction`` (options and manager alike);
+    :meth:`build` makes the learners of ``R`` runs, each growing its own options.
+
+    Args:
+        abstraction: the options' and the manager's view of the observation (PinBall: full state).
+        config: :class:`~cst_torchrl.agents.SkillChainingConfig`.
+        demonstrations: whole trajectories for the manager's replay (needed when
+            ``config.manager.replay > 0``), as :func:`demonstrated_transitions` takes them.
+    """
+
+    abstraction: Abstraction
+    config: SkillChainingConfig = field(default_factory=SkillChainingConfig)
+    demonstrations: Optional[Sequence[dict]] = field(default=None, repr=False)
+    name: str = "skill_chaining"
+
+    def options(self, runs: int, num_actions: int) -> GrowingOptionSet:
+        """An empty :class:`GrowingOptionSet` of ``runs`` runs."""
+        c = self.config
+        ab = self.abstraction
+        return GrowingOptionSet(runs, ab, c.max_options, max(ab.columns) + 1, step_cap=c.step_cap,
+                                gestation=c.gestation, max_children=c.max_children, num_actions=num_actions,
+                                order=c.order, alpha=c.alpha, gamma=c.gamma, epsilon=c.epsilon,
+                                termination_reward=c.termination_reward, update_inside_only=c.update_inside_only,
+                                initiation_kw=dataclasses.asdict(c.initiation))
+
+    def manager(self, options: GrowingOptionSet, runs: int, actions: DiscreteActions | int, generator: torch.Generator,
+                envs_per_run: int = 1) -> OptionManager:
+        """A fresh manager (no replay) over ``options``."""
+        m = self.config.manager
+        return OptionManager(options, self.abstraction, runs, actions=actions, order=m.order, alpha=m.alpha,
+                             gamma=m.gamma, epsilon=m.epsilon, envs_per_run=envs_per_run, generator=generator,
+                             initial_value=m.initial_value)
+
+    def build(self, runs: int, actions: DiscreteActions | int, generator: torch.Generator, envs_per_run: int = 1,
+              device=None, initialise: bool = True) -> OptionManager:
+        """The learners of ``runs`` runs (``envs_per_run`` env rows each) over the env's primitive
+        ``actions``, drawing from ``generator``, on ``device``; no options yet; the manager's replay
+        of the demonstrations when configured (``initialise=False``: none, for loading weights)."""
+        replay = self.config.manager.replay and initialise
+        if replay and not self.demonstrations:
+            raise ValueError("skill chaining with manager replay needs the demonstrations")
+        num_actions = actions if isinstance(actions, int) else actions.n
+        manager = self.manager(self.options(runs, num_actions), runs, actions, generator, envs_per_run)
+        if replay:
+            manager.replay(*demonstrated_transitions(self.demonstrations), passes=self.config.manager.replay)
+        return manager.to(device) if device is not None else manager

@@ -1,0 +1,254 @@
+"""Skill chaining (Konidaris & Barto 2009): the growth rules on hand-made transitions, a chain grown
+on a small PinBall layout (checked step by step against the rules), save/load mid-chain, the
+manager's replay of demonstrations, and the pre-learned-skills cache."""
+
+import pytest
+import torch
+
+from cst_torchrl.agents import (ManagerConfig, PrelearnedAgent, SkillChainingAgent, SkillChainingConfig, Trainer,
+                                load_agent, prelearn, save_agent)
+from cst_torchrl.agents.skill_chaining import demonstrated_transitions
+from cst_torchrl.basis import Abstraction
+from cst_torchrl.skills.growing import GrowingOptionSet
+
+FULL = Abstraction("full", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0, 1.0))
+
+
+def state(x, y=0.5):
+    return torch.tensor([[x, y, 0.0, 0.0]])
+
+
+def options(runs=2, capacity=3, **kw):
+    return GrowingOptionSet(runs, FULL, capacity, 4, **({"gestation": 2, "max_children": 2, "num_actions": 5} | kw))
+
+
+def set_region(opts, run, option, x0):
+    """Give ``option`` of ``run`` the initiation set ``x >= x0`` (logit ``2 x - 2 x0`` over the
+    classifier's features ``1`` and ``2 x - 1``) and end its gestation."""
+    ic = opts.groups[0].initiation
+    coef = ic.basis.coefficients
+    w = torch.zeros(ic.num_features)
+    w[(coef.sum(1) == 0).nonzero()] = 1.0 - 2.0 * x0
+    w[((coef[:, 0] == 1) & (coef.sum(1) == 1)).nonzero()] = 1.0
+    ic.weight[run, option] = w
+    opts.gestating[run, option] = False
+
+
+def grow(opts, s, s2, goal=False, run=0):
+    return opts.grow(s, s2, torch.tensor([goal]), torch.tensor([run]))
+
+
+def test_entering_the_goal_creates_a_root_option_in_that_run_only():
+    o = options()
+    assert not o.contains(torch.rand(6, 4), torch.tensor([0, 1] * 3)).any()  # no options yet
+    assert grow(o, state(0.3), state(0.5), goal=True, run=1)
+    assert o.active.tolist() == [[False] * 3, [True, False, False]]
+    assert o.run_parent[1, 0] == -1 and o.gestating[1, 0] and torch.equal(o.trigger[1, 0], state(0.3)[0])
+    assert not grow(o, state(0.3), state(0.5), goal=False, run=0)  # no event: nothing
+
+
+def test_gestating_sets_are_everywhere_so_nothing_is_created_meanwhile():
+    o = options()
+    grow(o, state(0.3), state(0.5), goal=True)
+    x = torch.rand(50, 4)
+    assert o.contains(x, torch.zeros(50, dtype=torch.long))[:, 0].all()
+    assert not grow(o, state(0.1), state(0.5), goal=True)  # from inside option 0's (whole) set
+    assert o.active[0].sum() == 1
+
+
+def test_a_mature_set_is_a_target_event_and_options_chain_back_from_the_goal():
+    o = options(capacity=4)
+    grow(o, state(0.8), state(0.9), goal=True)
+    set_region(o, 0, 0, 0.6)
+    assert not grow(o, state(0.7), state(0.65))  # inside option 0's set: no event, and not from outside
+    assert not grow(o, state(0.7), state(0.9), goal=True)  # the goal entered from inside I_0
+    assert grow(o, state(0.5), state(0.62))  # I_0 entered from outside every set
+    assert o.run_parent[0, :2].tolist() == [-1, 0] and o.gestating[0, 1]
+    set_region(o, 0, 1, 0.4)
+    assert not grow(o, state(0.5), state(0.62))  # from inside I_1 (x >= 0.4)
+    assert grow(o, state(0.3), state(0.45))  # I_1 from outside: the chain's third option
+    assert o.run_parent[0, :3].tolist() == [-1, 0, 1]
+    # the targets, per run: option 1 ends where I_0 holds, option 2 where I_1 holds, option 0 at the goal
+    hold = o.target_holds(state(0.5).repeat(2, 1), torch.tensor([0, 0]), goal=torch.tensor([False, True]))
+    assert hold[0, :3].tolist() == [False, False, True] and hold[1, :3].tolist() == [True, False, True]
+
+
+def test_branching_capacity_and_one_option_per_run_per_step():
+    o = options(runs=1, capacity=3, max_children=2)
+    two = state(0.3).repeat(2, 1)
+    assert o.grow(two, two + 0.1, torch.tensor([True, True]), torch.tensor([0, 0]))
+    assert o.active[0].sum() == 1  # two rows of one run: one option
+    set_region(o, 0, 0, 0.9)
+    grow(o, state(0.3), state(0.5), goal=True)  # a second root (the goal entered from outside I_0)
+    set_region(o, 0, 1, 0.95)
+    assert not grow(o, state(0.3), state(0.5), goal=True)  # the goal has its max_children = 2
+    assert grow(o, state(0.3), state(0.92))  # I_0 still has room
+    assert o.active[0].all()
+    set_region(o, 0, 2, 0.99)
+    assert not grow(o, state(0.2), state(0.97))  # every slot used
+
+
+def test_gestation_counts_successes_then_freezes_the_set():
+    o = options(runs=1, gestation=2)
+    grow(o, state(0.3), state(0.5), goal=True)
+    ic = o.groups[0].initiation
+    run, opt = torch.tensor([0]), torch.tensor([0])
+    o.refine(state(0.2), torch.tensor([False]), run, opt)
+    o.refine(state(0.7), torch.tensor([True]), run, opt)
+    assert o.gestating[0, 0] and o.successes[0, 0] == 1 and ic.size[0, 0] == 2
+    o.refine(state(0.8), torch.tensor([True]), run, opt)
+    assert not o.gestating[0, 0] and o.successes[0, 0] == 2  # mature after `gestation` successes
+    w, n = ic.weight.clone(), ic.size.clone()
+    x = torch.rand(200, 4)
+    before = o.contains(x, torch.zeros(200, dtype=torch.long))[:, 0]
+    assert torch.equal(before, ic.contains(x, torch.zeros(200, dtype=torch.long))[:, 0])  # the classifier now
+    o.refine(state(0.1), torch.tensor([False]), run, opt)
+    assert torch.equal(ic.weight, w) and torch.equal(ic.size, n) and o.successes[0, 0] == 2  # fixed
+
+
+def test_termination_reward_follows_each_runs_own_targets():
+    o = options(runs=2, termination_reward=100.0)
+    grow(o, state(0.3), state(0.5), goal=True, run=0)
+    grow(o, state(0.3), state(0.5), goal=True, run=1)
+    set_region(o, 1, 0, 0.6)
+    grow(o, state(0.5), state(0.7), run=1)  # run 1: option 1 targets option 0; run 0 has no option 1
+    s, a = state(0.4).repeat(2, 1), torch.tensor([2, 2])
+    o.q_update(s, a, torch.tensor([-1.0, -1.0]), s, torch.tensor([True, True]), torch.tensor([0, 1]),
+               torch.tensor([0, 1]))
+    grp = o.groups[0]
+    phi = grp.features(s[:1])[0]
+    gain = o.groups[0].q.alpha * (grp.q.step_scales * phi * phi).sum()
+    q = o.q_values(s, torch.tensor([0, 1]), torch.tensor([0, 1]))[:, 2]
+    torch.testing.assert_close(q, torch.stack([-1.0 * gain, 99.0 * gain]).float())  # root: no bonus
+
+
+# ---------------------------------------------------------------------- a chain grown on PinBall
+def tiny_pinball(runs, seed=0):
+    """An empty box with a large goal in the middle and four starts around it."""
+    from envs.pinball import Layout, PinBallEnv, load_layout
+
+    box = load_layout("pinball_empty")
+    starts = ((0.15, 0.5), (0.85, 0.5), (0.5, 0.15), (0.5, 0.85))
+    layout = Layout("tiny", box.ball_radius, (0.5, 0.5), 0.1, starts, box.polygons)
+    return PinBallEnv(layout, batch_size=(runs,), seed=seed, dtype=torch.float64)
+
+
+def tiny_agent(**kw):
+    """Small bases, a short step cap and gestation, a pure chain (one option an event), and an
+    exploring manager, so that a chain of three grows within seconds."""
+    cfg = dict(manager=ManagerConfig(order=2, replay=0, epsilon=0.5), order=2, gestation=2, step_cap=40,
+               max_options=6, max_children=1) | kw
+    return SkillChainingAgent(FULL, SkillChainingConfig(**cfg))
+
+
+@pytest.fixture(scope="module")
+def grown():
+    """28 episodes (cap 100 steps) of 2 runs, every step checked against the rules; returns the
+    trainer and the violations found."""
+    tr = Trainer(tiny_agent(), tiny_pinball(2), episodes=28, runs=2, seed=0, max_episode_steps=100)
+    o = tr.manager.options
+    ic = o.groups[0].initiation
+    bad, frozen = [], {}
+    while not tr.finished:
+        active = o.active.clone()
+        tr.step()
+        for r, k in (o.active & ~active).nonzero().tolist():
+            if k != int(active[r].sum()):
+                bad.append(f"run {r}: option {k} not created in order")
+            p = int(o.run_parent[r, k])
+            if p >= 0 and not bool(o.mature[r, p]):
+                bad.append(f"run {r}: option {k} targets option {p} in gestation")
+            s = o.trigger[r, k].unsqueeze(0)
+            others = active[r].nonzero().squeeze(-1)
+            if bool(o.gestating[r, others].any()):
+                bad.append(f"run {r}: option {k} created while an option's set is the whole space")
+            if bool(ic.contains(s.expand(others.numel(), -1), torch.full_like(others, r), others).any()):
+                bad.append(f"run {r}: option {k} created inside an existing initiation set")
+        for r, k in o.mature.nonzero().tolist():
+            now = (ic.weight[r, k].clone(), int(ic.size[r, k]), int(o.successes[r, k]))
+            if (r, k) not in frozen:
+                frozen[(r, k)] = now
+                if now[2] != o.gestation:
+                    bad.append(f"run {r}: option {k} matured after {now[2]} successes")
+            elif not (torch.equal(now[0], frozen[(r, k)][0]) and now[1:] == frozen[(r, k)][1:]):
+                bad.append(f"run {r}: mature option {k}'s initiation set changed")
+    return tr, bad
+
+
+def test_pinball_chain_grows_from_the_goal_backwards_by_the_rules(grown):
+    tr, bad = grown
+    o = tr.manager.options
+    assert bad == []
+    assert o.run_parent[:, 0].tolist() == [-1, -1] and o.active[:, 0].all()  # the goal's option first
+    depth = [int(o.active[r].sum()) for r in range(2)]
+    assert max(depth) >= 3  # a chain: goal <- 0 <- 1 <- 2
+    for r in range(2):
+        for k in range(1, depth[r]):
+            assert int(o.run_parent[r, k]) == k - 1  # one option an event: each targets the one before
+    assert tr.log.option_successes.sum() > 0
+
+
+def test_save_load_round_trips_an_agent_mid_chain(grown, tmp_path):
+    tr, _ = grown
+    man, o = tr.manager, tr.manager.options
+    assert o.gestating.any() and o.mature.any()  # mid-chain: a target event and an option in gestation
+    agent, loaded = load_agent(save_agent(tmp_path / "sc.pt", tr.agent, man))
+    assert isinstance(agent, SkillChainingAgent) and agent.config == tr.agent.config
+    sd, sd2 = man.state_dict(), loaded.state_dict()
+    assert sd.keys() == sd2.keys() and all(torch.equal(sd[k], sd2[k]) for k in sd)
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(64, 4, generator=g) * torch.tensor([1.0, 1.0, 2.0, 2.0]) - torch.tensor([0.0, 0.0, 1.0, 1.0])
+    run = torch.arange(64) % 2
+    for m in (man, loaded):
+        m.generator.manual_seed(11)
+    assert torch.equal(man.choose(x, run), loaded.choose(x, run))
+    assert torch.equal(man.mask(x, run), loaded.mask(x, run))
+    opt = torch.arange(64) % int(o.active.sum(1).min())
+    assert torch.equal(o.q_values(x, run, opt), loaded.options.q_values(x, run, opt))
+    assert torch.equal(o.terminates(x, run, opt, torch.zeros_like(opt))[0],
+                       loaded.options.terminates(x, run, opt, torch.zeros_like(opt))[0])
+
+
+# ---------------------------------------------------------------------- replay + skill chaining
+def test_demonstrations_replay_into_the_manager_last_step_first():
+    x = torch.tensor([[0.2, 0.5, 0.0, 0.0], [0.3, 0.5, 0.1, 0.0]])
+    demo = {"observation": x, "action": torch.tensor([0, 4]), "reward": torch.tensor([-5.0, 10000.0])}
+    s, a, r, k, s2, a2, term = demonstrated_transitions([demo])
+    assert a.tolist() == [4, 0] and r.tolist() == [10000.0, -5.0] and term.tolist() == [True, False]
+    assert torch.equal(s2[1], x[1]) and a2[1] == 4 and k.tolist() == [1, 1]
+    agent = tiny_agent(manager=ManagerConfig(order=2, replay=1))
+    with pytest.raises(ValueError, match="needs the demonstrations"):
+        agent.build(2, 5, torch.Generator())
+    agent.demonstrations = [demo]
+    man = agent.build(2, 5, torch.Generator())
+    phi = man.features(x)
+    gain = man.q.alpha * (man.q.step_scales * phi * phi).sum(1)  # one update from zero weights
+    q_last = 10000.0 * gain[1]
+    phi01 = man.q.alpha * (man.q.step_scales * phi[0] * phi[1]).sum()
+    q_first = (-5.0 + q_last) * gain[0]  # its target bootstraps from the updated last step
+    q = man.q.q_values(phi, torch.zeros(2, dtype=torch.long))
+    torch.testing.assert_close(q[:, 4].double(), torch.stack([10000.0 * phi01, q_last]).double(), rtol=1e-5, atol=1e-3)
+    torch.testing.assert_close(q[0, 0].double(), q_first.double(), rtol=1e-5, atol=1e-3)
+
+
+# ---------------------------------------------------------------------- pre-learned skills
+def test_prelearned_skills_are_cached_by_config_and_start_with_a_fresh_manager(tmp_path, monkeypatch):
+    from cst_torchrl.agents import prelearned
+
+    agent = tiny_agent(manager=ManagerConfig(order=2, replay=0, epsilon=0.5, initial_value=3.0))
+    kw = dict(runs=2, episodes=2, seed=1, cache_dir=tmp_path, env_id="tiny", max_episode_steps=60)
+    path = prelearn(agent, tiny_pinball(2), **kw)
+    _, saved = load_agent(path)
+    monkeypatch.setattr(prelearned, "train", lambda *a, **k: pytest.fail("the cache was not used"))
+    assert prelearn(agent, tiny_pinball(2), **kw) == path
+    other = tiny_agent(manager=agent.config.manager, gestation=3)
+    with pytest.raises(pytest.fail.Exception):
+        prelearn(other, tiny_pinball(2), **kw)  # another config: another key, so it would train
+    man = PrelearnedAgent.from_file(path).build(2, 5, torch.Generator())
+    o, so = man.options.state_dict(), saved.options.state_dict()
+    assert all(torch.equal(o[k], so[k]) for k in so)  # the pre-learned options, as saved
+    w = man.q.weight
+    assert bool((w[..., 0] == 3.0).all()) and not w[..., 1:].any()  # the manager starts afresh
+    assert saved.q.weight[..., 1:].any()
+    with pytest.raises(ValueError, match="pre-learned for 2 runs"):
+        PrelearnedAgent.from_file(path).build(3, 5, torch.Generator())
