@@ -213,13 +213,13 @@ def test_save_load_round_trips_an_agent_mid_chain(grown, tmp_path):
 def test_demonstrations_replay_into_the_manager_last_step_first():
     x = torch.tensor([[0.2, 0.5, 0.0, 0.0], [0.3, 0.5, 0.1, 0.0]])
     demo = {"observation": x, "action": torch.tensor([0, 4]), "reward": torch.tensor([-5.0, 10000.0])}
-    s, a, r, k, s2, a2, term = demonstrated_transitions([demo])
+    _, a, r, k, s2, a2, term = demonstrated_transitions([demo])
     assert a.tolist() == [4, 0] and r.tolist() == [10000.0, -5.0] and term.tolist() == [True, False]
     assert torch.equal(s2[1], x[1]) and a2[1] == 4 and k.tolist() == [1, 1]
-    agent = tiny_agent(manager=ManagerConfig(order=2, replay=1))
     with pytest.raises(ValueError, match="needs the demonstrations"):
-        agent.build(2, 5, torch.Generator())
-    agent.demonstrations = [demo]
+        tiny_agent(manager=ManagerConfig(order=2, replay=1)).build(2, 5, torch.Generator())
+    agent = SkillChainingAgent.after_replay(FULL, [demo], tiny_agent().config, passes=1)
+    assert agent.config.manager.replay == 1 and agent.config.order == 2
     man = agent.build(2, 5, torch.Generator())
     phi = man.features(x)
     gain = man.q.alpha * (man.q.step_scales * phi * phi).sum(1)  # one update from zero weights

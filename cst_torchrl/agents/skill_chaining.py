@@ -67,6 +67,16 @@ class SkillChainingAgent:
     demonstrations: Optional[Sequence[dict]] = field(default=None, repr=False)
     name: str = "skill_chaining"
 
+    @classmethod
+    def after_replay(cls, abstraction: Abstraction, demonstrations: Sequence[dict],
+                     config: Optional[SkillChainingConfig] = None, passes: int = 10) -> "SkillChainingAgent":
+        """Replay + skill chaining (the paper's fifth agent): ``config`` (default
+        :class:`SkillChainingConfig`) with ``passes`` of replay of ``demonstrations`` into the
+        manager first (10: the CST paper's episodes of replay for its skill policies)."""
+        c = SkillChainingConfig() if config is None else config
+        c = dataclasses.replace(c, manager=dataclasses.replace(c.manager, replay=int(passes)))
+        return cls(abstraction, c, list(demonstrations), name="replay_skill_chaining")
+
     def options(self, runs: int, num_actions: int) -> GrowingOptionSet:
         """An empty :class:`GrowingOptionSet` of ``runs`` runs."""
         c = self.config
