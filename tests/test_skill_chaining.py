@@ -252,3 +252,18 @@ def test_prelearned_skills_are_cached_by_config_and_start_with_a_fresh_manager(t
     assert saved.q.weight[..., 1:].any()
     with pytest.raises(ValueError, match="pre-learned for 2 runs"):
         PrelearnedAgent.from_file(path).build(3, 5, torch.Generator())
+
+
+def test_resume_mid_chain_equals_an_uninterrupted_run(tmp_path):
+    from cst_torchrl.agents import train
+
+    kw = dict(episodes=6, runs=2, seed=1, max_episode_steps=100, progress=False)
+    ref = train(tiny_agent(), tiny_pinball(2, seed=1), **kw)
+    part = train(tiny_agent(), tiny_pinball(2, seed=1), checkpoint_path=tmp_path / "run.pt", stop_after_steps=500, **kw)
+    assert part.manager.options.active.any() and torch.isnan(part.returns).any()  # stopped with options grown
+    out = train(tiny_agent(), tiny_pinball(2, seed=7), checkpoint_path=tmp_path / "run.pt", resume=True, **kw)
+    assert torch.equal(out.returns, ref.returns)
+    sd, sd2 = ref.manager.state_dict(), out.manager.state_dict()
+    assert all(torch.equal(sd[k], sd2[k]) for k in sd)
+    sd0 = part.manager.options.state_dict()
+    assert not all(torch.equal(sd0[k], sd2[f"options.{k}"]) for k in sd0)  # the options went on learning

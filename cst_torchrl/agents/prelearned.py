@@ -69,6 +69,10 @@ class PrelearnedAgent(SkillChainingAgent):
     source: Path = None
     name: str = "prelearned"
 
+    def __post_init__(self):
+        if self.source is None:
+            raise ValueError("PrelearnedAgent needs the source file of prelearn (PrelearnedAgent.from_file(path))")
+
     @classmethod
     def from_file(cls, source, name: str = "prelearned") -> "PrelearnedAgent":
         agent, _ = load_agent(source)
