@@ -103,15 +103,16 @@ def test_segments_that_only_touch_do_not_merge_but_overlapping_ones_do():
 def test_overlap_test_equals_a_direct_count_over_member_segments():
     g = torch.Generator().manual_seed(0)
     for trial in range(30):
+        k = [3, 40][trial % 2]  # 40: the test runs over blocks of members
         members = [torch.rand(int(torch.randint(5, 30, (1,), generator=g)), 2, generator=g, dtype=torch.float64) * 0.3
-                   + torch.rand(2, generator=g, dtype=torch.float64) * 0.5 for _ in range(3)]
+                   + torch.rand(2, generator=g, dtype=torch.float64) * 0.5 for _ in range(k)]
         seg = torch.rand(20, 2, generator=g, dtype=torch.float64) * 0.3 + torch.rand(2, generator=g, dtype=torch.float64) * 0.5
         share = [0.0, 0.1, 0.3][trial % 3]
         tree = SkillTree(MODELS, ORDER, PRIOR, overlap=0.05, gamma=0.0, overlap_share=share)
-        for k, o in enumerate(members):
+        for o in members:
             tree.chains.append(SkillChain([Segment(0, len(o) - 1, 0, "xy", 0.0)], len(o), 0.0))
             tree.observations.append(o)
-        node = SimpleNamespace(id=0, model=0, members=[(k, 0) for k in range(3)], region=None)
+        node = SimpleNamespace(id=0, model=0, members=[(j, 0) for j in range(k)], region=None)
         tree.nodes.append(node)
         expect = False
         for o in members:  # brute force: each pair of states by its own distance
@@ -224,3 +225,24 @@ def test_walks_of_one_skill_merge_and_a_different_skill_over_the_same_states_doe
     same = [gains(walk(s), walk(s + 100)) for s in range(10)]
     other = [gains(walk(s), walk(s + 100, start=0.8, goal=0.2)) for s in range(10)]  # the same states, the other way
     assert all(g > 0 for g in same) and all(g < 0 for g in other)
+
+
+def test_a_segment_joins_a_node_of_another_abstraction_only_with_its_motor_and_when_the_evidence_says_so():
+    # two views of the same state (columns swapped): a segment labelled with either fits the other's
+    YX = Abstraction("yx", (1, 0), (0.0, 0.0), (1.0, 1.0))
+    a, b, far = one_piece(0, 0.1, 0.9), one_piece(1, 0.1, 0.9), one_piece(2, 0.1, 0.9)
+    far = (far[0], far[1] + 5.0 * far[0][:, 0])  # the same states, another value function
+
+    def tree(models, trajs, labels):
+        chains = [SkillChain([Segment(0, len(o) - 1, q, models[q].name, 0.0)], len(o), 0.0)
+                  for (o, _), q in zip(trajs, labels)]
+        return SkillTree.from_chains(chains, [o for o, _ in trajs], models, rewards=[y for _, y in trajs],
+                                     merge_order=ORDER, prior=PRIOR, gamma=0.0)
+
+    views = [Model.fourier(XY, 1), Model.fourier(YX, 1)]
+    t = tree(views, [a, b], [0, 1])
+    assert len(t) == 1 and t.nodes[0].model == 0 and t.nodes[0].members == [(0, 0), (1, 0)]
+    assert len(tree(views, [a, far], [0, 1])) == 2  # the evidence refuses another function
+    motors = [Model.fourier(Abstraction("xy", (0, 1), (0.0, 0.0), (1.0, 1.0), motor=0), 1),
+              Model.fourier(Abstraction("yx", (1, 0), (0.0, 0.0), (1.0, 1.0), motor=1), 1)]
+    assert len(tree(motors, [a, b], [0, 1])) == 2  # never across motor abstractions

@@ -29,6 +29,8 @@ from cst_torchrl.skills.chain import Segment, SkillChain
 
 __all__ = ["SkillNode", "SkillTree", "TREE_FORMAT", "TREE_VERSION"]
 
+_MEMBER_BLOCK = 16  # members of a node compared with a segment at once by the overlap test
+
 TREE_FORMAT = "cst-torchrl/skill-tree"
 # 2: checksummed (cst_torchrl.sealed), demonstrations' actions and rewards; 3: merge statistics in
 # first differences, the overlap share
@@ -52,7 +54,7 @@ class SkillNode:
     members: list[tuple[int, int]] = field(default_factory=list)
     #: ``stats.terms(prior)`` under the tree's prior, kept from the last merge test (not saved)
     terms: tuple[Tensor, Tensor] | None = field(default=None, repr=False, compare=False)
-    #: :meth:`SkillTree.region`: the members' states in the abstraction, their box, their member (not saved)
+    #: :meth:`SkillTree.region`: the members' states in the abstraction, their box, their lengths (not saved)
     region: tuple[Tensor, Tensor, Tensor] | None = field(default=None, repr=False, compare=False)
 
 
@@ -156,82 +158,105 @@ class SkillTree:
         self.rewards.append(rewards)
         if actions is not None:
             self.actions.append(torch.as_tensor(actions).reshape(-1).long())
-        stats = [self.merge_stats(s.model, observation[s.start:s.end + 1], rewards[s.start:s.end + 1]) for s in chain]
         ids = [-1] * len(chain)
         parent, candidates = None, self.roots
         i = len(chain) - 1
         while i >= 0:  # from the final segment backwards, as long as segments merge
-            node, terms = self._best_match(chain[i], stats[i], observation, candidates)
+            node, stats, terms = self._best_match(chain[i], observation, rewards, candidates)
             if node is None:
                 break
-            node.stats, node.terms = node.stats + stats[i], terms
+            node.stats, node.terms = node.stats + stats, terms
             node.members.append((k, i))
-            node.region = None
             ids[i], parent = node.id, node.id
             candidates = self.children(node.id)
             i -= 1
         for j in range(i, -1, -1):  # the rest branches off
             s = chain[j]
-            node = SkillNode(len(self.nodes), parent, s.model, s.model_name, stats[j], [(k, j)])
+            stats = self.merge_stats(s.model, observation[s.start:s.end + 1], rewards[s.start:s.end + 1])
+            node = SkillNode(len(self.nodes), parent, s.model, s.model_name, stats, [(k, j)])
             self.nodes.append(node)
             ids[j], parent = node.id, node.id
         self.assignment.append(ids)
         return ids
 
-    def _best_match(self, seg: Segment, stats: SufficientStats, obs: Tensor,
-                    candidates: list[SkillNode]) -> tuple[SkillNode | None, tuple[Tensor, Tensor] | None]:
+    def _best_match(self, seg: Segment, obs: Tensor, rewards: Tensor, candidates: list[SkillNode]
+                    ) -> tuple[SkillNode | None, SufficientStats | None, tuple[Tensor, Tensor] | None]:
         """The candidate the segment merges with (overlap, then the largest evidence gain), if any,
-        and the terms of their merged statistics. The separate model's evidence comes from the two
-        sides' own terms (the block-diagonal model factorises), each factorised once."""
-        best, best_gain, best_terms, seg_terms = None, 0.0, None, None
-        m = stats.num_features
+        with the segment's statistics under the node's abstraction and the terms of their merged
+        statistics. A node of another abstraction (with the segment's motor abstraction) is a
+        candidate too: merged = one model over both in the node's abstraction, separate = the node's
+        model and the segment's own (docs/deviations.md, "merging across abstractions"). The
+        separate model's evidence comes from the two sides' own terms (the block-diagonal model
+        factorises), each factorised once."""
+        sl = slice(seg.start, seg.end + 1)
+        own = self.merge_stats(seg.model, obs[sl], rewards[sl])
+        own_terms = own.terms(self.prior)
+        under = {seg.model: own}  # the segment's statistics per abstraction
+        motor = self.models[seg.model].abstraction.motor
+        best, best_gain, best_stats, best_terms = None, 0.0, None, None
         for node in candidates:
-            if node.model != seg.model or not self.overlaps(node, obs[seg.start : seg.end + 1], seg.model):
+            if self.models[node.model].abstraction.motor != motor or not self.overlaps(node, obs[sl], node.model):
                 continue
-            if seg_terms is None:
-                seg_terms = stats.terms(self.prior)
+            if node.model not in under:
+                under[node.model] = self.merge_stats(node.model, obs[sl], rewards[sl])
+            stats = under[node.model]
             if node.terms is None:
                 node.terms = node.stats.terms(self.prior)
             merged_stats = node.stats + stats
             merged_terms = merged_stats.terms(self.prior)
-            merged = self.prior.log_evidence(*merged_terms, merged_stats.n, m)
-            separate = self.prior.log_evidence(node.terms[0] + seg_terms[0], node.terms[1] + seg_terms[1],
-                                               merged_stats.n, 2 * m)
+            merged = self.prior.log_evidence(*merged_terms, merged_stats.n, stats.num_features)
+            separate = self.prior.log_evidence(node.terms[0] + own_terms[0], node.terms[1] + own_terms[1],
+                                               merged_stats.n, stats.num_features + own.num_features)
             gain = float(merged - separate)
             if gain > best_gain:
-                best, best_gain, best_terms = node, gain, merged_terms
-        return best, best_terms
+                best, best_gain, best_stats, best_terms = node, gain, stats, merged_terms
+        return best, best_stats, best_terms
 
     def overlaps(self, node: SkillNode, states: Tensor, model: int) -> bool:
         """The fast test: do ``states [n, D]`` (a segment, in model ``model``'s abstraction) and one
         of the node's segments overlap? Each of the two must have a share ``overlap_share`` of its
         states within ``overlap`` of the other's states; a node whose box lies further than
-        ``overlap`` from the segment's fails at once."""
+        ``overlap`` from the segment's fails at once. Members are tested newest first, a block at a
+        time, up to the first that overlaps."""
         a = self.models[model].abstraction(states.double())
-        b, box, member = self.region(node)
+        x, box, lengths = self.region(node)
         r = self.overlap
         if ((a.amin(0) > box[1] + r) | (a.amax(0) < box[0] - r)).any():
             return False
-        close = torch.cdist(a, b) <= r  # [n, n_node]
-        if self.overlap_share <= 0:
-            return bool(close.any())
-        k = len(node.members)
-        ends = torch.cumsum(torch.bincount(member, minlength=k), 0)  # members are contiguous runs of columns
-        count = torch.cat([close.new_zeros(len(a), 1, dtype=torch.long), close.long().cumsum(1)], 1)
-        near = (count[:, ends] - count[:, ends - torch.bincount(member, minlength=k)]) > 0  # [n, k]
-        share_seg = near.double().mean(0)                           # [k] the segment's share near member j
-        share_member = (torch.zeros(k, dtype=torch.float64).index_add_(0, member, close.any(0).double())
-                        / torch.bincount(member, minlength=k))      # [k] member j's share near the segment
-        return bool(((share_seg >= self.overlap_share) & (share_member >= self.overlap_share)).any())
+        ends = torch.cumsum(lengths, 0)
+        k = len(lengths)
+        for hi in range(k, 0, -_MEMBER_BLOCK):
+            lo = max(hi - _MEMBER_BLOCK, 0)
+            first = int(ends[lo - 1]) if lo else 0
+            close = torch.cdist(a, x[first : int(ends[hi - 1])]) <= r  # [n, states of members lo..hi-1]
+            if self.overlap_share <= 0:
+                if close.any():
+                    return True
+                continue
+            stop = ends[lo:hi] - first
+            count = torch.cat([close.new_zeros(len(a), 1, dtype=torch.long), close.long().cumsum(1)], 1)
+            near = (count[:, stop] - count[:, stop - lengths[lo:hi]]) > 0      # [n, block]
+            share_seg = near.double().mean(0)                                  # the segment's share near each
+            hit = torch.cat([close.new_zeros(1, dtype=torch.long), close.any(0).long().cumsum(0)])
+            share_member = (hit[stop] - hit[stop - lengths[lo:hi]]) / lengths[lo:hi]  # each one's share near it
+            if ((share_seg >= self.overlap_share) & (share_member >= self.overlap_share)).any():
+                return True
+        return False
 
     def region(self, node: SkillNode) -> tuple[Tensor, Tensor, Tensor]:
-        """The node's states in its abstraction's coordinates ``[n, d]``, their box ``[2, d]``
-        (low, high) and the member each belongs to ``[n]`` (long), kept until the members change."""
-        if node.region is None:
-            x = self.models[node.model].abstraction(self.member_states(node.id).double())
-            lengths = torch.tensor([self.chains[k][j].length for k, j in node.members])
-            member = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
-            node.region = (x, torch.stack([x.amin(0), x.amax(0)]), member)
+        """The node's states in its abstraction's coordinates ``[n, d]`` (its members' in order),
+        their box ``[2, d]`` (low, high) and each member's number of states ``[k]`` (long), kept and
+        extended as members join."""
+        if node.region is None or len(node.region[2]) != len(node.members):
+            have = 0 if node.region is None else len(node.region[2])
+            new = node.members[have:]
+            x = self.models[node.model].abstraction(torch.cat(
+                [self.observations[k][self.chains[k][j].start : self.chains[k][j].end + 1] for k, j in new]).double())
+            lengths = torch.tensor([self.chains[k][j].length for k, j in new])
+            if node.region is not None:
+                x = torch.cat([node.region[0], x])
+                lengths = torch.cat([node.region[2], lengths])
+            node.region = (x, torch.stack([x.amin(0), x.amax(0)]), lengths)
         return node.region
 
     # ------------------------------------------------------------------ reading
