@@ -246,3 +246,15 @@ def test_a_segment_joins_a_node_of_another_abstraction_only_with_its_motor_and_w
     motors = [Model.fourier(Abstraction("xy", (0, 1), (0.0, 0.0), (1.0, 1.0), motor=0), 1),
               Model.fourier(Abstraction("yx", (1, 0), (0.0, 0.0), (1.0, 1.0), motor=1), 1)]
     assert len(tree(motors, [a, b], [0, 1])) == 2  # never across motor abstractions
+
+
+def test_merge_basis_is_the_learners_up_to_the_feature_cap_and_the_value_fit_keeps_the_learners():
+    models = [Model.fourier(Abstraction(f"d{d}", tuple(range(d)), (0.0,) * d, (1.0,) * d), 1) for d in (1, 4, 5)]
+    tree = SkillTree(models, 3, PRIOR)
+    assert [tree.merge_basis_order(q) for q in range(3)] == [3, 3, 2]  # 4, 256 and 243 features (1,024 > 256)
+    assert SkillTree(models, 3, PRIOR, max_merge_features=1).merge_basis_order(2) == 1
+    obs = torch.rand(30, 5, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    assert tree.merge_stats(2, obs, torch.ones(30)).num_features == 3 ** 5
+    chain = SkillChain([Segment(0, 29, 2, "d5", 0.0)], 30, 0.0)
+    tree.add_chain(chain, obs, rewards=-torch.ones(30))
+    assert tree.value_stats(0).num_features == 4 ** 5 and tree.nodes[0].stats.num_features == 3 ** 5

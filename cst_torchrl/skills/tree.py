@@ -64,7 +64,8 @@ class SkillTree:
 
     Args:
         models: the segmentation models (their abstractions are the skills' abstractions).
-        merge_order: order of the learner's Fourier basis used for the evidence test.
+        merge_order: order of the learner's Fourier basis: the least-squares value fit's
+            (:meth:`value_stats`), and the evidence test's up to ``max_merge_features``.
         prior: evidence prior of the merge test.
         overlap: a state is inside a region when some state of the region is within this distance
             (Euclidean, in the abstraction's ``[0, 1]^d`` coordinates).
@@ -85,6 +86,7 @@ class SkillTree:
     overlap: float = 0.05
     gamma: float = 1.0
     overlap_share: float = 0.1
+    max_merge_features: int = 256
     nodes: list[SkillNode] = field(default_factory=list)
     chains: list[SkillChain] = field(default_factory=list)
     observations: list[Tensor] = field(default_factory=list, repr=False)
@@ -97,14 +99,14 @@ class SkillTree:
     def from_chains(cls, chains: Sequence[SkillChain], observations: Sequence[Tensor], models: Sequence[Model],
                     *, rewards: Sequence[Tensor], merge_order: int, prior: EvidencePrior = EvidencePrior(),
                     overlap: float = 0.05, gamma: float = 1.0, overlap_share: float = 0.1,
-                    actions: Sequence[Tensor] | None = None) -> "SkillTree":
+                    max_merge_features: int = 256, actions: Sequence[Tensor] | None = None) -> "SkillTree":
         """Merge ``chains`` of ``observations [T_k, D]`` with their ``rewards [T_k]`` (and the
         demonstrations' ``actions [T_k]``, if given)."""
         n = len(chains)
         if any(x is not None and len(x) != n for x in (observations, actions, rewards)):
             raise ValueError(f"{n} chains, {len(observations)} observation tensors, {len(rewards)} rewards"
                              + ("" if actions is None else f", {len(actions)} actions"))
-        tree = cls(list(models), merge_order, prior, overlap, gamma, overlap_share)
+        tree = cls(list(models), merge_order, prior, overlap, gamma, overlap_share, max_merge_features)
         for k, (chain, obs) in enumerate(zip(chains, observations)):
             tree.add_chain(chain, obs, rewards=rewards[k], actions=None if actions is None else actions[k])
         return tree
@@ -118,7 +120,7 @@ class SkillTree:
         residuals are the rewards' own noise, independent from step to step, where those of the
         return target (:meth:`value_stats`) add up along a trajectory; docs/deviations.md,
         "merge test in first differences". Float64."""
-        phi = self._features(model, observation)
+        phi = self._features(model, observation, self.merge_basis_order(model))
         d = phi.clone()
         d[:-1] -= self.gamma * phi[1:]
         return SufficientStats.from_targets(d, rewards.double())
@@ -132,14 +134,25 @@ class SkillTree:
         for k, j in node.members:
             seg = self.chains[k][j]
             sl = slice(seg.start, seg.end + 1)
-            s = SufficientStats.from_rewards(self._features(node.model, self.observations[k][sl]),
+            s = SufficientStats.from_rewards(self._features(node.model, self.observations[k][sl], self.merge_order),
                                              self.rewards[k][sl].double(), self.gamma)
             out = s if out is None else out + s
         return out
 
-    def _features(self, model: int, observation: Tensor) -> Tensor:
+    def merge_basis_order(self, model: int) -> int:
+        """The evidence test's Fourier order over model ``model``'s abstraction: ``merge_order``, or
+        the largest order below it whose ``(order + 1)^d`` features are at most
+        ``max_merge_features`` (at least 1): the test's cost grows as the cube of its features, and a
+        full basis in many dimensions has more of them than a segment has states
+        (docs/deviations.md, "merge basis sized to the data")."""
+        d, order = self.models[model].abstraction.dim, self.merge_order
+        while order > 1 and (order + 1) ** d > self.max_merge_features:
+            order -= 1
+        return order
+
+    def _features(self, model: int, observation: Tensor, order: int) -> Tensor:
         m = self.models[model]
-        return m.with_basis(FourierBasis(m.abstraction.dim, self.merge_order)).features(observation, torch.float64)
+        return m.with_basis(FourierBasis(m.abstraction.dim, order)).features(observation, torch.float64)
 
     def add_chain(self, chain: SkillChain, observation: Tensor, *, rewards: Tensor,
                   actions: Tensor | None = None) -> list[int]:
@@ -316,6 +329,7 @@ class SkillTree:
             "prior": [self.prior.weight_var, self.prior.u, self.prior.v],
             "overlap": self.overlap,
             "overlap_share": self.overlap_share,
+            "max_merge_features": self.max_merge_features,
             "gamma": self.gamma,
             "nodes": [{"id": n.id, "parent": n.parent, "model": n.model, "model_name": n.model_name,
                        "members": n.members} for n in self.nodes],
@@ -334,7 +348,7 @@ class SkillTree:
     def from_payload(cls, meta: dict, t: dict[str, Tensor]) -> "SkillTree":
         models = [_model_from_spec(s) for s in meta["models"]]
         tree = cls(models, meta["merge_order"], EvidencePrior(*meta["prior"]), meta["overlap"], meta["gamma"],
-                   meta["overlap_share"])
+                   meta["overlap_share"], meta["max_merge_features"])
         for n in meta["nodes"]:
             stats = SufficientStats(*(t[f"node{n['id']}.{k}"] for k in ("A", "b", "S", "n")))
             tree.nodes.append(SkillNode(n["id"], n["parent"], n["model"], n["model_name"], stats,
