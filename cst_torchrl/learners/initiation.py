@@ -50,6 +50,8 @@ import torch
 from torch import Tensor, nn
 
 from cst_torchrl.basis import Abstraction, PolynomialBasis
+from cst_torchrl.learners import kernels
+from cst_torchrl.learners.kernels import view
 
 __all__ = ["InitiationClassifier", "logistic_grad"]
 
@@ -214,10 +216,14 @@ class InitiationClassifier(nn.Module):
         L = torch.linalg.eigvalsh(gram.double())[..., -1].to(u.dtype) / 4.0 + self.l2
         step = torch.clamp(1.0 / L.clamp_min(1e-12), max=self.lr).unsqueeze(-1)  # [P, 1]
         w = self.weight[pairs].clone()
-        yf, vf = y.to(w.dtype), valid.to(w.dtype)
-        for it in range(int(n_sw.max())):
-            g = logistic_grad(w, feats, yf, vf, self.l2)
-            w = w - (step * (it < n_sw).unsqueeze(-1).to(step.dtype)) * g
+        if kernels.compiled(w):
+            kernels.logistic_descent(view(w), view(feats.contiguous()), view(y.contiguous()), view(size.contiguous()),
+                                     view(step.squeeze(-1).contiguous()), view(n_sw.contiguous()), self.l2)
+        else:
+            yf, vf = y.to(w.dtype), valid.to(w.dtype)
+            for it in range(int(n_sw.max())):
+                g = logistic_grad(w, feats, yf, vf, self.l2)
+                w = w - (step * (it < n_sw).unsqueeze(-1).to(step.dtype)) * g
         self.weight[pairs] = w
         self.fitted[pairs] = True
         return touched
