@@ -50,6 +50,7 @@ class Abstraction:
             raise ValueError(f"abstraction {self.name!r}: every high must exceed its low")
         if any(c < 0 for c in self.columns):
             raise ValueError(f"abstraction {self.name!r}: negative column index")
+        object.__setattr__(self, "_cached", {})
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "Abstraction":
@@ -67,10 +68,15 @@ class Abstraction:
                 f"abstraction {self.name!r} reads column {max(self.columns)} but the observation "
                 f"has {observation.shape[-1]} columns"
             )
-        x = observation[..., list(self.columns)]
-        low = torch.tensor(self.low, dtype=x.dtype, device=x.device)
-        high = torch.tensor(self.high, dtype=x.dtype, device=x.device)
-        return ((x - low) / (high - low)).clamp(0.0, 1.0)
+        key = (observation.dtype, observation.device)
+        cached = self._cached.get(key)
+        if cached is None:  # the columns and bounds as tensors, made once per dtype and device
+            d = observation.device
+            low = torch.tensor(self.low, dtype=observation.dtype, device=d)
+            cached = self._cached[key] = (torch.tensor(self.columns, device=d), low,
+                                          torch.tensor(self.high, dtype=observation.dtype, device=d) - low)
+        x = observation.index_select(-1, cached[0])
+        return ((x - cached[1]) / cached[2]).clamp(0.0, 1.0)
 
 
 class _Basis:
@@ -114,10 +120,14 @@ class FourierBasis(_Basis):
         self.coefficients = torch.tensor(
             list(itertools.product(range(order + 1), repeat=dim)), dtype=torch.float64
         )
+        self._cast: dict = {}
 
     def __call__(self, x: Tensor) -> Tensor:
-        c = self.coefficients.to(dtype=x.dtype, device=x.device)
-        return torch.cos(torch.pi * (x @ c.T))
+        key = (x.dtype, x.device)
+        ct = self._cast.get(key)
+        if ct is None:  # the coefficients' transpose, made once per dtype and device
+            ct = self._cast[key] = self.coefficients.to(dtype=x.dtype, device=x.device).T
+        return torch.cos(torch.pi * (x @ ct))
 
     def step_scales(self) -> Tensor:
         """Per-feature learning-rate scale ``1 / ||c||_2`` (1 for ``c = 0``), shape ``[m]``."""

@@ -45,7 +45,8 @@ from torch import Tensor
 
 from cst_torchrl.actions import DiscreteActions
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
-from cst_torchrl.learners import LinearQ, epsilon_greedy
+from cst_torchrl.learners import LinearQ, epsilon_greedy, kernels
+from cst_torchrl.learners.kernels import view
 
 __all__ = ["OptionManager", "OptionState", "greedy_now"]
 
@@ -122,6 +123,7 @@ class OptionManager(TensorDictModuleBase):
         self.q.weight[..., 0] = initial_value  # the Fourier basis's constant feature: Q = initial_value everywhere
         self.generator = generator if generator is not None else torch.Generator()
         self.observation_key = observation_key
+        self._runs: dict = {}
         self.in_keys = [observation_key] + [("cst", k) for k in STATE_KEYS]
         self.out_keys = ["action"] + [("cst", k) for k in ("action", *STATE_KEYS, "decision", "option_ended",
                                                             "option_success")]
@@ -131,7 +133,11 @@ class OptionManager(TensorDictModuleBase):
         return abstract_features(self.abstraction, self.basis, obs, self.q.weight.dtype)
 
     def run_index(self, batch: int, device=None) -> Tensor:
-        return torch.arange(batch, device=device) // self.envs_per_run
+        """The run of each of ``batch`` env rows, ``[batch]`` long (made once per size and device)."""
+        key = (int(batch), torch.device(device if device is not None else "cpu"))
+        if key not in self._runs:
+            self._runs[key] = torch.arange(batch, device=device) // self.envs_per_run
+        return self._runs[key]
 
     def mask(self, obs: Tensor, run: Tensor, inside: Optional[Tensor] = None) -> Tensor:
         """Allowed choices ``[B, A + O]``: every primitive, and the available options (``inside``:
@@ -167,6 +173,8 @@ class OptionManager(TensorDictModuleBase):
             ended, success = self.options.terminates(obs, run, option, steps, inside=inside)
         else:
             ended = success = torch.zeros(B, dtype=torch.bool, device=obs.device)
+        if kernels.compiled(self.q.weight) and (self.options is None or len(self.options.groups) == 1):
+            return self._compiled_step(obs, state, run, ended, success, epsilon, inside)
         need = (option < 0) | ended
         new = self.choose(obs, run, epsilon=epsilon, inside=inside)
         choice = torch.where(need, new, choice)
@@ -179,6 +187,44 @@ class OptionManager(TensorDictModuleBase):
             action = torch.where(option >= 0, opt_action, choice)
         else:
             action = choice
+        return StepOut(action, OptionState(option, steps + 1, choice, start), need, ended, success, state)
+
+    def _compiled_step(self, obs: Tensor, state: OptionState, run: Tensor, ended: Tensor, success: Tensor,
+                       epsilon: Optional[float], inside: Optional[Tensor]) -> StepOut:
+        """:meth:`step` on the CPU with one abstraction group: the decision and the options' actions
+        in two kernels (:func:`~cst_torchrl.learners.kernels.manager_decide`,
+        :func:`~cst_torchrl.learners.kernels.option_act`), drawing what :meth:`choose` and
+        :meth:`OptionSet.act <cst_torchrl.skills.option.OptionSet.act>` draw, in the same order."""
+        B, A, O, g = obs.shape[0], self.num_actions, self.num_options, self.generator
+        W = self.q.weight
+        option, steps, choice = (t.long().clone() for t in state[:3])
+        opts = self.options
+        if opts is None:
+            inside, parent = torch.zeros(B, 0, dtype=torch.bool), torch.zeros(0, dtype=torch.long)
+        else:
+            inside, parent = (opts.contains(obs, run) if inside is None else inside), opts.parent
+        eps = self.q.epsilon if epsilon is None else epsilon
+        u_tie, u_exp = (torch.rand((B, A + O), generator=g) for _ in range(2))
+        u_flag = torch.rand((B,), generator=g)
+        q, mask = torch.empty(B, A + O, dtype=W.dtype), torch.empty(B, A + O, dtype=torch.bool)
+        new, need = torch.empty(B, dtype=torch.long), torch.empty(B, dtype=torch.bool)
+        kernels.manager_decide(view(self.features(obs).contiguous()), view(W.view(self.num_runs, A + O, -1)),
+                               view(run.long().contiguous()), view(inside.contiguous()), view(parent), view(option),
+                               view(steps), view(choice), view(ended.contiguous()), view(u_tie), view(u_exp),
+                               view(u_flag), float(eps), A, view(q), view(mask), view(new), view(need))
+        start = torch.where(need.unsqueeze(-1), obs.to(state.start.dtype), state.start)
+        action = choice
+        if opts is not None and bool((option >= 0).any()):
+            grp = opts.groups[0]
+            eps = grp.q.epsilon if epsilon is None else epsilon
+            u_tie, u_exp = (torch.rand((B, opts.num_actions), generator=g) for _ in range(2))
+            u_flag = torch.rand((B,), generator=g)
+            Wo = grp.q.weight
+            action = torch.empty(B, dtype=torch.long)
+            kernels.option_act(view(grp.features(obs).contiguous()), view(Wo.view(-1, *Wo.shape[2:])), Wo.shape[1],
+                               view(run.long().contiguous()), view(opts.local), view(option), view(choice), view(u_tie),
+                               view(u_exp), view(u_flag), float(eps), view(torch.empty(B, opts.num_actions, dtype=Wo.dtype)),
+                               view(action))
         return StepOut(action, OptionState(option, steps + 1, choice, start), need, ended, success, state)
 
     @torch.no_grad()

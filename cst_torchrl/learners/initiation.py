@@ -115,6 +115,7 @@ class InitiationClassifier(nn.Module):
             raise ValueError(f"dim={dim} disagrees with the abstraction's {d}")
         self.abstraction = abstraction
         self.basis = PolynomialBasis(d, order)
+        self._exponents = self.basis.coefficients.long()  # [F, d], for the compiled logits
         self.num_runs, self.num_options, self.dim = int(num_runs), int(num_options), d
         self.lr, self.capacity = float(lr), int(capacity)
         self.sweeps_per_point, self.max_sweeps = int(sweeps_per_point), int(max_sweeps)
@@ -151,6 +152,11 @@ class InitiationClassifier(nn.Module):
         """Layouts: ``x [B, D]`` with ``run_idx, option_idx [B]`` -> ``[B]``; ``x [B, D]`` with
         ``run_idx [B]`` and ``option_idx=None`` -> ``[B, O]`` (every option); ``x [R, E, D]`` with
         ``run_idx=None`` -> ``[R, E, O]`` (one batched matmul)."""
+        if run_idx is not None and option_idx is None and kernels.compiled(self.weight):
+            out = torch.empty(x.shape[0], self.num_options, dtype=self.weight.dtype)
+            kernels.polynomial_logits(view(self.normalise(x).contiguous()), view(self._exponents),
+                                      view(self.weight), view(run_idx.long().contiguous()), view(out))
+            return out
         f = self.features(x)
         if run_idx is None:
             if f.dim() != 3 or f.shape[0] != self.num_runs:

@@ -16,7 +16,8 @@ import numpy as np
 from numba import njit
 from torch import Tensor
 
-__all__ = ["view", "compiled", "torch_reference", "logistic_descent"]
+__all__ = ["view", "compiled", "torch_reference", "logistic_descent", "linear_q_values", "linear_td_update",
+           "epsilon_greedy", "polynomial_logits", "manager_decide", "option_act"]
 
 _ENABLED = True
 
@@ -72,3 +73,138 @@ def logistic_descent(w, feats, labels, size, step, sweeps, l2):
                 wp[f] -= step[p] * g[f]
         for f in range(F):
             w[p, f] = wp[f]
+
+
+@njit(cache=True, fastmath=True)
+def _q(W, k, a, phi, b):
+    """``W[k, a] . phi[b]`` summed in float64 (in any order: ``fastmath`` vectorises the sum)."""
+    s = 0.0
+    for j in range(phi.shape[1]):
+        s += W[k, a, j] * phi[b, j]
+    return s
+
+
+@njit(cache=True, fastmath=True)
+def linear_q_values(W, phi, block, out):
+    """``out[b, a] = W[block[b], a] . phi[b]``: the action values of rows ``phi [B, m]`` under
+    weight blocks ``W [K, A, m]`` (``K`` = runs x options), ``block [B]`` int64, ``out [B, A]``."""
+    for b in range(phi.shape[0]):
+        for a in range(W.shape[1]):
+            out[b, a] = _q(W, block[b], a, phi, b)
+
+
+@njit(cache=True, fastmath=True)
+def linear_td_update(W, scales, phi, block, action, reward, next_phi, next_action, discount, alpha, delta):
+    """The linear TD rule of :class:`~cst_torchrl.learners.LinearQ`, in place on ``W [K, A, m]``:
+    ``target = reward + discount * boot`` with ``boot = Q(s', next_action)`` (Sarsa) or, where
+    ``next_action < 0``, ``max_a' Q(s', a')`` (Q-learning), both under the row's own block;
+    ``delta = target - Q(s, action)`` (every delta from the weights before the batch, written to
+    ``delta [B]``), then ``W[block, action] += alpha * scales * delta * phi``. Rows ``[B]``,
+    ``phi, next_phi [B, m]``."""
+    B, m = phi.shape
+    A = W.shape[1]
+    for b in range(B):
+        k = block[b]
+        if next_action[b] >= 0:
+            boot = _q(W, k, next_action[b], next_phi, b)
+        else:
+            boot = -np.inf
+            for a in range(A):
+                boot = max(boot, _q(W, k, a, next_phi, b))
+        target = reward[b] + discount[b] * boot
+        delta[b] = target - _q(W, k, action[b], phi, b)
+    for b in range(B):
+        k, a = block[b], action[b]
+        step = alpha * delta[b]
+        for j in range(m):
+            W[k, a, j] += step * scales[j] * phi[b, j]
+
+
+@njit(cache=True)
+def epsilon_greedy(q, mask, u_tie, u_explore, u_flag, epsilon, out):
+    """The epsilon-greedy rule of :func:`~cst_torchrl.learners.epsilon_greedy` on drawn uniforms:
+    ``out[b]`` = the allowed action of largest ``u_explore[b]`` where ``u_flag[b] < epsilon``, else
+    the best allowed action of ``q [B, A]`` (ties: the largest ``u_tie[b]``). ``mask [B, A]`` bool."""
+    B, A = q.shape
+    for b in range(B):
+        best = -np.inf
+        for a in range(A):
+            if mask[b, a] and q[b, a] > best:
+                best = q[b, a]
+        pick, top = 0, -2.0
+        explore = u_flag[b] < epsilon
+        for a in range(A):
+            if not mask[b, a]:
+                continue
+            u = u_explore[b, a] if explore else (u_tie[b, a] if q[b, a] == best else -1.0)
+            if u > top:
+                pick, top = a, u
+        out[b] = pick
+
+
+@njit(cache=True, fastmath=True)
+def polynomial_logits(u, exponents, W, run, out):
+    """``out[b, o] = W[run[b], o] . phi(u[b])`` for every option ``o``, ``phi`` the monomials
+    ``prod_j (2 u_j - 1)^exponents[f, j]`` (the initiation classifiers' features): ``u [B, d]`` in
+    ``[0, 1]``, ``exponents [F, d]`` int64, ``W [R, O, F]``, ``run [B]`` int64, ``out [B, O]``."""
+    B, d = u.shape
+    F = exponents.shape[0]
+    phi = np.empty(F)
+    for b in range(B):
+        for f in range(F):
+            v = 1.0
+            for j in range(d):
+                x = 2.0 * u[b, j] - 1.0
+                for _ in range(exponents[f, j]):
+                    v *= x
+            phi[f] = v
+        for o in range(W.shape[1]):
+            s = 0.0
+            for f in range(F):
+                s += W[run[b], o, f] * phi[f]
+            out[b, o] = s
+
+
+@njit(cache=True)
+def manager_decide(phi, W, block, inside, parent, option, steps, choice, ended, u_tie, u_explore, u_flag, epsilon,
+                   num_actions, q, mask, new, need):
+    """The manager's decision (:meth:`OptionManager.step <cst_torchrl.manager.OptionManager.step>`),
+    in place on its state ``option, steps, choice [B]``: rows whose option ended (``ended [B]``)
+    or that run none choose anew, epsilon-greedily (:func:`epsilon_greedy` on the drawn uniforms)
+    over ``Q = W[block] . phi`` (``W [K, A + O, m]``, ``phi [B, m]``) among the primitives and the
+    options available at the state (``inside [B, O]`` holds and the target ``inside[parent]``
+    does not; a root's target, the goal, never holds here). ``need [B]`` marks the new decisions;
+    ``q, mask, new`` are work arrays ``[B, A + O]``, ``[B, A + O]``, ``[B]``."""
+    B = phi.shape[0]
+    O = inside.shape[1]
+    linear_q_values(W, phi, block, q)
+    for b in range(B):
+        for a in range(num_actions):
+            mask[b, a] = True
+        for o in range(O):
+            mask[b, num_actions + o] = inside[b, o] and not (parent[o] >= 0 and inside[b, parent[o]])
+    epsilon_greedy(q, mask, u_tie, u_explore, u_flag, epsilon, new)
+    for b in range(B):
+        need[b] = option[b] < 0 or ended[b]
+        if need[b]:
+            choice[b] = new[b]
+            option[b] = new[b] - num_actions if new[b] >= num_actions else -1
+            steps[b] = 0
+
+
+@njit(cache=True)
+def option_act(phi, W, num_options, run, local, option, choice, u_tie, u_explore, u_flag, epsilon, q, action):
+    """Primitive actions ``action [B]``: the executing option's epsilon-greedy action over its
+    ``Q = W[run * num_options + local[option]] . phi`` (``W [R * O, A, m]``, ``phi [B, m]``,
+    ``local [O]`` the options' indices in ``W``) where ``option [B] >= 0``, else the primitive
+    ``choice``. ``q [B, A]`` is a work array."""
+    B, A = q.shape
+    block = np.empty(B, dtype=np.int64)
+    for b in range(B):
+        block[b] = run[b] * num_options + local[max(option[b], 0)]
+    linear_q_values(W, phi, block, q)
+    allowed = np.ones((B, A), dtype=np.bool_)
+    epsilon_greedy(q, allowed, u_tie, u_explore, u_flag, epsilon, action)
+    for b in range(B):
+        if option[b] < 0:
+            action[b] = choice[b]

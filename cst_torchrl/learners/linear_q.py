@@ -36,6 +36,9 @@ from typing import Optional
 import torch
 from torch import Tensor, nn
 
+from cst_torchrl.learners import kernels
+from cst_torchrl.learners.kernels import view
+
 __all__ = ["LinearQ", "epsilon_greedy", "discounted_sum"]
 
 
@@ -65,6 +68,14 @@ def epsilon_greedy(
     must live on ``q``'s device).
     """
     B, A = q.shape
+    if kernels.compiled(q):  # the same draws, in the same order, as the torch path below
+        u_tie, u_exp = (torch.rand((B, A), generator=generator, dtype=torch.float32) for _ in range(2))
+        u_flag = torch.rand((B,), generator=generator, dtype=torch.float32)
+        out = torch.empty(B, dtype=torch.long)
+        m = torch.ones(B, A, dtype=torch.bool) if mask is None else mask.contiguous()
+        kernels.epsilon_greedy(view(q.contiguous()), view(m), view(u_tie), view(u_exp), view(u_flag), float(epsilon),
+                               view(out))
+        return out
     greedy = _argmax_random_ties(q, generator, mask)
     u = torch.rand((B, A), generator=generator, dtype=torch.float32, device=q.device)
     if mask is not None:
@@ -165,6 +176,10 @@ class LinearQ(nn.Module):
         phi = phi.to(W.dtype)
         run_idx, option_idx = self._index(run_idx, option_idx)
         block = run_idx * O + option_idx  # [B]
+        if kernels.compiled(W):
+            out = torch.empty(phi.shape[0], A, dtype=W.dtype)
+            kernels.linear_q_values(view(W.view(R * O, A, m)), view(phi.contiguous()), view(block), view(out))
+            return out
         if R * O <= self.dense_limit:
             allq = (phi @ W.reshape(R * O * A, m).T).view(-1, R * O, A)
             return allq.gather(1, block.view(-1, 1, 1).expand(-1, 1, A)).squeeze(1)
@@ -233,6 +248,9 @@ class LinearQ(nn.Module):
         steps; ``terminal`` (bool, ``None``: all False) drops the bootstrap. Shapes as in
         :meth:`td_update`; returns ``delta``.
         """
+        if kernels.compiled(self.weight):
+            return self._compiled_td(phi, action, reward, next_phi, next_action, terminal, run_idx, option_idx,
+                                     duration, alpha)
         reward = reward.to(self.weight.dtype)
         q_next = self.q_values(next_phi, run_idx, option_idx)
         boot = q_next.gather(-1, next_action.long().unsqueeze(-1)).squeeze(-1)
@@ -255,10 +273,32 @@ class LinearQ(nn.Module):
     ) -> Tensor:
         """(SMDP) Q-learning: ``target = reward + gamma^k (1 - terminal) max_a' Q(s', a')``, same
         run and option. Arguments as in :meth:`sarsa_update`; returns ``delta``."""
+        if kernels.compiled(self.weight):
+            return self._compiled_td(phi, action, reward, next_phi, None, terminal, run_idx, option_idx, duration,
+                                     alpha)
         reward = reward.to(self.weight.dtype)
         boot = self.q_values(next_phi, run_idx, option_idx).max(dim=-1).values
         target = reward + self._discount(reward, duration, terminal) * boot
         return self.td_update(phi, action, target, run_idx, option_idx, alpha)
+
+    def _compiled_td(self, phi, action, reward, next_phi, next_action, terminal, run_idx, option_idx, duration,
+                     alpha) -> Tensor:
+        """:meth:`sarsa_update` (``next_action`` given) or :meth:`q_learning_update` (``None``) on the
+        CPU: one call of :func:`kernels.linear_td_update <cst_torchrl.learners.kernels.linear_td_update>`."""
+        R, O, A, m = self.weight.shape
+        dt = self.weight.dtype
+        run_f, opt_f = self._index(run_idx, option_idx)
+        B = run_f.shape[0]
+        reward = reward.reshape(-1).to(dt)
+        nxt = torch.full((B,), -1, dtype=torch.long) if next_action is None else next_action.reshape(-1).long()
+        delta = torch.empty(B, dtype=dt)
+        kernels.linear_td_update(
+            view(self.weight.view(R * O, A, m)), view(self.step_scales), view(phi.to(dt).contiguous()),
+            view((run_f * O + opt_f).contiguous()), view(action.reshape(-1).long().contiguous()),
+            view(reward.contiguous()), view(next_phi.to(dt).contiguous()), view(nxt.contiguous()),
+            view(self._discount(reward, duration, terminal).contiguous()),
+            float(self.alpha if alpha is None else alpha), view(delta))
+        return delta
 
     def extra_repr(self) -> str:
         R, O, A, m = self.weight.shape
