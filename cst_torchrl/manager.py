@@ -259,14 +259,13 @@ class OptionManager(TensorDictModuleBase):
         D = obs.shape[-1]
         flat = obs.reshape(-1, D)
         B = flat.shape[0]
-        empty = OptionState.empty(B, D, obs.dtype, obs.device)
-
-        def get(key, default):
-            v = tensordict.get(("cst", key), None)
-            return default if v is None else v.reshape(default.shape).to(default.dtype)
-
-        state = OptionState(*(get(k, d) for k, d in zip(STATE_KEYS, empty)))
-        known = [tensordict.pop(("cst", k), None) for k in ("ended_at_obs", "success_at_obs", "inside_at_obs")]
+        cst = tensordict.get("cst", None)
+        stored = [None if cst is None else cst.get(k, None) for k in STATE_KEYS]
+        if any(v is None for v in stored):
+            stored = [d if v is None else v for v, d in zip(stored, OptionState.empty(B, D, obs.dtype, obs.device))]
+        shapes, dtypes = ((B,), (B,), (B,), (B, D)), (torch.long, torch.long, torch.long, obs.dtype)
+        state = OptionState(*(v.reshape(sh).to(dt) for v, sh, dt in zip(stored, shapes, dtypes)))
+        known = [None if cst is None else cst.pop(k, None) for k in ("ended_at_obs", "success_at_obs", "inside_at_obs")]
         termination = None if known[0] is None else (known[0].reshape(B), known[1].reshape(B))
         inside = None if known[2] is None else known[2].reshape(B, -1)
         out = self.step(flat, state, termination=termination, epsilon=0.0 if greedy_now() else None, inside=inside)
@@ -274,7 +273,12 @@ class OptionManager(TensorDictModuleBase):
         tensordict.set("action", act.reshape(bs + act.shape[1:]))
         values = (out.action, *out.state, out.decision, out.ended, out.success)
         for k, v in zip(("action", *STATE_KEYS, "decision", "option_ended", "option_success"), values):
-            tensordict.set(("cst", k), v.reshape(bs + v.shape[1:]))
+            v = v.reshape(bs + v.shape[1:])
+            if cst is None:
+                tensordict.set(("cst", k), v)
+                cst = tensordict.get("cst")
+            else:
+                cst.set(k, v)
         return tensordict
 
     def make_tensordict_primer(self, obs_dim: Optional[int] = None, dtype: torch.dtype = torch.float32):

@@ -142,6 +142,7 @@ class Trainer:
         O = self.manager.num_options
         self.log = EpisodeLog(self.R, self.episodes, O, self.B, self.E)
         self.rows = _Rows(self.B, self.device)
+        self._active: Optional[Tensor] = None  # the rows whose run is short of its episodes, while valid
         self.total = 0
         self.td = env.reset()
 
@@ -156,16 +157,20 @@ class Trainer:
     def step(self) -> None:
         """One loop step for every row (module docstring, steps 1-4)."""
         B, man, opts, rows, run = self.B, self.manager, self.manager.options, self.rows, self.run
-        active = self.log.active(run)
+        if self._active is None:  # changes only when an episode is recorded
+            self._active = self.log.active(run)
+        active = self._active
         td = self.td
         obs = self.obs(td)
-        prev_choice = td.get(("cst", "choice"), None)
-        prev_start = td.get(("cst", "choice_start"), None)
-        td.set(("cst", "ended_at_obs"), rows.ended.reshape(td.batch_size))
-        td.set(("cst", "success_at_obs"), rows.success.reshape(td.batch_size))
+        cst = td.get("cst", None)
+        prev_choice = None if cst is None else cst.get("choice", None)
+        prev_start = None if cst is None else cst.get("choice_start", None)
+        known = {"ended_at_obs": rows.ended, "success_at_obs": rows.success}
+        if rows.inside is not None:
+            known["inside_at_obs"] = rows.inside
+        for key, v in known.items():
+            td.set(("cst", key), v.reshape(td.batch_size + v.shape[1:]))
         inside = rows.inside
-        if inside is not None:
-            td.set(("cst", "inside_at_obs"), inside.reshape(*td.batch_size, -1))
         if self.device.type != "cpu" and td.device != self.device:  # learners on another device: act there
             acted = man(td.to(self.device)).select("action", "cst").to(td.device)
             for key in ("ended_at_obs", "success_at_obs", "inside_at_obs"):  # consumed by the manager
@@ -173,11 +178,10 @@ class Trainer:
             td.update(acted)
         else:
             man(td)
-        decision = _flat(td, ("cst", "decision"), B).to(self.device)
-        choice = _flat(td, ("cst", "choice"), B).to(self.device)
-        option = _flat(td, ("cst", "option"), B).to(self.device)
-        steps = _flat(td, ("cst", "option_steps"), B).to(self.device)
-        start = _flat(td, ("cst", "choice_start"), B, -1).to(self.device)
+        cst = td.get("cst")
+        decision, choice, option, steps, action = (_flat(cst, k, B).to(self.device) for k in
+                                                   ("decision", "choice", "option", "option_steps", "action"))
+        start = _flat(cst, "choice_start", B, -1).to(self.device)
         # 1. SMDP update of the choices completed at s (a new decision follows them)
         if prev_choice is not None:
             prev_choice, prev_start = prev_choice.reshape(B).to(self.device), prev_start.reshape(B, -1).to(self.device)
@@ -186,12 +190,11 @@ class Trainer:
                 i = upd.nonzero().squeeze(-1)
                 man.smdp_update(prev_start[i], prev_choice[i], rows.G[i], rows.k[i], obs[i], choice[i],
                                 torch.zeros_like(i, dtype=torch.bool), run[i])
-        rows.G = torch.where(decision, torch.zeros_like(rows.G), rows.G)
-        rows.k = torch.where(decision, torch.zeros_like(rows.k), rows.k)
+        rows.G = rows.G.masked_fill(decision, 0.0)
+        rows.k = rows.k.masked_fill(decision, 0)
         new = (decision & active).nonzero().squeeze(-1)
         self.log.count_choices(new, choice[new], man.num_actions)
         # 2. act
-        action = _flat(td, ("cst", "action"), B).to(self.device)
         td = self.env.step(td)
         nxt = td.get("next")
         next_obs = self.obs(nxt)
@@ -224,6 +227,7 @@ class Trainer:
             nxt_choice = man.choose(next_obs[i], run[i])
             man.smdp_update(start[i], choice[i], rows.G[i], rows.k[i], next_obs[i], nxt_choice, goal[i], run[i])
             self.log.record(i, rows.ep_ret[i], rows.ep_steps[i], goal[i])
+            self._active = None
         from torchrl.envs.utils import step_mdp
 
         td = step_mdp(td, keep_other=True)
@@ -260,6 +264,7 @@ class Trainer:
         self.generator.set_state(d["generator"])
         self.rows.load_state_dict(d["rows"])
         self.log.load_state_dict(d["log"])
+        self._active = None
         self.total = int(d["total_steps"])
         saved = TensorDict(d["env_td"], batch_size=self.env.batch_size)
         if "state" in saved.keys() and getattr(self.env, "_supports_set_state", False):

@@ -40,10 +40,8 @@ def torch_reference():
 
 
 def view(t: Tensor) -> np.ndarray:
-    """A zero-copy numpy view of a contiguous CPU tensor (writes go through to ``t``)."""
-    if not t.is_contiguous():
-        raise ValueError("kernels take contiguous tensors")
-    return t.detach().numpy()
+    """A zero-copy numpy view of a CPU tensor that needs no gradient (writes go through to ``t``)."""
+    return t.numpy()
 
 
 @njit(cache=True)
@@ -94,9 +92,11 @@ def linear_q_values(W, phi, block, out):
 
 
 @njit(cache=True, fastmath=True)
-def linear_td_update(W, scales, phi, block, action, reward, next_phi, next_action, discount, alpha, delta):
+def linear_td_update(W, scales, phi, block, action, reward, next_phi, next_action, duration, terminal, gamma, alpha,
+                     delta):
     """The linear TD rule of :class:`~cst_torchrl.learners.LinearQ`, in place on ``W [K, A, m]``:
-    ``target = reward + discount * boot`` with ``boot = Q(s', next_action)`` (Sarsa) or, where
+    ``target = reward + gamma^k (1 - terminal) boot`` (``k = duration[b]``, 1 where ``duration``
+    is empty; ``terminal [B]`` bool) with ``boot = Q(s', next_action)`` (Sarsa) or, where
     ``next_action < 0``, ``max_a' Q(s', a')`` (Q-learning), both under the row's own block;
     ``delta = target - Q(s, action)`` (every delta from the weights before the batch, written to
     ``delta [B]``), then ``W[block, action] += alpha * scales * delta * phi``. Rows ``[B]``,
@@ -111,7 +111,8 @@ def linear_td_update(W, scales, phi, block, action, reward, next_phi, next_actio
             boot = -np.inf
             for a in range(A):
                 boot = max(boot, _q(W, k, a, next_phi, b))
-        target = reward[b] + discount[b] * boot
+        disc = 0.0 if terminal[b] else (gamma ** duration[b] if duration.shape[0] else gamma)
+        target = reward[b] + disc * boot
         delta[b] = target - _q(W, k, action[b], phi, b)
     for b in range(B):
         k, a = block[b], action[b]

@@ -289,14 +289,14 @@ class LinearQ(nn.Module):
         dt = self.weight.dtype
         run_f, opt_f = self._index(run_idx, option_idx)
         B = run_f.shape[0]
-        reward = reward.reshape(-1).to(dt)
         nxt = torch.full((B,), -1, dtype=torch.long) if next_action is None else next_action.reshape(-1).long()
+        term = torch.zeros(B, dtype=torch.bool) if terminal is None else terminal.reshape(-1).bool()
+        dur = torch.zeros(0, dtype=torch.long) if duration is None else duration.reshape(-1).long()
         delta = torch.empty(B, dtype=dt)
         kernels.linear_td_update(
             view(self.weight.view(R * O, A, m)), view(self.step_scales), view(phi.to(dt).contiguous()),
-            view((run_f * O + opt_f).contiguous()), view(action.reshape(-1).long().contiguous()),
-            view(reward.contiguous()), view(next_phi.to(dt).contiguous()), view(nxt.contiguous()),
-            view(self._discount(reward, duration, terminal).contiguous()),
+            view(run_f * O + opt_f), view(action.reshape(-1).long()), view(reward.reshape(-1).to(dt)),
+            view(next_phi.to(dt).contiguous()), view(nxt), view(dur), view(term), float(self.gamma),
             float(self.alpha if alpha is None else alpha), view(delta))
         return delta
 
