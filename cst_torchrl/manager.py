@@ -25,7 +25,9 @@ from step to step and reset it, per env, on (partial) resets):
 terminated here / reached its target). A caller that has already evaluated the options'
 termination at this state (the training loop, :mod:`cst_torchrl.agents.loop`) passes it as
 ``("cst", "ended_at_obs")`` / ``("cst", "success_at_obs")``, and the options' initiation sets
-there as ``("cst", "inside_at_obs")`` ``[..., O]``, which ``forward`` consumes. Under
+there as ``("cst", "inside_at_obs")`` ``[..., O]``, and may pass the features at the state, the
+manager's as ``("cst", "features_at_obs")`` ``[..., m]`` and the options' (one abstraction group)
+as ``("cst", "option_features_at_obs")``, all of which ``forward`` consumes. Under
 ``torchrl.envs.utils.set_exploration_type(ExplorationType.DETERMINISTIC)`` (or ``MODE``) both the
 manager and the options act greedily (epsilon 0). Rewards are not seen by the policy; the SMDP
 return of a choice is accumulated by the training loop.
@@ -156,14 +158,15 @@ class OptionManager(TensorDictModuleBase):
 
     def step(self, obs: Tensor, state: OptionState, run: Optional[Tensor] = None,
              termination: Optional[tuple[Tensor, Tensor]] = None, epsilon: Optional[float] = None,
-             inside: Optional[Tensor] = None) -> StepOut:
+             inside: Optional[Tensor] = None, features: Optional[tuple] = None) -> StepOut:
         """One decision for every env at ``obs [B, D]`` given the current per-env state.
 
         Ends options whose termination holds here (target or step cap; ``termination = (ended,
         success)`` passes an :meth:`OptionSet.terminates` result already computed at ``obs``),
         makes a new choice where no option runs, and returns the primitive action (index) of every
         env. ``epsilon`` overrides both levels' exploration rate (0: greedy); ``inside [B, O]``
-        passes the options' initiation sets at ``obs``, if already evaluated."""
+        passes the options' initiation sets at ``obs``, if already evaluated; ``features = (phi,
+        option_phi)`` the manager's and the (one-group) options' features there, either ``None``."""
         B = obs.shape[0]
         run = self.run_index(B, obs.device) if run is None else run
         option, steps, choice, start = state
@@ -174,7 +177,7 @@ class OptionManager(TensorDictModuleBase):
         else:
             ended = success = torch.zeros(B, dtype=torch.bool, device=obs.device)
         if kernels.compiled(self.q.weight) and (self.options is None or len(self.options.groups) == 1):
-            return self._compiled_step(obs, state, run, ended, success, epsilon, inside)
+            return self._compiled_step(obs, state, run, ended, success, epsilon, inside, features or (None, None))
         need = (option < 0) | ended
         new = self.choose(obs, run, epsilon=epsilon, inside=inside)
         choice = torch.where(need, new, choice)
@@ -190,7 +193,7 @@ class OptionManager(TensorDictModuleBase):
         return StepOut(action, OptionState(option, steps + 1, choice, start), need, ended, success, state)
 
     def _compiled_step(self, obs: Tensor, state: OptionState, run: Tensor, ended: Tensor, success: Tensor,
-                       epsilon: Optional[float], inside: Optional[Tensor]) -> StepOut:
+                       epsilon: Optional[float], inside: Optional[Tensor], features: tuple) -> StepOut:
         """:meth:`step` on the CPU with one abstraction group: the decision and the options' actions
         in two kernels (:func:`~cst_torchrl.learners.kernels.manager_decide`,
         :func:`~cst_torchrl.learners.kernels.option_act`), drawing what :meth:`choose` and
@@ -208,7 +211,8 @@ class OptionManager(TensorDictModuleBase):
         u_flag = torch.rand((B,), generator=g)
         q, mask = torch.empty(B, A + O, dtype=W.dtype), torch.empty(B, A + O, dtype=torch.bool)
         new, need = torch.empty(B, dtype=torch.long), torch.empty(B, dtype=torch.bool)
-        kernels.manager_decide(view(self.features(obs).contiguous()), view(W.view(self.num_runs, A + O, -1)),
+        phi, option_phi = features
+        kernels.manager_decide(view((self.features(obs) if phi is None else phi).contiguous()), view(W.view(self.num_runs, A + O, -1)),
                                view(run.long().contiguous()), view(inside.contiguous()), view(parent), view(option),
                                view(steps), view(choice), view(ended.contiguous()), view(u_tie), view(u_exp),
                                view(u_flag), float(eps), A, view(q), view(mask), view(new), view(need))
@@ -221,7 +225,7 @@ class OptionManager(TensorDictModuleBase):
             u_flag = torch.rand((B,), generator=g)
             Wo = grp.q.weight
             action = torch.empty(B, dtype=torch.long)
-            kernels.option_act(view(grp.features(obs).contiguous()), view(Wo.view(-1, *Wo.shape[2:])), Wo.shape[1],
+            kernels.option_act(view((grp.features(obs) if option_phi is None else option_phi).contiguous()), view(Wo.view(-1, *Wo.shape[2:])), Wo.shape[1],
                                view(run.long().contiguous()), view(opts.local), view(option), view(choice), view(u_tie),
                                view(u_exp), view(u_flag), float(eps), view(torch.empty(B, opts.num_actions, dtype=Wo.dtype)),
                                view(action))
@@ -229,14 +233,17 @@ class OptionManager(TensorDictModuleBase):
 
     @torch.no_grad()
     def smdp_update(self, start_obs: Tensor, choice: Tensor, reward: Tensor, duration: Tensor, next_obs: Tensor,
-                    next_choice: Tensor, terminal: Tensor, run: Tensor) -> Tensor:
+                    next_choice: Tensor, terminal: Tensor, run: Tensor, features: Optional[Tensor] = None,
+                    next_features: Optional[Tensor] = None) -> Tensor:
         """SMDP Sarsa for ``n`` completed choices: ``Q(s, c) += alpha (G + gamma^k (1 - terminal)
-        Q(s', c') - Q(s, c))``; returns ``delta [n]``."""
+        Q(s', c') - Q(s, c))``; returns ``delta [n]``. ``features`` / ``next_features`` ``[n, m]``:
+        the features of ``start_obs`` / ``next_obs``, if already computed."""
         if start_obs.shape[0] == 0:
             return start_obs.new_zeros(0)
         zero = torch.zeros_like(run)
-        return self.q.sarsa_update(self.features(start_obs), choice, reward, self.features(next_obs), next_choice,
-                                   terminal, run, zero, duration=duration)
+        phi = self.features(start_obs) if features is None else features
+        next_phi = self.features(next_obs) if next_features is None else next_features
+        return self.q.sarsa_update(phi, choice, reward, next_phi, next_choice, terminal, run, zero, duration=duration)
 
     @torch.no_grad()
     def replay(self, start_obs: Tensor, choice: Tensor, reward: Tensor, duration: Tensor, next_obs: Tensor,
@@ -265,10 +272,12 @@ class OptionManager(TensorDictModuleBase):
             stored = [d if v is None else v for v, d in zip(stored, OptionState.empty(B, D, obs.dtype, obs.device))]
         shapes, dtypes = ((B,), (B,), (B,), (B, D)), (torch.long, torch.long, torch.long, obs.dtype)
         state = OptionState(*(v.reshape(sh).to(dt) for v, sh, dt in zip(stored, shapes, dtypes)))
-        known = [None if cst is None else cst.pop(k, None) for k in ("ended_at_obs", "success_at_obs", "inside_at_obs")]
+        known = [None if cst is None else cst.pop(k, None) for k in
+                 ("ended_at_obs", "success_at_obs", "inside_at_obs", "features_at_obs", "option_features_at_obs")]
         termination = None if known[0] is None else (known[0].reshape(B), known[1].reshape(B))
-        inside = None if known[2] is None else known[2].reshape(B, -1)
-        out = self.step(flat, state, termination=termination, epsilon=0.0 if greedy_now() else None, inside=inside)
+        inside, phi, option_phi = (None if v is None else v.reshape(B, -1) for v in known[2:])
+        out = self.step(flat, state, termination=termination, epsilon=0.0 if greedy_now() else None, inside=inside,
+                        features=(phi, option_phi))
         act = self.actions.encode(out.action)
         tensordict.set("action", act.reshape(bs + act.shape[1:]))
         values = (out.action, *out.state, out.decision, out.ended, out.success)

@@ -72,7 +72,9 @@ class _Rows:
     """Per-row loop state ``[B]``: the running choice's return ``G`` and length ``k``, the episode's
     return and steps, and the options' termination at the current state (from step 3). ``inside
     [B, O]`` holds the options' initiation sets at the current state when still valid (evaluated at
-    step 3 and neither refined nor reset since), else ``None``."""
+    step 3 and neither refined nor reset since), else ``None``; ``phi`` / ``option_phi`` hold the
+    manager's / the (one-group) options' features at the current state and ``phi_start`` the
+    manager's at the choice's start (each ``None`` until computed, and after a reset)."""
 
     FIELDS = ("G", "k", "ep_ret", "ep_steps", "ended", "success")
 
@@ -81,7 +83,7 @@ class _Rows:
         self.G, self.ep_ret = (torch.zeros(B, dtype=f, device=device) for _ in range(2))
         self.k, self.ep_steps = (torch.zeros(B, dtype=z, device=device) for _ in range(2))
         self.ended, self.success = (torch.zeros(B, dtype=b, device=device) for _ in range(2))
-        self.inside = None
+        self.inside = self.phi = self.option_phi = self.phi_start = None
 
     def clear(self, rows: Tensor) -> None:
         for name in self.FIELDS:
@@ -94,6 +96,7 @@ class _Rows:
     def load_state_dict(self, d: dict) -> None:
         for name in self.FIELDS:
             setattr(self, name, d[name])
+        self.inside = self.phi = self.option_phi = self.phi_start = None
 
 
 def _flat(td, key, B: int, *tail) -> Tensor:
@@ -165,9 +168,15 @@ class Trainer:
         cst = td.get("cst", None)
         prev_choice = None if cst is None else cst.get("choice", None)
         prev_start = None if cst is None else cst.get("choice_start", None)
-        known = {"ended_at_obs": rows.ended, "success_at_obs": rows.success}
+        one_group = opts is not None and len(opts.groups) == 1
+        if rows.phi is None:
+            rows.phi = man.features(obs)
+            rows.option_phi = opts.groups[0].features(obs) if one_group else None
+        known = {"ended_at_obs": rows.ended, "success_at_obs": rows.success, "features_at_obs": rows.phi}
         if rows.inside is not None:
             known["inside_at_obs"] = rows.inside
+        if rows.option_phi is not None:
+            known["option_features_at_obs"] = rows.option_phi
         for key, v in known.items():
             td.set(("cst", key), v.reshape(td.batch_size + v.shape[1:]))
         inside = rows.inside
@@ -186,10 +195,14 @@ class Trainer:
         if prev_choice is not None:
             prev_choice, prev_start = prev_choice.reshape(B).to(self.device), prev_start.reshape(B, -1).to(self.device)
             upd = decision & (prev_choice >= 0) & active
+            if rows.phi_start is None:
+                rows.phi_start = man.features(prev_start)
             if bool(upd.any()):
                 i = upd.nonzero().squeeze(-1)
                 man.smdp_update(prev_start[i], prev_choice[i], rows.G[i], rows.k[i], obs[i], choice[i],
-                                torch.zeros_like(i, dtype=torch.bool), run[i])
+                                torch.zeros_like(i, dtype=torch.bool), run[i], rows.phi_start[i], rows.phi[i])
+        rows.phi_start = rows.phi if rows.phi_start is None else torch.where(decision.unsqueeze(-1), rows.phi,
+                                                                             rows.phi_start)
         rows.G = rows.G.masked_fill(decision, 0.0)
         rows.k = rows.k.masked_fill(decision, 0)
         new = (decision & active).nonzero().squeeze(-1)
@@ -205,6 +218,8 @@ class Trainer:
         rows.ep_ret, rows.ep_steps = rows.ep_ret + reward, rows.ep_steps + 1
         trunc = ~goal & ((rows.ep_steps >= self.max_episode_steps) | _flat(nxt, "done", B).to(self.device).bool())
         done = goal | trunc
+        next_phi = man.features(next_obs)
+        next_option_phi = opts.groups[0].features(next_obs) if one_group else None
         # 3. executing options: Q-learning, termination, initiation refinement
         if opts is not None:
             executing = (option >= 0) & active
@@ -213,7 +228,8 @@ class Trainer:
             if bool(executing.any()):
                 i = executing.nonzero().squeeze(-1)
                 u = i[opts.learns_at(obs[i], run[i], option[i], None if inside is None else inside[i])]
-                opts.q_update(obs[u], action[u], reward[u], next_obs[u], rows.success[u] | goal[u], run[u], option[u])
+                opts.q_update(obs[u], action[u], reward[u], next_obs[u], rows.success[u] | goal[u], run[u], option[u],
+                              features=None if next_option_phi is None else (rows.option_phi[u], next_option_phi[u]))
                 lab = executing & rows.ended & ~(goal & ~rows.success)
                 if bool(lab.any()):
                     j = lab.nonzero().squeeze(-1)
@@ -225,15 +241,17 @@ class Trainer:
         if bool(fin.any()):
             i = fin.nonzero().squeeze(-1)
             nxt_choice = man.choose(next_obs[i], run[i])
-            man.smdp_update(start[i], choice[i], rows.G[i], rows.k[i], next_obs[i], nxt_choice, goal[i], run[i])
+            man.smdp_update(start[i], choice[i], rows.G[i], rows.k[i], next_obs[i], nxt_choice, goal[i], run[i],
+                            rows.phi_start[i], next_phi[i])
             self.log.record(i, rows.ep_ret[i], rows.ep_steps[i], goal[i])
             self._active = None
         from torchrl.envs.utils import step_mdp
 
         td = step_mdp(td, keep_other=True)
+        rows.phi, rows.option_phi = next_phi, next_option_phi
         if bool(done.any()):
             rows.clear(done)
-            rows.inside = None  # the reset rows are at new states
+            rows.inside = rows.phi = rows.option_phi = None  # the reset rows are at new states
             td = _reset_rows(self.env, td, done)
         self.td = td
 

@@ -339,10 +339,12 @@ class OptionSet(nn.Module):
     # ------------------------------------------------------------------ learning
     @torch.no_grad()
     def q_update(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor,
-                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True) -> None:
+                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True,
+                 features: Optional[tuple[Tensor, Tensor]] = None) -> None:
         """Intra-option Q-learning of the executing options on ``(s, a, r, s')`` (``[B]`` rows):
         ``success`` marks steps that reached the option's target (terminal, plus the termination
-        reward for non-roots when ``add_termination_reward``)."""
+        reward for non-roots when ``add_termination_reward``). ``features = (phi, next_phi)``:
+        the features of ``obs`` and ``next_obs`` when already computed (one abstraction group)."""
         if obs.shape[0] == 0:
             return
         reward = reward.to(torch.float64)
@@ -351,7 +353,8 @@ class OptionSet(nn.Module):
             reward = reward + bonus.double() * self.termination_reward
         for grp, rows, loc in self._split(option):
             if rows is None:
-                grp.q.q_learning_update(grp.features(obs), action, reward, grp.features(next_obs), success.bool(), run, loc)
+                phi, next_phi = (grp.features(obs), grp.features(next_obs)) if features is None else features
+                grp.q.q_learning_update(phi, action, reward, next_phi, success.bool(), run, loc)
             else:
                 grp.q.q_learning_update(grp.features(obs[rows]), action[rows], reward[rows], grp.features(next_obs[rows]),
                                         success[rows].bool(), run[rows], loc)
