@@ -8,13 +8,17 @@ the learners' build not counted, the fastest of ``--repeat`` consecutive blocks 
 shared); the floor is
 the same env stepped alone (``env.step`` + ``step_mdp``, random actions) in the same process. Needs
 a skill tree: built from one planner demonstration pair (about 20 s) unless ``--tree DIR`` holds
-``skill_tree.pt`` (as `cst-torchrl pinball` writes it). ``--profile`` prints cProfile's top
-functions of the CST agent's steps.
+``skill_tree.pt`` (as `cst-torchrl pinball` writes it). ``--reference`` also times both agents
+on the learners' plain torch path (``kernels.torch_reference``: no compiled kernels), in the same
+process. Each figure is given as wall time and as the process's CPU time (the fastest block of
+each; the CPU time is the less disturbed by other jobs on a shared machine). ``--profile`` prints
+cProfile's top functions of the CST agent's steps.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import cProfile
 import platform
 import pstats
@@ -30,6 +34,7 @@ def main():
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--tree", default="runs/bench_agents")
     p.add_argument("--repeat", type=int, default=3, help="blocks of --steps steps; the fastest block counts")
+    p.add_argument("--reference", action="store_true", help="also time the torch path (no kernels)")
     p.add_argument("--profile", action="store_true")
     p.add_argument("--sort", default="tottime", help="cProfile order: tottime or cumulative")
     a = p.parse_args()
@@ -40,6 +45,7 @@ def main():
     from cst_torchrl.basis import Abstraction
     from cst_torchrl.cli import load_config
     from cst_torchrl.experiments.pinball import build_tree, demonstrations
+    from cst_torchrl.learners.kernels import torch_reference
     from cst_torchrl.skills.tree import SkillTree
     from envs.pinball import PINBALL_ABSTRACTIONS, PinBallEnv
 
@@ -50,6 +56,7 @@ def main():
         build_tree(cfg, demonstrations(cfg).trajectories).save(out / "skill_tree.pt")
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "skill_tree.pt"), abstraction=ab)}
+    paths = [("", contextlib.nullcontext)] + ([(" (torch reference)", torch_reference)] if a.reference else [])
 
     def env():
         return PinBallEnv("pinball_hard_multi", batch_size=(a.runs,), dtype=torch.float64, seed=0)
@@ -57,34 +64,39 @@ def main():
     e = env()
     td = e.reset()
     g = torch.Generator().manual_seed(0)
-    floor = float("inf")
+    floor = cpu_floor = float("inf")
     for _ in range(a.repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for _ in range(a.steps):
             td["action"] = torch.randint(0, 5, (a.runs,), generator=g)
             td = step_mdp(e.step(td), keep_other=True)
         floor = min(floor, (time.perf_counter() - t) / a.steps * 1e3)
+        cpu_floor = min(cpu_floor, (time.process_time() - c) / a.steps * 1e3)
     print(f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, "
           f"{time.strftime('%Y-%m-%d')}, B = {a.runs}")
-    print(f"PinBallEnv step + step_mdp alone: {floor:.3f} ms/step")
-    for name, agent in agents.items():
-        t = time.perf_counter()
-        tr = Trainer(agent, env(), 10**6, a.runs, seed=0)  # builds the learners (not timed per step)
-        build = time.perf_counter() - t
-        prof = cProfile.Profile() if a.profile and name == "cst" else None
-        if prof is not None:
-            prof.enable()
-        ms = float("inf")
-        for _ in range(a.repeat):
-            t = time.perf_counter()
-            for _ in range(a.steps):
-                tr.step()
-            ms = min(ms, (time.perf_counter() - t) / a.steps * 1e3)
-        if prof is not None:
-            prof.disable()
-        print(f"{name}: {ms:.3f} ms/step in all, {ms - floor:.3f} ms beyond the env step; build {build:.1f} s")
-        if prof is not None:
-            pstats.Stats(prof).sort_stats(a.sort).print_stats(30)
+    print(f"PinBallEnv step + step_mdp alone: {floor:.3f} ms/step (CPU {cpu_floor:.3f} ms)")
+    for suffix, path in paths:
+        for name, agent in agents.items():
+            with path():
+                t = time.perf_counter()
+                tr = Trainer(agent, env(), 10**6, a.runs, seed=0)  # builds the learners (not timed per step)
+                build = time.perf_counter() - t
+                prof = cProfile.Profile() if a.profile and name == "cst" and not suffix else None
+                if prof is not None:
+                    prof.enable()
+                ms = cpu = float("inf")
+                for _ in range(a.repeat):
+                    t, c = time.perf_counter(), time.process_time()
+                    for _ in range(a.steps):
+                        tr.step()
+                    ms = min(ms, (time.perf_counter() - t) / a.steps * 1e3)
+                    cpu = min(cpu, (time.process_time() - c) / a.steps * 1e3)
+                if prof is not None:
+                    prof.disable()
+            print(f"{name}{suffix}: {ms:.3f} ms/step in all, {ms - floor:.3f} ms beyond the env step (CPU {cpu:.3f} / "
+                  f"{cpu - cpu_floor:.3f} ms); build {build:.1f} s")
+            if prof is not None:
+                pstats.Stats(prof).sort_stats(a.sort).print_stats(30)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from cst_torchrl.actions import discrete_actions
-from cst_torchrl.agents import FlatAgent, FlatConfig, train
+from cst_torchrl.agents import FlatAgent, FlatConfig, evaluate, train
 from cst_torchrl.basis import Abstraction
 from cst_torchrl.manager import OptionManager
 
@@ -113,3 +113,20 @@ def test_per_episode_logs_reach_a_torchrl_logger(tmp_path):
         assert len(rows) == 4  # one per episode of each run
     episodes = list(csv.DictReader(open(tmp_path / "episodes.csv")))
     assert len(episodes) == 4 and all(int(r["steps"]) <= 60 for r in episodes)
+
+
+def test_evaluate_takes_the_agent_and_runs_greedy_episodes():
+    agent = FlatAgent(X, FlatConfig(order=1, epsilon=1.0))  # training would act at random
+    with pytest.raises(TypeError, match="takes the agent"):
+        evaluate(agent.build(4, 4, torch.Generator()), Chain(4), episodes=1)
+    agent.manager = agent.build(4, 4, torch.Generator().manual_seed(0))
+    agent.manager.q.weight[:, 0, 3, 0] = 1.0  # action 3 (+0.1) best everywhere: the goal in 10 steps
+    rng, weights = agent.manager.generator.get_state(), agent.manager.q.weight.clone()
+    env = Chain(4)
+    res = evaluate(agent, env, episodes=3, max_episode_steps=50)
+    assert (res.returns == -10.0).all() and (res.steps == 10).all() and res.reached.all()
+    assert (torch.cat(env.sent) == 3).all()  # greedy: epsilon 1 of the config is not used
+    assert torch.equal(agent.manager.generator.get_state(), rng) and torch.equal(agent.manager.q.weight, weights)
+    # an untrained agent is built for one run a row: zero values, ties broken at random, no goal in 20 steps
+    fresh = evaluate(FlatAgent(X, FlatConfig(order=1)), Chain(4), episodes=1, max_episode_steps=20)
+    assert (fresh.steps == 20).all() and not fresh.reached.any()

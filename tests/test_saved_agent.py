@@ -33,8 +33,9 @@ def test_a_saved_agent_loads_with_its_weights_settings_and_tree_and_acts_alike(t
         assert back.tree.describe() == agent.tree.describe()
         assert all(torch.equal(a, b) for a, b in zip(back.tree.actions, agent.tree.actions))
     # greedy episodes from the same starts: the same returns from the original and the loaded agent
-    a = evaluate(manager, pinball("pinball_empty", 2, seed=4), episodes=2, max_episode_steps=80)
-    b = evaluate(man, pinball("pinball_empty", 2, seed=4), episodes=2, max_episode_steps=80)
+    assert back.manager is man and agent.manager is manager  # train and load_agent keep the learners on the agent
+    a = evaluate(agent, pinball("pinball_empty", 2, seed=4), episodes=2, max_episode_steps=80)
+    b = evaluate(back, pinball("pinball_empty", 2, seed=4), episodes=2, max_episode_steps=80)
     assert torch.equal(a.returns, b.returns) and torch.equal(a.steps, b.steps)
     assert not torch.isnan(a.returns).any() and (a.steps <= 80).all()
 

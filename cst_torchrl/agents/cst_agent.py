@@ -27,12 +27,15 @@ class CSTAgent:
         config: the settings (:class:`CSTConfig`; defaults: the measured winners).
         abstraction: the manager's view of the observation (default: the tree's first model's,
             PinBall's full state).
+        manager: the trained learners (set by :func:`~cst_torchrl.agents.train` and
+            :func:`~cst_torchrl.agents.load_agent`; ``None`` before training).
     """
 
     tree: object
     config: CSTConfig = field(default_factory=CSTConfig)
     abstraction: Optional[Abstraction] = None
     name: str = "cst"
+    manager: Optional[OptionManager] = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         if self.abstraction is None:

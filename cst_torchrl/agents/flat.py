@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import torch
 
@@ -17,11 +18,13 @@ __all__ = ["FlatAgent"]
 @dataclass
 class FlatAgent:
     """Flat Sarsa agents of ``config`` over ``abstraction``: an :class:`OptionManager` without
-    options, so they run through the same loop as CST."""
+    options, so they run through the same loop as CST. ``manager``: the trained learners (set by
+    :func:`~cst_torchrl.agents.train` and :func:`~cst_torchrl.agents.load_agent`)."""
 
     abstraction: Abstraction
     config: FlatConfig = field(default_factory=FlatConfig)
     name: str = "flat"
+    manager: Optional[OptionManager] = field(default=None, repr=False, compare=False)
 
     def build(self, runs: int, actions: DiscreteActions | int, generator: torch.Generator, envs_per_run: int = 1,
               device=None, initialise: bool = True) -> OptionManager:

@@ -206,7 +206,8 @@ class Trainer:
         rows.G = rows.G.masked_fill(decision, 0.0)
         rows.k = rows.k.masked_fill(decision, 0)
         new = (decision & active).nonzero().squeeze(-1)
-        self.log.count_choices(new, choice[new], man.num_actions)
+        if new.numel():
+            self.log.count_choices(new, choice[new], man.num_actions)
         # 2. act
         td = self.env.step(td)
         nxt = td.get("next")
@@ -312,7 +313,9 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
           max_episode_steps: int = 10000, checkpoint_path=None, resume: bool = False, checkpoint_every: int = 20000,
           stop_after_steps: Optional[int] = None, progress: bool = True, logger=None, log_path=None,
           observation_key="observation", device=None) -> TrainResult:
-    """Train ``runs`` independent agents for ``episodes`` episodes each (module docstring).
+    """Train ``runs`` independent agents for ``episodes`` episodes each (module docstring); the
+    trained learners are returned and kept as ``agent.manager`` (for :func:`evaluate`, :func:`save_agent
+    <cst_torchrl.agents.save_agent>`).
 
     Args:
         agent: a :class:`~cst_torchrl.agents.CSTAgent` or :class:`~cst_torchrl.agents.FlatAgent`
@@ -363,6 +366,7 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
         tr.save(ckpt)
     if bar is not None:
         bar.close()
+    agent.manager = tr.manager
     return TrainResult(tr.log.returns, tr.manager, tr.log)
 
 
@@ -376,12 +380,34 @@ class EvalResult(NamedTuple):
 
 
 @torch.no_grad()
-def evaluate(manager: OptionManager, env, episodes: int, max_episode_steps: int = 10000,
-             observation_key="observation") -> EvalResult:
-    """Run ``episodes`` greedy episodes (``set_exploration_type(DETERMINISTIC)``: epsilon 0 at both
-    levels) in every row of ``env`` with the trained ``manager`` (``train(...).manager`` or
-    :func:`~cst_torchrl.agents.load_agent`'s), learning nothing. The env's batch is the manager's
-    ``num_runs * envs_per_run`` rows (or unbatched for one); seed it for reproducible starts."""
+def evaluate(agent, env, episodes: int, max_episode_steps: int = 10000, observation_key="observation",
+             seed: int = 0) -> EvalResult:
+    """Run ``episodes`` greedy episodes of ``agent`` in every row of ``env``, learning nothing.
+
+    ``agent``: a :class:`~cst_torchrl.agents.CSTAgent` or :class:`~cst_torchrl.agents.FlatAgent`,
+    trained (its ``manager``, set by :func:`train` or :func:`~cst_torchrl.agents.load_agent`) or
+    not (then built for one run per env row with the generator seeded by ``seed``: a CST agent's
+    options as initialised from the demonstrations). The episodes run under TorchRL's
+    ``set_exploration_type(DETERMINISTIC)`` (epsilon 0 at both levels); the agent's generator is
+    left as it was. The env's batch is the learners' ``num_runs * envs_per_run`` rows (or
+    unbatched for one); seed it for reproducible starts."""
+    if isinstance(agent, OptionManager):
+        raise TypeError("evaluate takes the agent (a CSTAgent or FlatAgent; its trained learners are agent.manager), "
+                        "not its OptionManager")
+    manager = getattr(agent, "manager", None)
+    if manager is None:
+        rows = tuple(env.batch_size)
+        manager = agent.build(rows[0] if rows else 1, discrete_actions(env.action_spec),
+                              torch.Generator().manual_seed(int(seed)))
+    rng = manager.generator.get_state()
+    try:
+        return _greedy_episodes(manager, env, episodes, max_episode_steps, observation_key)
+    finally:
+        manager.generator.set_state(rng)
+
+
+def _greedy_episodes(manager: OptionManager, env, episodes: int, max_episode_steps: int, observation_key) -> EvalResult:
+    """:func:`evaluate`'s episodes, acted by ``manager``."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
     B = manager.num_runs * manager.envs_per_run

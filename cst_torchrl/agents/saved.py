@@ -51,9 +51,12 @@ def _config_from(kind: str, d: dict):
     return CSTConfig(ManagerConfig(**d["manager"]), OptionConfig(**o))
 
 
-def save_agent(path: str | Path, agent, manager: OptionManager) -> Path:
+def save_agent(path: str | Path, agent, manager: OptionManager | None = None) -> Path:
     """Write ``agent`` (a :class:`CSTAgent` or :class:`FlatAgent`) with its trained ``manager``
-    (e.g. ``train(...).manager``) to ``path``."""
+    (default: ``agent.manager``, which :func:`~cst_torchrl.agents.train` sets) to ``path``."""
+    manager = agent.manager if manager is None else manager
+    if manager is None:
+        raise ValueError(f"save_agent: the {agent.name} agent has no trained learners (train it first)")
     kind = "cst" if isinstance(agent, CSTAgent) else "flat"
     ab = agent.abstraction
     meta = {"kind": kind, "name": agent.name, "config": _config_dict(agent.config),
@@ -71,8 +74,8 @@ def save_agent(path: str | Path, agent, manager: OptionManager) -> Path:
 
 def load_agent(path: str | Path, device=None) -> tuple[CSTAgent | FlatAgent, OptionManager]:
     """``(agent, manager)`` from a file written by :func:`save_agent`, the manager's learners on
-    ``device`` (default: CPU), ready to act (``manager(td)``, :func:`~cst_torchrl.agents.evaluate`)
-    or to go on learning."""
+    ``device`` (default: CPU), ready to act (``manager(td)``, :func:`evaluate(agent, ...)
+    <cst_torchrl.agents.evaluate>`) or to go on learning; ``agent.manager`` is the manager."""
     meta, t = read_sealed(path, AGENT_FORMAT, AGENT_VERSION, "cst-torchrl agent")
     try:
         from cst_torchrl.skills.tree import SkillTree
@@ -90,4 +93,5 @@ def load_agent(path: str | Path, device=None) -> tuple[CSTAgent | FlatAgent, Opt
         manager.load_state_dict({k[8:]: v for k, v in t.items() if k.startswith("manager.")})
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ValueError(f"{path}: corrupt cst-torchrl agent ({type(e).__name__}: {str(e).splitlines()[0]})") from None
-    return agent, (manager.to(device) if device is not None else manager)
+    agent.manager = manager.to(device) if device is not None else manager
+    return agent, agent.manager

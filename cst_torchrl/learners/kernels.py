@@ -17,7 +17,8 @@ from numba import njit
 from torch import Tensor
 
 __all__ = ["view", "compiled", "torch_reference", "logistic_descent", "linear_q_values", "linear_td_update",
-           "epsilon_greedy", "polynomial_logits", "manager_decide", "option_act"]
+           "epsilon_greedy", "polynomial_logits", "manager_decide", "option_act",
+           "option_termination"]
 
 _ENABLED = True
 
@@ -209,3 +210,19 @@ def option_act(phi, W, num_options, run, local, option, choice, u_tie, u_explore
     for b in range(B):
         if option[b] < 0:
             action[b] = choice[b]
+
+
+@njit(cache=True)
+def option_termination(inside, parent, goal, option, steps, step_cap, ended, success):
+    """The options' termination (:meth:`OptionSet.terminates <cst_torchrl.skills.option.OptionSet.terminates>`)
+    for rows executing ``option [B]`` (>= 0; -1: none) after ``steps [B]`` steps: ``success[b]``
+    where the target holds (the parent's initiation set, ``inside [B, O]``, or the goal ``goal
+    [B]`` for a root), ``ended[b]`` where it does or ``steps >= step_cap[option]``."""
+    for b in range(option.shape[0]):
+        o = option[b]
+        if o < 0:
+            ended[b] = success[b] = False
+            continue
+        p = parent[o]
+        success[b] = goal[b] if p < 0 else inside[b, p]
+        ended[b] = success[b] or steps[b] >= step_cap[o]

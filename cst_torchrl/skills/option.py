@@ -46,7 +46,8 @@ import torch
 from torch import Tensor, nn
 
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
-from cst_torchrl.learners import InitiationClassifier, LinearQ
+from cst_torchrl.learners import InitiationClassifier, LinearQ, kernels
+from cst_torchrl.learners.kernels import view
 
 __all__ = ["Option", "OptionSet", "OptionConfig", "InitiationConfig"]
 
@@ -302,8 +303,16 @@ class OptionSet(nn.Module):
         """For rows executing ``option [B]`` (>= 0) after ``steps [B]`` steps, now at ``obs``:
         ``(ended, success)`` with ``success`` = target reached, ``ended`` = success or time-out.
         ``inside`` reuses a :meth:`contains` result at ``obs``."""
-        opt = option.clamp(min=0)
         inside = self.contains(obs, run) if inside is None else inside
+        if kernels.compiled(inside):
+            B = option.shape[0]
+            ended, success = torch.empty(B, dtype=torch.bool), torch.empty(B, dtype=torch.bool)
+            g = torch.zeros(B, dtype=torch.bool) if goal is None else goal.reshape(-1).bool()
+            kernels.option_termination(view(inside.contiguous()), view(self.parent), view(g),
+                                       view(option.long().contiguous()), view(steps.long().contiguous()),
+                                       view(self.step_cap), view(ended), view(success))
+            return ended, success
+        opt = option.clamp(min=0)
         hold = self.target_holds(obs, run, goal, inside=inside).gather(1, opt.unsqueeze(1)).squeeze(1)
         success = hold & (option >= 0)
         ended = success | ((option >= 0) & (steps >= self.step_cap[opt]))

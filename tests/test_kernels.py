@@ -1,0 +1,108 @@
+"""The compiled CPU kernels against the learners' torch path (``kernels.torch_reference``)."""
+
+import torch
+
+from cst_torchrl.basis import Abstraction
+from cst_torchrl.learners import LinearQ, epsilon_greedy
+from cst_torchrl.learners.kernels import torch_reference
+from cst_torchrl.manager import OptionManager, OptionState
+from cst_torchrl.skills.option import OptionSet
+
+FULL = Abstraction("full", (0, 1), (0.0, -1.0), (1.0, 1.0))
+
+
+def _both(fn):
+    """``fn()`` through the kernels, then through the torch path (each on fresh inputs)."""
+    out = fn()
+    with torch_reference():
+        ref = fn()
+    return out, ref
+
+
+def test_linear_q_values_and_td_updates_equal_the_torch_rules():
+    g = torch.Generator().manual_seed(0)
+    R, O, A, m, B = 3, 4, 5, 16, 40  # R * O = 12 <= dense_limit; a second learner takes the gather path
+    phi, nphi = torch.rand(B, m, generator=g), torch.rand(B, m, generator=g)
+    run, opt = torch.randint(0, R, (B,), generator=g), torch.randint(0, O, (B,), generator=g)
+    act, nact = torch.randint(0, A, (B,), generator=g), torch.randint(0, A, (B,), generator=g)
+    rew, term = torch.randn(B, generator=g, dtype=torch.float64), torch.rand(B, generator=g) < 0.3
+    dur = torch.randint(1, 4, (B,), generator=g)
+    w0 = torch.randn(R, O, A, m, generator=g)
+
+    for dense_limit in (48, 1):
+        def run_rules():
+            q = LinearQ(R, A, m, O, alpha=0.1, gamma=0.9, step_scales=torch.linspace(0.5, 1, m), dense_limit=dense_limit)
+            q.weight.copy_(w0)
+            vals = q.q_values(phi, run, opt)
+            d1 = q.sarsa_update(phi, act, rew, nphi, nact, term, run, opt, duration=dur)
+            d2 = q.q_learning_update(phi, act, rew, nphi, term, run, opt)
+            return vals, d1, d2, q.weight.clone()
+
+        for a, b in zip(*_both(run_rules)):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_epsilon_greedy_picks_the_same_actions_from_the_same_draws():
+    g = torch.Generator().manual_seed(1)
+    q = torch.randint(0, 3, (500, 6), generator=g).float()  # many ties
+    mask = torch.rand(500, 6, generator=g) < 0.6
+    mask[:, 2] = True
+
+    def pick():
+        gen = torch.Generator().manual_seed(7)
+        return epsilon_greedy(q, 0.3, gen, mask), epsilon_greedy(q, 0.0, gen)
+
+    for a, b in zip(*_both(pick)):
+        assert torch.equal(a, b)
+
+
+def _options(runs):
+    opts = OptionSet(runs, [FULL], groups=[0, 0, 0], parents=[-1, 0, 0], step_caps=[4, 6, 3], num_actions=3,
+                     order=2)
+    g = torch.Generator().manual_seed(2)
+    grp = opts.groups[0]
+    grp.initiation.weight.copy_(torch.randn(grp.initiation.weight.shape, generator=g))
+    grp.q.weight.copy_(torch.randn(grp.q.weight.shape, generator=g))
+    return opts
+
+
+def test_initiation_sets_and_termination_equal_the_torch_rules():
+    opts = _options(2)
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(300, 2, generator=g) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
+    run = torch.randint(0, 2, (300,), generator=g)
+    option = torch.randint(-1, 3, (300,), generator=g)
+    steps = torch.randint(0, 8, (300,), generator=g)
+    goal = torch.rand(300, generator=g) < 0.5
+
+    def rules():
+        inside = opts.contains(x, run)
+        return (inside, *opts.terminates(x, run, option, steps, goal))
+
+    out, ref = _both(rules)
+    assert 0.1 < out[0].float().mean() < 0.9  # the sets cut the sample
+    for a, b in zip(out, ref):
+        assert torch.equal(a, b)
+
+
+def test_the_manager_step_equals_the_torch_path():
+    """Decisions, options and primitive actions of a CST manager and a flat one, from the same state
+    and generator seed, with options ending and starting."""
+    g = torch.Generator().manual_seed(4)
+    B = 200
+    obs = torch.rand(B, 2, generator=g) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
+    state = OptionState(torch.randint(-1, 3, (B,), generator=g), torch.randint(0, 5, (B,), generator=g),
+                        torch.randint(0, 6, (B,), generator=g), torch.rand(B, 2, generator=g))
+    ended = torch.rand(B, generator=g) < 0.4
+
+    for opts in (_options(2), None):
+        man = OptionManager(opts, FULL, 2, actions=3, order=2, epsilon=0.2, envs_per_run=B // 2)
+        man.q.weight.copy_(torch.randn(man.q.weight.shape, generator=g))
+
+        def step():
+            man.generator.manual_seed(5)
+            out = man.step(obs, state, termination=(ended, ended & (torch.arange(B) % 2 == 0)))
+            return out.action, *out.state, out.decision
+
+        for a, b in zip(*_both(step)):
+            assert torch.equal(a, b)
