@@ -4,13 +4,13 @@
 
 Each agent: ``steps`` steps of the training loop (``agents.Trainer.step``: acting and learning) on
 ``pinball_hard_multi`` through ``PinBallEnv`` of ``runs`` rows (one per run, float64 observations),
-the learners' build not counted, the fastest of ``--repeat`` consecutive blocks (the machine is
+the learners' build not counted, the median of ``--repeat`` consecutive blocks (the machine is
 shared); the floor is
 the same env stepped alone (``env.step`` + ``step_mdp``, random actions) in the same process. Needs
 a skill tree: built from one planner demonstration pair (about 20 s) unless ``--tree DIR`` holds
 ``skill_tree.pt`` (as `cst-torchrl pinball` writes it). ``--reference`` also times both agents
 on the learners' plain torch path (``kernels.torch_reference``: no compiled kernels), in the same
-process. Each figure is given as wall time and as the process's CPU time (the fastest block of
+process. Each figure is given as wall time and as the process's CPU time (the median block of
 each; the CPU time is the less disturbed by other jobs on a shared machine). ``--profile`` prints
 cProfile's top functions of the CST agent's steps.
 """
@@ -22,6 +22,7 @@ import contextlib
 import cProfile
 import platform
 import pstats
+import statistics
 import time
 from pathlib import Path
 
@@ -33,7 +34,7 @@ def main():
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--tree", default="runs/bench_agents")
-    p.add_argument("--repeat", type=int, default=3, help="blocks of --steps steps; the fastest block counts")
+    p.add_argument("--repeat", type=int, default=3, help="blocks of --steps steps; the median block counts")
     p.add_argument("--reference", action="store_true", help="also time the torch path (no kernels)")
     p.add_argument("--profile", action="store_true")
     p.add_argument("--sort", default="tottime", help="cProfile order: tottime or cumulative")
@@ -64,14 +65,15 @@ def main():
     e = env()
     td = e.reset()
     g = torch.Generator().manual_seed(0)
-    floor = cpu_floor = float("inf")
+    walls, cpus = [], []
     for _ in range(a.repeat):
         t, c = time.perf_counter(), time.process_time()
         for _ in range(a.steps):
             td["action"] = torch.randint(0, 5, (a.runs,), generator=g)
             td = step_mdp(e.step(td), keep_other=True)
-        floor = min(floor, (time.perf_counter() - t) / a.steps * 1e3)
-        cpu_floor = min(cpu_floor, (time.process_time() - c) / a.steps * 1e3)
+        walls.append((time.perf_counter() - t) / a.steps * 1e3)
+        cpus.append((time.process_time() - c) / a.steps * 1e3)
+    floor, cpu_floor = statistics.median(walls), statistics.median(cpus)
     print(f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, "
           f"{time.strftime('%Y-%m-%d')}, B = {a.runs}")
     print(f"PinBallEnv step + step_mdp alone: {floor:.3f} ms/step (CPU {cpu_floor:.3f} ms)")
@@ -84,13 +86,14 @@ def main():
                 prof = cProfile.Profile() if a.profile and name == "cst" and not suffix else None
                 if prof is not None:
                     prof.enable()
-                ms = cpu = float("inf")
+                walls, cpus = [], []
                 for _ in range(a.repeat):
                     t, c = time.perf_counter(), time.process_time()
                     for _ in range(a.steps):
                         tr.step()
-                    ms = min(ms, (time.perf_counter() - t) / a.steps * 1e3)
-                    cpu = min(cpu, (time.process_time() - c) / a.steps * 1e3)
+                    walls.append((time.perf_counter() - t) / a.steps * 1e3)
+                    cpus.append((time.process_time() - c) / a.steps * 1e3)
+                ms, cpu = statistics.median(walls), statistics.median(cpus)
                 if prof is not None:
                     prof.disable()
             print(f"{name}{suffix}: {ms:.3f} ms/step in all, {ms - floor:.3f} ms beyond the env step (CPU {cpu:.3f} / "

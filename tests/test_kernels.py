@@ -30,7 +30,7 @@ def test_linear_q_values_and_td_updates_equal_the_torch_rules():
     w0 = torch.randn(R, O, A, m, generator=g)
 
     for dense_limit in (48, 1):
-        def run_rules():
+        def run_rules(dense_limit=dense_limit):
             q = LinearQ(R, A, m, O, alpha=0.1, gamma=0.9, step_scales=torch.linspace(0.5, 1, m), dense_limit=dense_limit)
             q.weight.copy_(w0)
             vals = q.q_values(phi, run, opt)
@@ -99,7 +99,7 @@ def test_the_manager_step_equals_the_torch_path():
         man = OptionManager(opts, FULL, 2, actions=3, order=2, epsilon=0.2, envs_per_run=B // 2)
         man.q.weight.copy_(torch.randn(man.q.weight.shape, generator=g))
 
-        def step():
+        def step(man=man):
             man.generator.manual_seed(5)
             out = man.step(obs, state, termination=(ended, ended & (torch.arange(B) % 2 == 0)))
             return out.action, *out.state, out.decision

@@ -201,8 +201,11 @@ class Trainer:
                 i = upd.nonzero().squeeze(-1)
                 man.smdp_update(prev_start[i], prev_choice[i], rows.G[i], rows.k[i], obs[i], choice[i],
                                 torch.zeros_like(i, dtype=torch.bool), run[i], rows.phi_start[i], rows.phi[i])
-        rows.phi_start = rows.phi if rows.phi_start is None else torch.where(decision.unsqueeze(-1), rows.phi,
-                                                                             rows.phi_start)
+        if rows.phi_start is None:
+            rows.phi_start = rows.phi.clone()
+        else:  # the rows that decided here start their choice at this state
+            d = decision.nonzero().squeeze(-1)
+            rows.phi_start[d] = rows.phi[d]
         rows.G = rows.G.masked_fill(decision, 0.0)
         rows.k = rows.k.masked_fill(decision, 0)
         new = (decision & active).nonzero().squeeze(-1)
