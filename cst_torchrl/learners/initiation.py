@@ -53,7 +53,12 @@ from cst_torchrl.basis import Abstraction, PolynomialBasis
 from cst_torchrl.learners import kernels
 from cst_torchrl.learners.kernels import view
 
-__all__ = ["InitiationClassifier", "logistic_grad"]
+__all__ = ["InitiationClassifier", "logistic_grad", "KERNEL_MAX_PAIRS"]
+
+#: Sweeps over fewer pairs than this run in the compiled kernel on the CPU, more in the batched
+#: torch loop (300 points, 100 sweeps, one core: 1 pair 2.4 ms against 7.6 ms, 16 pairs 14.0 ms
+#: against 14.4 ms, 64 pairs 50.5 ms against 48.2 ms, 500 pairs 405 ms against 305 ms).
+KERNEL_MAX_PAIRS = 16
 
 
 def logistic_grad(w: Tensor, feats: Tensor, labels: Tensor, valid: Tensor, l2: float = 0.0) -> Tensor:
@@ -222,7 +227,7 @@ class InitiationClassifier(nn.Module):
         L = torch.linalg.eigvalsh(gram.double())[..., -1].to(u.dtype) / 4.0 + self.l2
         step = torch.clamp(1.0 / L.clamp_min(1e-12), max=self.lr).unsqueeze(-1)  # [P, 1]
         w = self.weight[pairs].clone()
-        if kernels.compiled(w):
+        if kernels.compiled(w) and w.shape[0] < KERNEL_MAX_PAIRS:
             kernels.logistic_descent(view(w), view(feats.contiguous()), view(y.contiguous()), view(size.contiguous()),
                                      view(step.squeeze(-1).contiguous()), view(n_sw.contiguous()), self.l2)
         else:
