@@ -33,4 +33,5 @@ train:
       init:
         - _target_: cst_torchrl.skills.option_init.LeastSquares
         - _target_: cst_torchrl.skills.option_init.Imitation
-          ridge: 1.0e-6
+          fit: logistic        # a classifier puts the switch between the demonstrated actions (RESULTS)
+          ridge: 1.0e-4

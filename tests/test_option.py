@@ -174,3 +174,26 @@ def test_init_steps_are_objects_and_a_bad_one_is_named():
         OptionConfig(init=[Replay(), {"_target_": "cst_torchrl.skills.option_init.Cloning"}])
     with pytest.raises(ValueError, match="needs the demonstrations' actions"):
         Imitation().apply(None, demos(torch.zeros(3, 1)))
+
+
+def test_logistic_imitation_puts_the_switch_between_the_demonstrated_actions():
+    # action 2 left of x = 0.5, action 0 right of it; 60 states on the left, 6 on the right
+    obs = torch.cat([torch.linspace(0.0, 0.48, 60), torch.linspace(0.52, 1.0, 6)]).double().unsqueeze(-1)
+    actions = torch.where(obs[:, 0] < 0.5, 2, 0)
+    grid = torch.cat([torch.linspace(0.0, 0.47, 30), torch.linspace(0.53, 1.0, 30)]).double().unsqueeze(-1)
+    want = torch.where(grid[:, 0] < 0.5, 2, 0)
+    run, opt = torch.zeros(60, dtype=torch.long), torch.zeros(60, dtype=torch.long)
+    greedy, spread = {}, None
+    for fit in ("ridge", "logistic"):
+        opts = OptionSet(1, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3, order=3,
+                         dtype=torch.float64)
+        opts.options = [Option(0, -1, 0, 0, 50, ((0, 0, 65),))]
+        Imitation(margin=50.0, ridge=1e-4, scope="own", fit=fit).apply(opts, demos(obs, actions))
+        greedy[fit] = opts.q_values(grid, run, opt).argmax(1)
+        q = opts.q_values(obs, run[:1].expand(66), opt[:1].expand(66))
+        spread = (q.max(1).values - q.min(1).values).mean()
+    assert torch.equal(greedy["logistic"], want)
+    assert not torch.equal(greedy["ridge"], want)  # the regression's switch drifts into the sparse side
+    torch.testing.assert_close(spread, torch.tensor(50.0, dtype=torch.float64))  # logits scaled to a spread of margin
+    with pytest.raises(ValueError, match="fit"):
+        Imitation(fit="tree")

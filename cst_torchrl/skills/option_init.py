@@ -13,7 +13,11 @@ with ``apply(options, tree)``; the tree carries what they read (``tree.observati
   the option's features at its segments' states (``scope="own"``) or at those and its children's
   (``"children"``, the default: it covers the states where a child hands over), with penalty
   ``ridge`` times the mean squared feature norm. The demonstrated action becomes the greedy one
-  where the regression separates them; the shared part of ``Q`` is untouched.
+  where the regression separates them; the shared part of ``Q`` is untouched. With
+  ``fit="logistic"`` ``P_o`` is instead a multinomial logistic regression (summed cross-entropy,
+  the same penalty), its logits scaled to a mean spread of 1 over the fitted states: a classifier
+  puts the switch between two demonstrated actions between their states, where a regression of
+  one-hot targets blurs it (MountainCar's push-with-the-velocity switch at velocity 0; RESULTS).
 * :class:`Replay` (the paper's choice): ``passes`` passes of experience replay of the option's
   demonstrated segments, each a forward sweep over their ``(s, a, r, s')`` transitions with
   Q-learning updates, the segment's last transition terminal (with the termination reward for a
@@ -73,15 +77,19 @@ class Imitation(InitStep):
         margin: scale of the added values (PinBall: 10,000, the goal reward's scale).
         ridge: penalty, relative to the mean squared feature norm.
         scope: ``"own"`` (the option's segments) or ``"children"`` (and its children's).
+        fit: ``"ridge"`` (a regression of the one-hot actions) or ``"logistic"`` (a classifier).
     """
 
     margin: float = 10000.0
     ridge: float = 1e-4
     scope: str = "children"
+    fit: str = "ridge"
 
     def __post_init__(self):
         if self.scope not in ("own", "children"):
             raise ValueError(f"Imitation scope must be 'own' or 'children', got {self.scope!r}")
+        if self.fit not in ("ridge", "logistic"):
+            raise ValueError(f"Imitation fit must be 'ridge' or 'logistic', got {self.fit!r}")
 
     @torch.no_grad()
     def apply(self, options, tree) -> None:
@@ -97,8 +105,32 @@ class Imitation(InitStep):
             a = torch.cat([torch.as_tensor(actions[k]).reshape(-1)[st:en + 1] for k, st, en in segs]).long()
             phi = abstract_features(grp.abstraction, grp.basis, x)
             lam = float(self.ridge) * float((phi * phi).sum(-1).mean())
-            w = ridge_fit(phi, torch.nn.functional.one_hot(a, options.num_actions).double(), lam)  # [m, A]
+            if self.fit == "ridge":
+                w = ridge_fit(phi, torch.nn.functional.one_hot(a, options.num_actions).double(), lam)  # [m, A]
+            else:
+                w = _softmax_fit(phi, a, options.num_actions, lam)
             grp.q.weight[:, o.local] += float(self.margin) * w.T.to(grp.q.weight)
+
+
+def _softmax_fit(phi, a, num_actions: int, lam: float):
+    """Weights ``[m, A]`` of a multinomial logistic regression of actions ``a [n]`` on features
+    ``phi [n, m]`` (float64): summed cross-entropy plus ``lam ||w||^2``, minimised by L-BFGS from
+    zero (deterministic), the logits then scaled so that their spread ``max - min`` over the
+    actions averages 1 over the ``n`` states."""
+    w = torch.zeros(phi.shape[1], num_actions, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([w], max_iter=500, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = torch.nn.functional.cross_entropy(phi @ w, a, reduction="sum") + lam * (w * w).sum()
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():
+        opt.step(closure)
+    w = w.detach()
+    z = phi @ w
+    return w / max(float((z.max(-1).values - z.min(-1).values).mean()), 1e-12)
 
 
 @dataclass
