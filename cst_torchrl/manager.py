@@ -281,8 +281,9 @@ class OptionManager(TensorDictModuleBase):
         act = self.actions.encode(out.action)
         tensordict.set("action", act.reshape(bs + act.shape[1:]))
         values = (out.action, *out.state, out.decision, out.ended, out.success)
+        batched = bs == (B,)
         for k, v in zip(("action", *STATE_KEYS, "decision", "option_ended", "option_success"), values):
-            v = v.reshape(bs + v.shape[1:])
+            v = v if batched else v.reshape(bs + v.shape[1:])
             if cst is None:
                 tensordict.set(("cst", k), v)
                 cst = tensordict.get("cst")

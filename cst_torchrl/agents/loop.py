@@ -100,7 +100,8 @@ class _Rows:
 
 
 def _flat(td, key, B: int, *tail) -> Tensor:
-    return td.get(key).reshape(B, *tail)
+    v = td.get(key)
+    return v if v.dim() == 1 + len(tail) and v.shape[0] == B else v.reshape(B, *tail)
 
 
 def _reset_rows(env, td, done: Tensor):
@@ -177,8 +178,14 @@ class Trainer:
             known["inside_at_obs"] = rows.inside
         if rows.option_phi is not None:
             known["option_features_at_obs"] = rows.option_phi
+        batched = td.batch_size == (B,)
         for key, v in known.items():
-            td.set(("cst", key), v.reshape(td.batch_size + v.shape[1:]))
+            v = v if batched else v.reshape(td.batch_size + v.shape[1:])
+            if cst is None:
+                td.set(("cst", key), v)
+                cst = td.get("cst")
+            else:
+                cst.set(key, v)
         inside = rows.inside
         if self.device.type != "cpu" and td.device != self.device:  # learners on another device: act there
             acted = man(td.to(self.device)).select("action", "cst").to(td.device)
