@@ -74,7 +74,9 @@ class _Rows:
     """Per-row loop state ``[B]``: the running choice's return ``G`` and length ``k``, the episode's
     return and steps, and the options' termination at the current state (from step 3). ``inside
     [B, O]`` holds the options' initiation sets at the current state when still valid (evaluated at
-    step 3 and neither refined nor reset since), else ``None``."""
+    step 3 and neither refined nor reset since), else ``None``; ``phi`` / ``option_phi`` hold the
+    manager's / the (one-group) options' features at the current state and ``phi_start`` the
+    manager's at the choice's start (each ``None`` until computed, and after a reset)."""
 
     FIELDS = ("G", "k", "ep_ret", "ep_steps", "ended", "success")
 
@@ -83,7 +85,7 @@ class _Rows:
         self.G, self.ep_ret = (torch.zeros(B, dtype=f, device=device) for _ in range(2))
         self.k, self.ep_steps = (torch.zeros(B, dtype=z, device=device) for _ in range(2))
         self.ended, self.success = (torch.zeros(B, dtype=b, device=device) for _ in range(2))
-        self.inside = None
+        self.inside = self.phi = self.option_phi = self.phi_start = None
 
     def clear(self, rows: Tensor) -> None:
         for name in self.FIELDS:
@@ -96,10 +98,12 @@ class _Rows:
     def load_state_dict(self, d: dict) -> None:
         for name in self.FIELDS:
             setattr(self, name, d[name])
+        self.inside = self.phi = self.option_phi = self.phi_start = None
 
 
 def _flat(td, key, B: int, *tail) -> Tensor:
-    return td.get(key).reshape(B, *tail)
+    v = td.get(key)
+    return v if v.dim() == 1 + len(tail) and v.shape[0] == B else v.reshape(B, *tail)
 
 
 def _reset_rows(env, td, done: Tensor):
@@ -146,6 +150,7 @@ class Trainer:
         O = self.manager.num_options
         self.log = EpisodeLog(self.R, self.episodes, O, self.B, self.E)
         self.rows = _Rows(self.B, self.device)
+        self._active: Optional[Tensor] = None  # the rows whose run is short of its episodes, while valid
         self.total = 0
         self.td = env.reset()
 
@@ -160,16 +165,32 @@ class Trainer:
     def step(self) -> None:
         """One loop step for every row (module docstring, steps 1-4)."""
         B, man, opts, rows, run = self.B, self.manager, self.manager.options, self.rows, self.run
-        active = self.log.active(run)
+        if self._active is None:  # changes only when an episode is recorded
+            self._active = self.log.active(run)
+        active = self._active
         td = self.td
         obs = self.obs(td)
-        prev_choice = td.get(("cst", "choice"), None)
-        prev_start = td.get(("cst", "choice_start"), None)
-        td.set(("cst", "ended_at_obs"), rows.ended.reshape(td.batch_size))
-        td.set(("cst", "success_at_obs"), rows.success.reshape(td.batch_size))
+        cst = td.get("cst", None)
+        prev_choice = None if cst is None else cst.get("choice", None)
+        prev_start = None if cst is None else cst.get("choice_start", None)
+        one_group = opts is not None and len(opts.groups) == 1
+        if rows.phi is None:
+            rows.phi = man.features(obs)
+            rows.option_phi = opts.groups[0].features(obs) if one_group else None
+        known = {"ended_at_obs": rows.ended, "success_at_obs": rows.success, "features_at_obs": rows.phi}
+        if rows.inside is not None:
+            known["inside_at_obs"] = rows.inside
+        if rows.option_phi is not None:
+            known["option_features_at_obs"] = rows.option_phi
+        batched = td.batch_size == (B,)
+        for key, v in known.items():
+            v = v if batched else v.reshape(td.batch_size + v.shape[1:])
+            if cst is None:
+                td.set(("cst", key), v)
+                cst = td.get("cst")
+            else:
+                cst.set(key, v)
         inside = rows.inside
-        if inside is not None:
-            td.set(("cst", "inside_at_obs"), inside.reshape(*td.batch_size, -1))
         if self.device.type != "cpu" and td.device != self.device:  # learners on another device: act there
             acted = man(td.to(self.device)).select("action", "cst").to(td.device)
             for key in ("ended_at_obs", "success_at_obs", "inside_at_obs"):  # consumed by the manager
@@ -177,25 +198,31 @@ class Trainer:
             td.update(acted)
         else:
             man(td)
-        decision = _flat(td, ("cst", "decision"), B).to(self.device)
-        choice = _flat(td, ("cst", "choice"), B).to(self.device)
-        option = _flat(td, ("cst", "option"), B).to(self.device)
-        steps = _flat(td, ("cst", "option_steps"), B).to(self.device)
-        start = _flat(td, ("cst", "choice_start"), B, -1).to(self.device)
+        cst = td.get("cst")
+        decision, choice, option, steps, action = (_flat(cst, k, B).to(self.device) for k in
+                                                   ("decision", "choice", "option", "option_steps", "action"))
+        start = _flat(cst, "choice_start", B, -1).to(self.device)
         # 1. SMDP update of the choices completed at s (a new decision follows them)
         if prev_choice is not None:
             prev_choice, prev_start = prev_choice.reshape(B).to(self.device), prev_start.reshape(B, -1).to(self.device)
             upd = decision & (prev_choice >= 0) & active
+            if rows.phi_start is None:
+                rows.phi_start = man.features(prev_start)
             if bool(upd.any()):
                 i = upd.nonzero().squeeze(-1)
                 man.smdp_update(prev_start[i], prev_choice[i], rows.G[i], rows.k[i], obs[i], choice[i],
-                                torch.zeros_like(i, dtype=torch.bool), run[i])
-        rows.G = torch.where(decision, torch.zeros_like(rows.G), rows.G)
-        rows.k = torch.where(decision, torch.zeros_like(rows.k), rows.k)
+                                torch.zeros_like(i, dtype=torch.bool), run[i], rows.phi_start[i], rows.phi[i])
+        if rows.phi_start is None:
+            rows.phi_start = rows.phi.clone()
+        else:  # the rows that decided here start their choice at this state
+            d = decision.nonzero().squeeze(-1)
+            rows.phi_start[d] = rows.phi[d]
+        rows.G = rows.G.masked_fill(decision, 0.0)
+        rows.k = rows.k.masked_fill(decision, 0)
         new = (decision & active).nonzero().squeeze(-1)
-        self.log.count_choices(new, choice[new], man.num_actions)
+        if new.numel():
+            self.log.count_choices(new, choice[new], man.num_actions)
         # 2. act
-        action = _flat(td, ("cst", "action"), B).to(self.device)
         td = self.env.step(td)
         nxt = td.get("next")
         next_obs = self.obs(nxt)
@@ -206,6 +233,8 @@ class Trainer:
         rows.ep_ret, rows.ep_steps = rows.ep_ret + reward, rows.ep_steps + 1
         trunc = ~goal & ((rows.ep_steps >= self.max_episode_steps) | _flat(nxt, "done", B).to(self.device).bool())
         done = goal | trunc
+        next_phi = man.features(next_obs)
+        next_option_phi = opts.groups[0].features(next_obs) if one_group else None
         # 3. executing options: Q-learning, termination, initiation refinement
         if opts is not None:
             executing = (option >= 0) & active
@@ -214,7 +243,8 @@ class Trainer:
             if bool(executing.any()):
                 i = executing.nonzero().squeeze(-1)
                 u = i[opts.learns_at(obs[i], run[i], option[i], None if inside is None else inside[i])]
-                opts.q_update(obs[u], action[u], reward[u], next_obs[u], rows.success[u] | goal[u], run[u], option[u])
+                opts.q_update(obs[u], action[u], reward[u], next_obs[u], rows.success[u] | goal[u], run[u], option[u],
+                              features=None if next_option_phi is None else (rows.option_phi[u], next_option_phi[u]))
                 lab = executing & rows.ended & ~(goal & ~rows.success)
                 if bool(lab.any()):
                     j = lab.nonzero().squeeze(-1)
@@ -228,14 +258,17 @@ class Trainer:
         if bool(fin.any()):
             i = fin.nonzero().squeeze(-1)
             nxt_choice = man.choose(next_obs[i], run[i])
-            man.smdp_update(start[i], choice[i], rows.G[i], rows.k[i], next_obs[i], nxt_choice, goal[i], run[i])
+            man.smdp_update(start[i], choice[i], rows.G[i], rows.k[i], next_obs[i], nxt_choice, goal[i], run[i],
+                            rows.phi_start[i], next_phi[i])
             self.log.record(i, rows.ep_ret[i], rows.ep_steps[i], goal[i])
+            self._active = None
         from torchrl.envs.utils import step_mdp
 
         td = step_mdp(td, keep_other=True)
+        rows.phi, rows.option_phi = next_phi, next_option_phi
         if bool(done.any()):
             rows.clear(done)
-            rows.inside = None  # the reset rows are at new states
+            rows.inside = rows.phi = rows.option_phi = None  # the reset rows are at new states
             td = _reset_rows(self.env, td, done)
         self.td = td
 
@@ -266,6 +299,7 @@ class Trainer:
         self.generator.set_state(d["generator"])
         self.rows.load_state_dict(d["rows"])
         self.log.load_state_dict(d["log"])
+        self._active = None
         self.total = int(d["total_steps"])
         saved = TensorDict(d["env_td"], batch_size=self.env.batch_size)
         if "state" in saved.keys() and getattr(self.env, "_supports_set_state", False):
@@ -295,7 +329,9 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
           max_episode_steps: int = 10000, checkpoint_path=None, resume: bool = False, checkpoint_every: int = 20000,
           stop_after_steps: Optional[int] = None, progress: bool = True, logger=None, log_path=None,
           observation_key="observation", device=None) -> TrainResult:
-    """Train ``runs`` independent agents for ``episodes`` episodes each (module docstring).
+    """Train ``runs`` independent agents for ``episodes`` episodes each (module docstring); the
+    trained learners are returned and kept as ``agent.manager`` (for :func:`evaluate`, :func:`save_agent
+    <cst_torchrl.agents.save_agent>`).
 
     Args:
         agent: a :class:`~cst_torchrl.agents.CSTAgent` or :class:`~cst_torchrl.agents.FlatAgent`
@@ -346,6 +382,7 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
         tr.save(ckpt)
     if bar is not None:
         bar.close()
+    agent.manager = tr.manager
     return TrainResult(tr.log.returns, tr.manager, tr.log)
 
 
@@ -359,12 +396,34 @@ class EvalResult(NamedTuple):
 
 
 @torch.no_grad()
-def evaluate(manager: OptionManager, env, episodes: int, max_episode_steps: int = 10000,
-             observation_key="observation") -> EvalResult:
-    """Run ``episodes`` greedy episodes (``set_exploration_type(DETERMINISTIC)``: epsilon 0 at both
-    levels) in every row of ``env`` with the trained ``manager`` (``train(...).manager`` or
-    :func:`~cst_torchrl.agents.load_agent`'s), learning nothing. The env's batch is the manager's
-    ``num_runs * envs_per_run`` rows (or unbatched for one); seed it for reproducible starts."""
+def evaluate(agent, env, episodes: int, max_episode_steps: int = 10000, observation_key="observation",
+             seed: int = 0) -> EvalResult:
+    """Run ``episodes`` greedy episodes of ``agent`` in every row of ``env``, learning nothing.
+
+    ``agent``: a :class:`~cst_torchrl.agents.CSTAgent` or :class:`~cst_torchrl.agents.FlatAgent`,
+    trained (its ``manager``, set by :func:`train` or :func:`~cst_torchrl.agents.load_agent`) or
+    not (then built for one run per env row with the generator seeded by ``seed``: a CST agent's
+    options as initialised from the demonstrations). The episodes run under TorchRL's
+    ``set_exploration_type(DETERMINISTIC)`` (epsilon 0 at both levels); the agent's generator is
+    left as it was. The env's batch is the learners' ``num_runs * envs_per_run`` rows (or
+    unbatched for one); seed it for reproducible starts."""
+    if isinstance(agent, OptionManager):
+        raise TypeError("evaluate takes the agent (a CSTAgent or FlatAgent; its trained learners are agent.manager), "
+                        "not its OptionManager")
+    manager = getattr(agent, "manager", None)
+    if manager is None:
+        rows = tuple(env.batch_size)
+        manager = agent.build(rows[0] if rows else 1, discrete_actions(env.action_spec),
+                              torch.Generator().manual_seed(int(seed)))
+    rng = manager.generator.get_state()
+    try:
+        return _greedy_episodes(manager, env, episodes, max_episode_steps, observation_key)
+    finally:
+        manager.generator.set_state(rng)
+
+
+def _greedy_episodes(manager: OptionManager, env, episodes: int, max_episode_steps: int, observation_key) -> EvalResult:
+    """:func:`evaluate`'s episodes, acted by ``manager``."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
     B = manager.num_runs * manager.envs_per_run

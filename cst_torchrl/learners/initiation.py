@@ -50,8 +50,15 @@ import torch
 from torch import Tensor, nn
 
 from cst_torchrl.basis import Abstraction, PolynomialBasis
+from cst_torchrl.learners import kernels
+from cst_torchrl.learners.kernels import view
 
-__all__ = ["InitiationClassifier", "logistic_grad"]
+__all__ = ["InitiationClassifier", "logistic_grad", "KERNEL_MAX_PAIRS"]
+
+#: Sweeps over fewer pairs than this run in the compiled kernel on the CPU, more in the batched
+#: torch loop (300 points, 100 sweeps, one core: 1 pair 2.4 ms against 7.6 ms, 16 pairs 14.0 ms
+#: against 14.4 ms, 64 pairs 50.5 ms against 48.2 ms, 500 pairs 405 ms against 305 ms).
+KERNEL_MAX_PAIRS = 16
 
 
 def logistic_grad(w: Tensor, feats: Tensor, labels: Tensor, valid: Tensor, l2: float = 0.0) -> Tensor:
@@ -113,6 +120,7 @@ class InitiationClassifier(nn.Module):
             raise ValueError(f"dim={dim} disagrees with the abstraction's {d}")
         self.abstraction = abstraction
         self.basis = PolynomialBasis(d, order)
+        self._exponents = self.basis.coefficients.long()  # [F, d], for the compiled logits
         self.num_runs, self.num_options, self.dim = int(num_runs), int(num_options), d
         self.lr, self.capacity = float(lr), int(capacity)
         self.sweeps_per_point, self.max_sweeps = int(sweeps_per_point), int(max_sweeps)
@@ -149,6 +157,11 @@ class InitiationClassifier(nn.Module):
         """Layouts: ``x [B, D]`` with ``run_idx, option_idx [B]`` -> ``[B]``; ``x [B, D]`` with
         ``run_idx [B]`` and ``option_idx=None`` -> ``[B, O]`` (every option); ``x [R, E, D]`` with
         ``run_idx=None`` -> ``[R, E, O]`` (one batched matmul)."""
+        if run_idx is not None and option_idx is None and kernels.compiled(self.weight):
+            out = torch.empty(x.shape[0], self.num_options, dtype=self.weight.dtype)
+            kernels.polynomial_logits(view(self.normalise(x).contiguous()), view(self._exponents),
+                                      view(self.weight), view(run_idx.long().contiguous()), view(out))
+            return out
         f = self.features(x)
         if run_idx is None:
             if f.dim() != 3 or f.shape[0] != self.num_runs:
@@ -214,10 +227,14 @@ class InitiationClassifier(nn.Module):
         L = torch.linalg.eigvalsh(gram.double())[..., -1].to(u.dtype) / 4.0 + self.l2
         step = torch.clamp(1.0 / L.clamp_min(1e-12), max=self.lr).unsqueeze(-1)  # [P, 1]
         w = self.weight[pairs].clone()
-        yf, vf = y.to(w.dtype), valid.to(w.dtype)
-        for it in range(int(n_sw.max())):
-            g = logistic_grad(w, feats, yf, vf, self.l2)
-            w = w - (step * (it < n_sw).unsqueeze(-1).to(step.dtype)) * g
+        if kernels.compiled(w) and w.shape[0] < KERNEL_MAX_PAIRS:
+            kernels.logistic_descent(view(w), view(feats.contiguous()), view(y.contiguous()), view(size.contiguous()),
+                                     view(step.squeeze(-1).contiguous()), view(n_sw.contiguous()), self.l2)
+        else:
+            yf, vf = y.to(w.dtype), valid.to(w.dtype)
+            for it in range(int(n_sw.max())):
+                g = logistic_grad(w, feats, yf, vf, self.l2)
+                w = w - (step * (it < n_sw).unsqueeze(-1).to(step.dtype)) * g
         self.weight[pairs] = w
         self.fitted[pairs] = True
         return touched

@@ -46,7 +46,8 @@ import torch
 from torch import Tensor, nn
 
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
-from cst_torchrl.learners import InitiationClassifier, LinearQ
+from cst_torchrl.learners import InitiationClassifier, LinearQ, kernels
+from cst_torchrl.learners.kernels import view
 
 __all__ = ["Option", "OptionSet", "OptionConfig", "InitiationConfig"]
 
@@ -302,8 +303,16 @@ class OptionSet(nn.Module):
         """For rows executing ``option [B]`` (>= 0) after ``steps [B]`` steps, now at ``obs``:
         ``(ended, success)`` with ``success`` = target reached, ``ended`` = success or time-out.
         ``inside`` reuses a :meth:`contains` result at ``obs``."""
-        opt = option.clamp(min=0)
         inside = self.contains(obs, run) if inside is None else inside
+        if kernels.compiled(inside):
+            B = option.shape[0]
+            ended, success = torch.empty(B, dtype=torch.bool), torch.empty(B, dtype=torch.bool)
+            g = torch.zeros(B, dtype=torch.bool) if goal is None else goal.reshape(-1).bool()
+            kernels.option_termination(view(inside.contiguous()), view(self.parent), view(g),
+                                       view(option.long().contiguous()), view(steps.long().contiguous()),
+                                       view(self.step_cap), view(ended), view(success))
+            return ended, success
+        opt = option.clamp(min=0)
         hold = self.target_holds(obs, run, goal, inside=inside).gather(1, opt.unsqueeze(1)).squeeze(1)
         success = hold & (option >= 0)
         ended = success | ((option >= 0) & (steps >= self.step_cap[opt]))
@@ -339,10 +348,12 @@ class OptionSet(nn.Module):
     # ------------------------------------------------------------------ learning
     @torch.no_grad()
     def q_update(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor,
-                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True) -> None:
+                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True,
+                 features: Optional[tuple[Tensor, Tensor]] = None) -> None:
         """Intra-option Q-learning of the executing options on ``(s, a, r, s')`` (``[B]`` rows):
         ``success`` marks steps that reached the option's target (terminal, plus the termination
-        reward for non-roots when ``add_termination_reward``)."""
+        reward for non-roots when ``add_termination_reward``). ``features = (phi, next_phi)``:
+        the features of ``obs`` and ``next_obs`` when already computed (one abstraction group)."""
         if obs.shape[0] == 0:
             return
         reward = reward.to(torch.float64)
@@ -351,7 +362,8 @@ class OptionSet(nn.Module):
             reward = reward + bonus.double() * self.termination_reward
         for grp, rows, loc in self._split(option):
             if rows is None:
-                grp.q.q_learning_update(grp.features(obs), action, reward, grp.features(next_obs), success.bool(), run, loc)
+                phi, next_phi = (grp.features(obs), grp.features(next_obs)) if features is None else features
+                grp.q.q_learning_update(phi, action, reward, next_phi, success.bool(), run, loc)
             else:
                 grp.q.q_learning_update(grp.features(obs[rows]), action[rows], reward[rows], grp.features(next_obs[rows]),
                                         success[rows].bool(), run[rows], loc)
