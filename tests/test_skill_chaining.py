@@ -143,9 +143,9 @@ def tiny_agent(**kw):
 
 @pytest.fixture(scope="module")
 def grown():
-    """28 episodes (cap 100 steps) of 2 runs, every step checked against the rules; returns the
+    """40 episodes (cap 100 steps) of 2 runs, every step checked against the rules; returns the
     trainer and the violations found."""
-    tr = Trainer(tiny_agent(), tiny_pinball(2), episodes=28, runs=2, seed=0, max_episode_steps=100)
+    tr = Trainer(tiny_agent(), tiny_pinball(2), episodes=40, runs=2, seed=0, max_episode_steps=100)
     o = tr.manager.options
     ic = o.groups[0].initiation
     bad, frozen = [], {}

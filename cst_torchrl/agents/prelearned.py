@@ -87,5 +87,5 @@ class PrelearnedAgent(SkillChainingAgent):
         if (saved.num_runs, saved.num_actions) != (runs, n):
             raise ValueError(f"{self.source}: pre-learned for {saved.num_runs} runs of {saved.num_actions} actions, "
                              f"asked {runs} runs of {n}")
-        manager = self.manager(saved.options, runs, actions, generator, envs_per_run)
+        manager = self.fresh_manager(saved.options, runs, actions, generator, envs_per_run)
         return manager.to(device) if device is not None else manager

@@ -60,12 +60,15 @@ class SkillChainingAgent:
         config: :class:`~cst_torchrl.agents.SkillChainingConfig`.
         demonstrations: whole trajectories for the manager's replay (needed when
             ``config.manager.replay > 0``), as :func:`demonstrated_transitions` takes them.
+        manager: the trained learners (set by :func:`~cst_torchrl.agents.train` and
+            :func:`~cst_torchrl.agents.load_agent`; ``None`` before training).
     """
 
     abstraction: Abstraction
     config: SkillChainingConfig = field(default_factory=SkillChainingConfig)
     demonstrations: Optional[Sequence[dict]] = field(default=None, repr=False)
     name: str = "skill_chaining"
+    manager: Optional[OptionManager] = field(default=None, repr=False, compare=False)
 
     @classmethod
     def after_replay(cls, abstraction: Abstraction, demonstrations: Sequence[dict],
@@ -87,7 +90,7 @@ class SkillChainingAgent:
                                 termination_reward=c.termination_reward, update_inside_only=c.update_inside_only,
                                 initiation_kw=dataclasses.asdict(c.initiation))
 
-    def manager(self, options: GrowingOptionSet, runs: int, actions: DiscreteActions | int, generator: torch.Generator,
+    def fresh_manager(self, options: GrowingOptionSet, runs: int, actions: DiscreteActions | int, generator: torch.Generator,
                 envs_per_run: int = 1) -> OptionManager:
         """A fresh manager (no replay) over ``options``."""
         m = self.config.manager
@@ -104,7 +107,7 @@ class SkillChainingAgent:
         if replay and not self.demonstrations:
             raise ValueError("skill chaining with manager replay needs the demonstrations")
         num_actions = actions if isinstance(actions, int) else actions.n
-        manager = self.manager(self.options(runs, num_actions), runs, actions, generator, envs_per_run)
+        manager = self.fresh_manager(self.options(runs, num_actions), runs, actions, generator, envs_per_run)
         if replay:
             manager.replay(*demonstrated_transitions(self.demonstrations), passes=self.config.manager.replay)
         return manager.to(device) if device is not None else manager

@@ -95,7 +95,8 @@ class GrowingOptionSet(OptionSet):
     # ------------------------------------------------------------------ learning
     @torch.no_grad()
     def q_update(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor,
-                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True) -> None:
+                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True,
+                 features: Optional[tuple[Tensor, Tensor]] = None) -> None:
         """:meth:`OptionSet.q_update` with the termination reward for the options that have an
         option as their target in their own run."""
         if obs.shape[0] == 0:
@@ -104,7 +105,8 @@ class GrowingOptionSet(OptionSet):
         if add_termination_reward and self.termination_reward:
             bonus = success.bool() & (self.run_parent[run, option] >= 0)
             reward = reward + bonus.double() * self.termination_reward
-        super().q_update(obs, action, reward, next_obs, success, run, option, add_termination_reward=False)
+        super().q_update(obs, action, reward, next_obs, success, run, option, add_termination_reward=False,
+                         features=features)
 
     @torch.no_grad()
     def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:
