@@ -45,8 +45,31 @@ def _frozen(c):  # options never learn (a reference, not a setting)
     c.options.alpha = 0.0
 
 
+def _slow(c):  # options learn at a tenth of the step size
+    c.options.alpha = 0.00005
+
+
+def _frozen_manager(c):  # the manager never learns (a reference)
+    c.manager.alpha = 0.0
+
+
+def _large_margin(l):
+    def f(c):
+        c.options.large_margin = l
+    return f
+
+
+def _im_lm(l):
+    def f(c):
+        c.options.init = [LeastSquares(), Imitation(margin=l)]
+        c.options.large_margin = l
+    return f
+
+
 VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywhere": _learn_anywhere,
-            "last-stop": _last_stop, "frozen-options": _frozen}
+            "last-stop": _last_stop, "frozen-options": _frozen, "frozen-manager": _frozen_manager,
+            "slow-options": _slow, "large-margin-1000": _large_margin(1000.0),
+            "large-margin-10000": _large_margin(10000.0), "imitation-1000-large-margin-1000": _im_lm(1000.0)}
 
 
 def run_variant(name: str, tree_path: str, layout: str, runs: int, episodes: int, cap: int, seed: int,

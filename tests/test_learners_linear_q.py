@@ -193,3 +193,39 @@ def test_fourier_step_scales():
     q = LinearQ.from_basis(b, num_runs=2, num_actions=3, num_options=2, alpha=1.0)
     torch.testing.assert_close(q.step_scales, b.step_scales().float())
     assert q.weight.dtype == torch.float32 and q.weight.shape == (2, 2, 3, b.num_features)
+
+
+def test_large_margin_update_equals_hand_computation():
+    q = LinearQ(1, 3, 2, alpha=0.5, step_scales=torch.tensor([1.0, 0.5]), dtype=torch.float64)
+    q.weight[0, 0] = torch.tensor([[1.0, 0.0], [2.0, 1.0], [0.0, 3.0]], dtype=torch.float64)
+    phi = torch.tensor([[1.0, 1.0], [1.0, 0.0]], dtype=torch.float64)
+    # row 0: Q = (1, 3, 3), a_E = 1, lifted by l = 2 -> (3, 3, 5): a* = 2, v = 5 - 3 = 2
+    # row 1: Q = (1, 2, 0), a_E = 1 -> (3, 2, 2): a* = 0, v = 3 - 2 = 1
+    v = q.large_margin_update(phi, torch.tensor([1, 1]), 2.0, torch.tensor([0, 0]))
+    torch.testing.assert_close(v, torch.tensor([2.0, 1.0], dtype=torch.float64))
+    w = torch.tensor([[1.0, 0.0], [2.0, 1.0], [0.0, 3.0]], dtype=torch.float64)
+    inc0 = 0.5 * 2.0 * torch.tensor([1.0, 0.5], dtype=torch.float64)
+    inc1 = 0.5 * 1.0 * torch.tensor([1.0, 0.0], dtype=torch.float64)
+    w[1] += inc0 + inc1
+    w[2] -= inc0
+    w[0] -= inc1
+    torch.testing.assert_close(q.weight[0, 0], w)
+    # a pair whose expert action already leads by the margin is left alone
+    q.weight[0, 0] = torch.tensor([[0.0, 0.0], [5.0, 0.0], [0.0, 0.0]], dtype=torch.float64)
+    before = q.weight.clone()
+    v = q.large_margin_update(phi[1:], torch.tensor([1]), 2.0, torch.tensor([0]))
+    assert v.item() == 0.0 and torch.equal(q.weight, before)
+
+
+def test_large_margin_steps_make_the_expert_actions_lead_by_the_margin():
+    # tabular features (one-hot states): the hinge is separable, so its steps reach v = 0 everywhere
+    g = _gen(3)
+    q = LinearQ(2, 4, 6, num_options=2, alpha=0.3, dtype=torch.float64)
+    q.weight.normal_(generator=g)
+    phi = torch.eye(6, dtype=torch.float64)
+    expert = torch.randint(0, 4, (6,), generator=g)
+    for _ in range(200):
+        q.large_margin_update(phi, expert, 1.5, torch.tensor([1] * 6), torch.tensor([0] * 6))
+    lead = q.q_values(phi, torch.tensor([1] * 6), torch.tensor([0] * 6))
+    best_other = lead.scatter(1, expert.unsqueeze(1), float("-inf")).max(1).values
+    assert (lead.gather(1, expert.unsqueeze(1)).squeeze(1) - best_other >= 1.5 - 1e-6).all()

@@ -7,7 +7,7 @@ import torch
 
 from cst_torchrl.basis import Abstraction, FourierBasis
 from cst_torchrl.regression import EvidencePrior, SufficientStats
-from cst_torchrl.skills.option import Option, OptionConfig, OptionSet
+from cst_torchrl.skills.option import Option, OptionConfig, OptionSet, demonstrated_pairs
 from cst_torchrl.skills.option_init import Imitation, LeastSquares, Replay
 
 
@@ -174,3 +174,29 @@ def test_init_steps_are_objects_and_a_bad_one_is_named():
         OptionConfig(init=[Replay(), {"_target_": "cst_torchrl.skills.option_init.Cloning"}])
     with pytest.raises(ValueError, match="needs the demonstrations' actions"):
         Imitation().apply(None, demos(torch.zeros(3, 1)))
+
+
+def test_margin_update_moves_only_the_executing_options_toward_their_own_demonstrations():
+    opts = two_options(large_margin=1.0, alpha=0.05)
+    x = torch.linspace(0.0, 1.0, 5).unsqueeze(-1).double()
+    opts.set_demonstrations([x[:3], x[3:]], [torch.tensor([2, 2, 2]), torch.tensor([0, 0])])
+    q = opts.groups[0].q
+    q.weight.zero_()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        opts.margin_update(torch.zeros(4, dtype=torch.long), torch.zeros(4, dtype=torch.long), g)
+    assert q.weight[0, 1].abs().max() == 0  # option 1 did not execute
+    qv = opts.q_values(x[:3], torch.zeros(3, dtype=torch.long), torch.zeros(3, dtype=torch.long))
+    assert (qv[:, 2] - qv[:, :2].max(1).values > 0.9).all()  # option 0's own pairs, action 2
+
+
+def test_demonstrated_pairs_are_the_own_and_the_childrens_segments_and_need_actions():
+    obs = torch.arange(10.0).unsqueeze(-1)
+    opts = [Option(0, -1, 0, 0, 5, ((0, 6, 9),)), Option(1, 0, 0, 1, 5, ((0, 0, 5),))]
+    states, actions = demonstrated_pairs(demos(obs, torch.arange(10) % 3), opts)
+    assert states[0][:, 0].tolist() == [6, 7, 8, 9, 0, 1, 2, 3, 4, 5] and states[1][:, 0].tolist() == [0, 1, 2, 3, 4, 5]
+    assert actions[1].tolist() == [0, 1, 2, 0, 1, 2]
+    own, _ = demonstrated_pairs(demos(obs, torch.arange(10) % 3), opts, scope="own")
+    assert own[0][:, 0].tolist() == [6, 7, 8, 9]
+    with pytest.raises(ValueError, match="actions"):
+        demonstrated_pairs(demos(obs), opts)

@@ -211,6 +211,7 @@ class Trainer:
                 i = executing.nonzero().squeeze(-1)
                 u = i[opts.learns_at(obs[i], run[i], option[i], None if inside is None else inside[i])]
                 opts.q_update(obs[u], action[u], reward[u], next_obs[u], rows.success[u] | goal[u], run[u], option[u])
+                opts.margin_update(run[u], option[u], self.generator)
                 lab = executing & rows.ended & ~(goal & ~rows.success)
                 if bool(lab.any()):
                     j = lab.nonzero().squeeze(-1)

@@ -260,6 +260,39 @@ class LinearQ(nn.Module):
         target = reward + self._discount(reward, duration, terminal) * boot
         return self.td_update(phi, action, target, run_idx, option_idx, alpha)
 
+    @torch.no_grad()
+    def large_margin_update(
+        self,
+        phi: Tensor,
+        expert_action: Tensor,
+        margin: float,
+        run_idx: Tensor,
+        option_idx: Optional[Tensor] = None,
+        alpha: Optional[float] = None,
+    ) -> Tensor:
+        """DQfD's large-margin term (Hester et al. 2018) on demonstrated pairs, as a squared hinge:
+        ``v = max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)`` (``l = margin`` for ``a != a_E``, 0 for
+        ``a_E``), and one semi-gradient step on ``v^2 / 2``: ``weight[r, o, a_E] += alpha * scales *
+        v * phi`` and ``weight[r, o, a*] -= alpha * scales * v * phi`` (``a*`` the maximiser; no
+        change where ``v = 0``, i.e. ``a_E`` already leads by ``margin``).
+
+        Shapes: ``phi [B, m]``, ``expert_action, run_idx, option_idx [B]``. Returns ``v [B]``,
+        computed from the weights before the update (increments of a batch summed, as in
+        :meth:`td_update`)."""
+        q = self.q_values(phi, run_idx, option_idx)
+        a_e = expert_action.reshape(-1, 1).long()
+        lifted = (q + float(margin)).scatter(1, a_e, q.gather(1, a_e))
+        best = lifted.argmax(1)
+        v = lifted.gather(1, best.unsqueeze(1)).squeeze(1) - q.gather(1, a_e).squeeze(1)
+        run_f, opt_f = self._index(run_idx, option_idx)
+        R, O, A, m = self.weight.shape
+        block = (run_f * O + opt_f) * A
+        inc = ((self.alpha if alpha is None else float(alpha)) * v).unsqueeze(1) * phi.to(self.weight.dtype) * self.step_scales
+        W = self.weight.view(R * O * A, m)
+        W.index_add_(0, block + a_e.squeeze(1), inc)
+        W.index_add_(0, block + best, -inc)
+        return v
+
     def extra_repr(self) -> str:
         R, O, A, m = self.weight.shape
         return f"R={R}, O={O}, A={A}, m={m}, alpha={self.alpha}, gamma={self.gamma}, epsilon={self.epsilon}"

@@ -48,7 +48,7 @@ from torch import Tensor, nn
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import InitiationClassifier, LinearQ
 
-__all__ = ["Option", "OptionSet", "OptionConfig", "InitiationConfig"]
+__all__ = ["Option", "OptionSet", "OptionConfig", "InitiationConfig", "demonstrated_pairs"]
 
 
 @dataclass
@@ -87,6 +87,8 @@ class OptionConfig:
         alpha, epsilon, gamma: Q-learning (paper: 0.0005 scaled per feature, 0.01, 1).
         termination_reward: added on reaching the target, non-root options (10,000: PinBall's goal reward).
         update_inside_only: learn only from steps inside the option's own initiation set (a deviation).
+        large_margin: ``l`` of the large-margin step on demonstrated pairs after every TD update
+            (:meth:`OptionSet.margin_update`; 0: none, the paper).
         min_step_cap, max_step_cap: bounds of the step cap (twice the longest demonstrated segment).
         initiation: the initiation classifiers' settings.
     """
@@ -98,6 +100,7 @@ class OptionConfig:
     gamma: float = 1.0
     termination_reward: float = 10000.0
     update_inside_only: bool = True
+    large_margin: float = 0.0
     min_step_cap: int = 50
     max_step_cap: int = 500
     initiation: InitiationConfig = field(default_factory=InitiationConfig)
@@ -134,6 +137,25 @@ class Option:
     local: int
     step_cap: int
     segments: tuple[tuple[int, int, int], ...] = ()
+
+
+def demonstrated_pairs(tree, options: Sequence[Option], scope: str = "children") -> tuple[list, list]:
+    """The demonstrated ``(state, action)`` pairs of every option: the states ``[n_o, D]`` (float64)
+    and actions ``[n_o]`` (long) of its own segments (``scope="own"``) or of those and its
+    children's (``"children"``: where a child hands over). Needs the tree's demonstrated actions."""
+    if scope not in ("own", "children"):
+        raise ValueError(f"scope must be 'own' or 'children', got {scope!r}")
+    if not tree.actions:
+        raise ValueError("the options' demonstrated pairs need the demonstrations' actions in the tree "
+                         "(SkillTree.from_chains(..., actions=) or CSTTransform)")
+    states, actions = [], []
+    for o in options:
+        segs = o.segments
+        if scope == "children":
+            segs = segs + sum((c.segments for c in options if c.parent == o.id), ())
+        states.append(torch.cat([tree.observations[k][st:en + 1] for k, st, en in segs]).double())
+        actions.append(torch.cat([torch.as_tensor(tree.actions[k]).reshape(-1)[st:en + 1] for k, st, en in segs]).long())
+    return states, actions
 
 
 class _Group(nn.Module):
@@ -183,8 +205,8 @@ class OptionSet(nn.Module):
                  parents: Sequence[int], step_caps: Sequence[int], *, num_actions: int = 5, order: int = 3,
                  alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01,
                  termination_reward: float = 10000.0, initiation_kw: Optional[dict] = None,
-                 update_inside_only: bool = False, options: Optional[Sequence[Option]] = None,
-                 dtype: torch.dtype = torch.float32):
+                 update_inside_only: bool = False, large_margin: float = 0.0,
+                 options: Optional[Sequence[Option]] = None, dtype: torch.dtype = torch.float32):
         super().__init__()
         O = len(groups)
         if not (len(parents) == len(step_caps) == O) or O == 0:
@@ -194,6 +216,9 @@ class OptionSet(nn.Module):
         self.num_runs, self.num_options, self.num_actions = int(num_runs), O, int(num_actions)
         self.order, self.gamma, self.termination_reward = int(order), float(gamma), float(termination_reward)
         self.update_inside_only = bool(update_inside_only)
+        if large_margin < 0:
+            raise ValueError(f"OptionSet: large_margin must be >= 0, got {large_margin}")
+        self.large_margin = float(large_margin)
         self.options = list(options) if options is not None else []
         g = torch.as_tensor(list(groups), dtype=torch.long)
         local = torch.zeros(O, dtype=torch.long)
@@ -237,8 +262,10 @@ class OptionSet(nn.Module):
                    [o.parent for o in opts], [o.step_cap for o in opts], num_actions=num_actions,
                    order=c.order, alpha=c.alpha, gamma=c.gamma, epsilon=c.epsilon,
                    termination_reward=c.termination_reward, initiation_kw=dataclasses.asdict(c.initiation),
-                   update_inside_only=c.update_inside_only, options=opts, dtype=dtype)
+                   update_inside_only=c.update_inside_only, large_margin=c.large_margin, options=opts, dtype=dtype)
         self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
+        if c.large_margin:
+            self.set_demonstrations(*demonstrated_pairs(tree, self.options))
         if initialise:
             self.fit_initiation([tree.member_states(n.id) for n in tree.nodes], generator=generator)
             for step in c.init:
@@ -258,6 +285,20 @@ class OptionSet(nn.Module):
             opt = torch.repeat_interleave(torch.arange(len(mem)), n).repeat(self.num_runs)
             run = torch.arange(self.num_runs).repeat_interleave(int(n.sum()))
             grp.initiation.fit(x, run, opt, labels=y, generator=generator)
+
+    def set_demonstrations(self, states: Sequence[Tensor], actions: Sequence[Tensor]) -> None:
+        """Keep every option's demonstrated pairs (``states[o] [n_o, D]``, ``actions[o] [n_o]``) for
+        :meth:`margin_update`, per group as features ``demo_phi [n, m_g]``, ``demo_action [n]`` and
+        each option's slice ``demo_first, demo_count [O_g]`` (derived from the tree: not saved)."""
+        for k, grp in enumerate(self.groups):
+            mem = self._members[k].tolist()
+            if any(states[o].shape[0] == 0 for o in mem):
+                raise ValueError("OptionSet: every option needs a demonstrated pair")
+            count = torch.tensor([states[o].shape[0] for o in mem])
+            grp.register_buffer("demo_phi", torch.cat([grp.features(states[o]) for o in mem]), persistent=False)
+            grp.register_buffer("demo_action", torch.cat([actions[o] for o in mem]), persistent=False)
+            grp.register_buffer("demo_first", torch.cumsum(count, 0) - count, persistent=False)
+            grp.register_buffer("demo_count", count, persistent=False)
 
     # ------------------------------------------------------------------ per-step queries
     def _split(self, option: Tensor):
@@ -355,6 +396,22 @@ class OptionSet(nn.Module):
             else:
                 grp.q.q_learning_update(grp.features(obs[rows]), action[rows], reward[rows], grp.features(next_obs[rows]),
                                         success[rows].bool(), run[rows], loc)
+
+    @torch.no_grad()
+    def margin_update(self, run: Tensor, option: Tensor, generator: Optional[torch.Generator] = None) -> None:
+        """The large-margin step (a deviation; DQfD, Hester et al. 2018) that keeps the
+        demonstrations in the options' objective: for every row ``[B]`` (a TD update of ``option``
+        in ``run`` just made), one demonstrated pair of that option, drawn uniformly from
+        ``generator``, gets :meth:`LinearQ.large_margin_update` with ``l = large_margin`` at the
+        options' ``alpha``. Nothing when ``large_margin`` is 0."""
+        if not self.large_margin or option.shape[0] == 0:
+            return
+        u = torch.rand(option.shape[0], generator=generator, dtype=torch.float64, device=option.device)
+        for grp, rows, loc in self._split(option):
+            r = run if rows is None else run[rows]
+            u_g = u if rows is None else u[rows]
+            i = grp.demo_first[loc] + (u_g * grp.demo_count[loc]).long().clamp(max=grp.demo_count[loc] - 1)
+            grp.q.large_margin_update(grp.demo_phi[i], grp.demo_action[i], self.large_margin, r, loc)
 
     @torch.no_grad()
     def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:

@@ -87,14 +87,11 @@ class Imitation(InitStep):
     def apply(self, options, tree) -> None:
         from cst_torchrl.learners.ridge import ridge as ridge_fit
 
-        actions, _ = _demonstrations(tree, "Imitation")
-        for o in options.options:
+        from cst_torchrl.skills.option import demonstrated_pairs
+
+        _demonstrations(tree, "Imitation")
+        for o, x, a in zip(options.options, *demonstrated_pairs(tree, options.options, self.scope)):
             grp = options.groups[o.group]
-            segs = o.segments
-            if self.scope == "children":
-                segs = segs + sum((c.segments for c in options.options if c.parent == o.id), ())
-            x = torch.cat([tree.observations[k][st:en + 1] for k, st, en in segs]).double()
-            a = torch.cat([torch.as_tensor(actions[k]).reshape(-1)[st:en + 1] for k, st, en in segs]).long()
             phi = abstract_features(grp.abstraction, grp.basis, x)
             lam = float(self.ridge) * float((phi * phi).sum(-1).mean())
             w = ridge_fit(phi, torch.nn.functional.one_hot(a, options.num_actions).double(), lam)  # [m, A]
