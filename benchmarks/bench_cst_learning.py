@@ -3,13 +3,14 @@
 Each variant changes some settings of the default :class:`~cst_torchrl.agents.CSTConfig` (the
 measured winners; the losers measured against them, ``terminate_outside``, ``demo_negatives`` and
 the ``subtree`` imitation scope, are no longer library features, their figures stay in
-``benchmarks/RESULTS.md``); all variants train
+``benchmarks/RESULTS.md``; ``no-large-margin`` is the defaults before the large-margin step,
+``frozen-options`` and ``frozen-manager`` are references, alpha 0 at one level); all variants train
 ``--runs`` agents for ``--episodes`` episodes (cap ``--cap`` actions) from the same tree and seed,
 one process per variant (``--jobs`` at a time, one thread each).
 
     .venv/bin/python benchmarks/bench_cst_learning.py --tree outputs/pinball/skill_tree.pt --runs 20 --episodes 12
 
-(the tree ``make demo`` writes, with the demonstrations' actions and rewards). Prints, per variant, the goal rate and the median steps of
+(the tree ``make demo`` writes, with the demonstrations' actions and rewards). Prints, per variant, the goal rate, the mean return and the median steps of
 every episode, and the option counts (starts, successes); ``--out DIR`` keeps each
 variant's per-episode CSV (``DIR/<variant>.csv``, as the training loop writes it).
 """
@@ -69,7 +70,7 @@ def _im_lm(l):
 VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywhere": _learn_anywhere,
             "last-stop": _last_stop, "frozen-options": _frozen, "frozen-manager": _frozen_manager,
             "slow-options": _slow, "large-margin-1000": _large_margin(1000.0),
-            "large-margin-10000": _large_margin(10000.0), "imitation-1000-large-margin-1000": _im_lm(1000.0)}
+            "no-large-margin": _large_margin(0.0), "imitation-1000-large-margin-1000": _im_lm(1000.0)}
 
 
 def run_variant(name: str, tree_path: str, layout: str, runs: int, episodes: int, cap: int, seed: int,
@@ -89,8 +90,9 @@ def run_variant(name: str, tree_path: str, layout: str, runs: int, episodes: int
         env = PinBallEnv(layout, batch_size=(runs,), dtype=torch.float64, seed=seed)
         res = train(agent, env, episodes, runs, seed=seed, log_path=log, max_episode_steps=cap, progress=False)
         steps, reached = res.log.steps.numpy(), res.log.reached.numpy()
+        returns = res.returns.numpy()
     counts = {"option_starts": res.log.option_starts.sum((0, 1)).tolist(),
-              "option_successes": res.log.option_successes.sum((0, 1)).tolist()}
+              "option_successes": res.log.option_successes.sum((0, 1)).tolist(), "returns": returns}
     return name, time.perf_counter() - t, counts, steps, reached
 
 
@@ -122,6 +124,7 @@ def main() -> None:
             print(f"\n{name}: {secs:.0f} s; goal rate from episode {late.start + 1}: "
                   f"{reached[:, late].mean():.2f}")
             print("  goal rate    ", " ".join(f"{v:.2f}" for v in reached.mean(0)))
+            print("  mean return  ", " ".join(f"{v:.0f}" for v in counts["returns"].mean(0)))
             print("  median steps ", " ".join(f"{int(v)}" for v in np.median(steps, 0)))
             print("  option starts", counts["option_starts"], "successes", counts["option_successes"], flush=True)
 

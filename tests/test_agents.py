@@ -119,10 +119,10 @@ def test_flat_sarsa_learns_on_a_tiny_layout():
 def test_the_default_cst_agent_is_the_measured_one():
     # the settings of the PinBall Figure-4 run (benchmarks/RESULTS.md): least squares + imitation over
     # own and children's segments at margin 10,000, learning inside the initiation sets, 100 passes of
-    # manager replay
+    # manager replay, the large-margin step at 10,000
     c = CSTConfig()
     assert c.options.init == [LeastSquares(), Imitation(margin=10000.0, ridge=1e-4, scope="children")]
-    assert c.options.update_inside_only and c.manager.replay == 100
+    assert c.options.update_inside_only and c.manager.replay == 100 and c.options.large_margin == 10000.0
     assert (c.manager.order, c.options.order, c.options.alpha, c.options.epsilon) == (5, 3, 0.0005, 0.01)
 
 

@@ -29,6 +29,14 @@ Every tree node becomes an option ``o``:
   (measured, ``benchmarks/RESULTS.md``, PinBall learning).
 * **Initialisation**: :class:`OptionConfig` ``init``, a list of steps applied in order
   (:mod:`cst_torchrl.skills.option_init`: least squares, imitation, replay).
+* **The demonstrations stay in the objective** (``large_margin``, a deviation, default 10,000):
+  after every TD update of an option, one of its demonstrated ``(s, a_E)`` pairs (own and
+  children's segments, :func:`demonstrated_pairs`), drawn uniformly, gets DQfD's large-margin
+  step (Hester et al. 2018; :meth:`OptionSet.margin_update`,
+  :meth:`~cst_torchrl.learners.LinearQ.large_margin_update`). Without it Q-learning erodes the
+  imitation's one-time offset: the TD targets' ``max`` already holds the offset, so every
+  non-demonstrated action is pushed up toward it and, through the global basis, at the
+  demonstrated states too (measured: ``benchmarks/RESULTS.md``, "Why CST options unlearn").
 
 All options of a tree are ONE batched structure, :class:`OptionSet`: options are grouped by
 abstraction (PinBall: one group); each group holds one :class:`~cst_torchrl.learners.LinearQ`
@@ -88,7 +96,8 @@ class OptionConfig:
         termination_reward: added on reaching the target, non-root options (10,000: PinBall's goal reward).
         update_inside_only: learn only from steps inside the option's own initiation set (a deviation).
         large_margin: ``l`` of the large-margin step on demonstrated pairs after every TD update
-            (:meth:`OptionSet.margin_update`; 0: none, the paper).
+            (:meth:`OptionSet.margin_update`; a deviation; 10,000, the imitation margin; 0: none,
+            the paper).
         min_step_cap, max_step_cap: bounds of the step cap (twice the longest demonstrated segment).
         initiation: the initiation classifiers' settings.
     """
@@ -100,7 +109,7 @@ class OptionConfig:
     gamma: float = 1.0
     termination_reward: float = 10000.0
     update_inside_only: bool = True
-    large_margin: float = 0.0
+    large_margin: float = 10000.0
     min_step_cap: int = 50
     max_step_cap: int = 500
     initiation: InitiationConfig = field(default_factory=InitiationConfig)
