@@ -106,3 +106,23 @@ def test_the_manager_step_equals_the_torch_path():
 
         for a, b in zip(*_both(step)):
             assert torch.equal(a, b)
+
+
+def test_large_margin_update_equals_the_torch_rule():
+    g = torch.Generator().manual_seed(1)
+    R, O, A, m, B = 2, 3, 5, 16, 30
+    phi = torch.rand(B, m, generator=g)
+    run, opt = torch.randint(0, R, (B,), generator=g), torch.randint(0, O, (B,), generator=g)
+    expert = torch.randint(0, A, (B,), generator=g)
+    w0 = torch.randn(R, O, A, m, generator=g)
+
+    def rule():
+        q = LinearQ(R, A, m, O, alpha=0.05, step_scales=torch.linspace(0.5, 1, m))
+        q.weight.copy_(w0)
+        v = q.large_margin_update(phi, expert, 1.5, run, opt)
+        return v, q.weight.clone()
+
+    (v, w), (v_ref, w_ref) = _both(rule)
+    assert (v_ref > 0).any()  # some pairs move
+    torch.testing.assert_close(v, v_ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-5)

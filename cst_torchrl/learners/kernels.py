@@ -17,7 +17,7 @@ from numba import njit
 from torch import Tensor
 
 __all__ = ["view", "compiled", "torch_reference", "logistic_descent", "linear_q_values", "linear_td_update",
-           "epsilon_greedy", "polynomial_logits", "manager_decide", "option_act",
+           "large_margin_update", "epsilon_greedy", "polynomial_logits", "manager_decide", "option_act",
            "option_termination"]
 
 _ENABLED = True
@@ -120,6 +120,34 @@ def linear_td_update(W, scales, phi, block, action, reward, next_phi, next_actio
         step = alpha * delta[b]
         for j in range(m):
             W[k, a, j] += step * scales[j] * phi[b, j]
+
+
+@njit(cache=True, fastmath=True)
+def large_margin_update(W, scales, phi, block, expert, margin, alpha, v):
+    """The large-margin rule of :meth:`~cst_torchrl.learners.LinearQ.large_margin_update`, in place
+    on ``W [K, A, m]``: per row, ``v = max_a [Q(s, a) + margin (a != a_E)] - Q(s, a_E)`` (the first
+    maximiser ``a*``), every ``v`` from the weights before the batch (written to ``v [B]``), then
+    ``W[block, a_E] += alpha * scales * v * phi`` and ``W[block, a*] -= ...``. Rows ``[B]``,
+    ``phi [B, m]``, ``expert [B]`` int64."""
+    B, m = phi.shape
+    A = W.shape[1]
+    best = np.empty(B, dtype=np.int64)
+    for b in range(B):
+        k, e = block[b], expert[b]
+        qe = _q(W, k, e, phi, b)
+        top, arg = -np.inf, 0
+        for a in range(A):
+            lifted = qe if a == e else _q(W, k, a, phi, b) + margin
+            if lifted > top:
+                top, arg = lifted, a
+        v[b], best[b] = top - qe, arg
+    for b in range(B):
+        k = block[b]
+        step = alpha * v[b]
+        for j in range(m):
+            inc = step * scales[j] * phi[b, j]
+            W[k, expert[b], j] += inc
+            W[k, best[b], j] -= inc
 
 
 @njit(cache=True)

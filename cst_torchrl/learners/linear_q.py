@@ -319,6 +319,15 @@ class LinearQ(nn.Module):
         Shapes: ``phi [B, m]``, ``expert_action, run_idx, option_idx [B]``. Returns ``v [B]``,
         computed from the weights before the update (increments of a batch summed, as in
         :meth:`td_update`)."""
+        if kernels.compiled(self.weight):
+            R, O, A, m = self.weight.shape
+            run_f, opt_f = self._index(run_idx, option_idx)
+            v = torch.empty(run_f.shape[0], dtype=self.weight.dtype)
+            kernels.large_margin_update(
+                view(self.weight.view(R * O, A, m)), view(self.step_scales), view(phi.to(self.weight.dtype).contiguous()),
+                view(run_f * O + opt_f), view(expert_action.reshape(-1).long()), float(margin),
+                float(self.alpha if alpha is None else alpha), view(v))
+            return v
         q = self.q_values(phi, run_idx, option_idx)
         a_e = expert_action.reshape(-1, 1).long()
         lifted = (q + float(margin)).scatter(1, a_e, q.gather(1, a_e))
