@@ -31,3 +31,22 @@ train:                # the default is a short run (minutes); the paper's experi
   max_actions: 10000  # episode cap (the paper's; with a shorter cap few episodes of either agent end)
   flat_baseline: true
   resume: false       # continue from the checkpoints in `out`
+
+# The paper's Figure 4 (cst_torchrl.experiments.figure4): `cst-torchrl pinball figure4=true` runs
+# every agent of fig4.agents for train.runs runs x train.episodes episodes over the same seeds, the
+# runs spread over fig4.pairs demonstration pairs (seeds seed..seed+pairs-1). The default is a short
+# run; the paper's experiment (20 runs per agent, 50 episodes, 250 pre-learning episodes):
+#   cst-torchrl pinball figure4=true train.runs=20 train.episodes=50 fig4.prelearn_episodes=250
+figure4: false
+fig4:
+  pairs: 5
+  agents: [cst, skill_chaining, prelearned, replay_skill_chaining, flat]
+  prelearn_episodes: 10       # skill-chaining episodes of each pre-learned run (the paper's 250), cached:
+  cache_dir: outputs/prelearned   #   by config hash, reused by reruns
+  replay_passes: 10           # replay + skill chaining: passes over its pair's demonstrations
+
+# Where independent runs execute (figure4's shards): local (spawned processes) or ray (the [ray]
+# extra: pip install -e '.[ray]'; a local instance of `workers` CPUs, or the cluster at ray_address)
+engine: local
+workers: 2
+ray_address: null

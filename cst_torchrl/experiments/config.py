@@ -15,9 +15,9 @@ from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 
-from cst_torchrl.agents.config import CSTConfig, FlatConfig
+from cst_torchrl.agents.config import CSTConfig, FlatConfig, SkillChainingConfig
 
-__all__ = ["Logger", "PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig", "TrainCommandConfig", "EnvConfig",
+__all__ = ["Logger", "Engine", "Figure4Config", "PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig", "TrainCommandConfig", "EnvConfig",
            "DemoSourceConfig"]
 
 
@@ -77,9 +77,39 @@ class TrainConfig:
     flat: FlatConfig = field(default_factory=FlatConfig)
 
 
+class Engine(str, Enum):
+    """Where independent runs execute: ``local``, spawned processes on this machine (``workers`` of
+    them); ``ray``, Ray tasks on a local instance (``workers`` CPUs) or the cluster at ``ray_address``
+    (the ``[ray]`` extra)."""
+
+    local = "local"
+    ray = "ray"
+
+
+FIGURE4_AGENTS = ["cst", "skill_chaining", "prelearned", "replay_skill_chaining", "flat"]
+
+
+@dataclass
+class Figure4Config:
+    """The paper's Figure 4 (``figure4=true``): ``agents`` (of :data:`FIGURE4_AGENTS`) each run
+    ``train.runs`` runs, spread over ``pairs`` demonstration pairs (pair ``p``: the demonstrations
+    of seed ``seed + p``, as in the merge experiment); the pre-learned agents' ``prelearn_episodes``
+    of skill chaining (the paper's 250) are cached in ``cache_dir``; replay + skill chaining replays
+    its pair's demonstrations ``replay_passes`` times; ``skill_chaining``: the three skill-chaining
+    agents' settings."""
+
+    pairs: int = 5
+    agents: List[str] = field(default_factory=lambda: list(FIGURE4_AGENTS))
+    prelearn_episodes: int = 250
+    cache_dir: str = "outputs/prelearned"
+    replay_passes: int = 10
+    skill_chaining: SkillChainingConfig = field(default_factory=SkillChainingConfig)
+
+
 @dataclass
 class PinballConfig:
-    """The paper's PinBall pipeline (``cst-torchrl pinball``)."""
+    """The paper's PinBall pipeline (``cst-torchrl pinball``); with ``figure4`` the Figure-4
+    comparison of ``fig4`` instead, its runs sharded over ``engine``."""
 
     layout: str = "pinball_hard_multi"
     seed: int = 0
@@ -87,6 +117,11 @@ class PinballConfig:
     demos: DemosConfig = field(default_factory=DemosConfig)
     segment: SegmentConfig = field(default_factory=SegmentConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    figure4: bool = False
+    fig4: Figure4Config = field(default_factory=Figure4Config)
+    engine: Engine = Engine.local
+    workers: int = 2
+    ray_address: Optional[str] = None
 
 
 @dataclass

@@ -2,7 +2,8 @@
 
 demonstrations (automatic planner, or a recorded set) -> segmentation (the second demonstration
 of each pair biased toward the first's changepoints) -> skill tree -> Figure 3 -> CST agents and
-flat Sarsa agents trained from it -> learning curves (Figure 4 without its skill-chaining curves).
+flat Sarsa agents trained from it -> learning curves (Figure 4 without its skill-chaining curves; ``figure4=true``: the whole
+Figure 4, :mod:`cst_torchrl.experiments.figure4`).
 Segmentation, merging and learning are ``cst-torchrl train``'s (:mod:`cst_torchrl.experiments.train`)
 with PinBall's preset (:func:`preset`).
 
@@ -83,7 +84,12 @@ def preset(cfg: PinballConfig) -> TrainCommandConfig:
 
 
 def run(cfg: PinballConfig) -> dict:
-    """The whole pipeline; returns a summary (also written as ``summary.json`` under ``cfg.out``)."""
+    """The whole pipeline (with ``cfg.figure4``: the Figure-4 experiment,
+    :mod:`cst_torchrl.experiments.figure4`); returns a summary (also ``summary.json`` under ``cfg.out``)."""
+    if cfg.figure4:
+        from cst_torchrl.experiments.figure4 import run as figure4
+
+        return figure4(cfg)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

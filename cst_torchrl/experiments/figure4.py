@@ -1,0 +1,251 @@
+"""The paper's Figure 4 on PinBall (``cst-torchrl pinball figure4=true``): every agent over the same seeds.
+
+Agents (``fig4.agents``): CST, skill chaining from scratch, pre-learned skills (``fig4.prelearn_episodes``
+episodes of skill chaining per run, cached by config hash, then a fresh manager), replay + skill
+chaining, and flat Sarsa. Each agent runs ``train.runs`` runs of ``train.episodes`` episodes
+(cap ``train.max_actions`` actions), spread over ``fig4.pairs`` demonstration pairs: pair ``p`` holds
+the demonstrations of seed ``seed + p`` (the merge experiment's pairs for ``seed=0``), their skill
+tree, and a contiguous block of the runs. A *shard* is one agent on one pair's block: it runs
+those runs as one batch from env and agent seed ``seed + p``, so every agent sees the same seeds,
+CST's runs spread over the pairs' trees, and a shard's numbers depend on nothing but the config.
+The shards run on the ``engine``: spawned processes here (``local``, ``workers`` of them) or Ray
+tasks (``ray``: a local instance of ``workers`` CPUs, or the cluster at ``ray_address``); the
+results are the same either way.
+
+Writes under ``out``: ``pair<p>/`` (demonstrations, ``skill_tree.pt``, ``figure3.png``),
+``figure4.png`` (mean return per episode with the interquartile band, one line per agent),
+``goal_rate.png``, ``cst_pairs.png`` / ``cst_pairs_goal_rate.png`` (CST per pair), ``figure4.csv``
+(agent, run, pair, episode, return, steps, reached), ``figure4.md`` (the summary table) and
+``summary.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cst_torchrl.experiments.config import FIGURE4_AGENTS, Engine, PinballConfig
+
+__all__ = ["run", "shards", "run_shard", "map_shards", "summary_table"]
+
+WINDOW = 5  # episodes per column of the summary table (the issue's 5-episode windows)
+
+
+def shards(cfg: PinballConfig) -> list[tuple[str, int, list[int]]]:
+    """``(agent, pair, runs)`` of every shard: the ``train.runs`` runs split into ``fig4.pairs``
+    contiguous blocks (``np.array_split``; empty blocks dropped), for each agent."""
+    f, R = cfg.fig4, cfg.train.runs
+    unknown = sorted(set(f.agents) - set(FIGURE4_AGENTS))
+    if unknown:
+        raise ValueError(f"fig4.agents: unknown agent {unknown[0]!r} (known: {', '.join(FIGURE4_AGENTS)})")
+    if f.pairs < 1 or R < 1 or cfg.train.episodes < 1:
+        raise ValueError(f"figure4 needs fig4.pairs, train.runs and train.episodes >= 1 (got {f.pairs}, {R}, "
+                         f"{cfg.train.episodes})")
+    if cfg.workers < 1:
+        raise ValueError(f"workers={cfg.workers}: give at least 1")
+    blocks = [b.tolist() for b in np.array_split(np.arange(R), f.pairs) if len(b)]
+    return [(a, p, b) for a in f.agents for p, b in enumerate(blocks)]
+
+
+def _pair_cfg(cfg: PinballConfig, pair: int) -> PinballConfig:
+    return dataclasses.replace(cfg, seed=cfg.seed + pair, out=str(Path(cfg.out) / f"pair{pair}"))
+
+
+def build_pairs(cfg: PinballConfig, pairs: list[int]) -> dict:
+    """The skill tree of each pair (its demonstrations, tree and Figure 3 saved under ``pair<p>``)."""
+    from cst_torchrl.experiments.pinball import build_tree, demonstrations, figure3
+
+    trees = {}
+    for p in pairs:
+        c = _pair_cfg(cfg, p)
+        Path(c.out).mkdir(parents=True, exist_ok=True)
+        ds = demonstrations(c)
+        ds.save(Path(c.out) / "demonstrations")
+        trees[p] = build_tree(c, ds.trajectories)
+        trees[p].save(Path(c.out) / "skill_tree.pt")
+        figure3(c.layout, trees[p], Path(c.out) / "figure3.png")
+        print(f"  pair {p} (seed {c.seed}): demonstrations {[len(td) for td in ds.trajectories]}, "
+              f"{len(trees[p])} skills, {len(trees[p].roots)} root(s)", flush=True)
+    return trees
+
+
+def make_agent(cfg: PinballConfig, kind: str, tree, env, runs: int, seed: int):
+    """The agent ``kind`` on pair tree ``tree`` (its abstraction for every agent; its demonstrations
+    for replay); ``prelearned`` first runs (or finds cached) :func:`~cst_torchrl.agents.prelearn`."""
+    from cst_torchrl.agents import CSTAgent, FlatAgent, PrelearnedAgent, SkillChainingAgent, prelearn
+
+    t, f = cfg.train, cfg.fig4
+    ab = tree.models[0].abstraction
+    if kind == "cst":
+        return CSTAgent(tree, t.cst, ab)
+    if kind == "flat":
+        return FlatAgent(ab, t.flat)
+    if kind == "skill_chaining":
+        return SkillChainingAgent(ab, f.skill_chaining)
+    if kind == "replay_skill_chaining":
+        demos = [{"observation": o, "action": a, "reward": r}
+                 for o, a, r in zip(tree.observations, tree.actions, tree.rewards)]
+        return SkillChainingAgent.after_replay(ab, demos, f.skill_chaining, passes=f.replay_passes)
+    path = prelearn(SkillChainingAgent(ab, f.skill_chaining), env, runs, f.prelearn_episodes, seed,
+                    cache_dir=f.cache_dir, env_id=cfg.layout, max_episode_steps=t.max_actions)
+    return PrelearnedAgent.from_file(path)
+
+
+def run_shard(cfg: PinballConfig, kind: str, pair: int, runs: list[int], tree) -> dict:
+    """Train shard ``(kind, pair, runs)`` (one thread) and return its record: ``returns``, ``steps``,
+    ``reached`` ``[len(runs), episodes]`` as lists, and its seconds."""
+    torch.set_num_threads(1)
+    from cst_torchrl.agents import train
+    from cst_torchrl.experiments.pinball import preset
+    from cst_torchrl.experiments.train import make_env
+
+    t, seed, n = cfg.train, cfg.seed + pair, len(runs)
+    t0 = time.perf_counter()
+    env = make_env(dataclasses.replace(preset(cfg), seed=seed), n)
+    agent = make_agent(cfg, kind, tree, env, n, seed)
+    env.set_seed(seed)
+    res = train(agent, env, t.episodes, n, seed=seed, max_episode_steps=t.max_actions, progress=False)
+    log, sec = res.log, time.perf_counter() - t0
+    print(f"figure4 shard {kind} pair {pair} (runs {runs[0]}-{runs[-1]}): {sec:.0f} s, goal rate "
+          f"{log.reached.double().mean():.2f}, mean return {log.returns.mean():.0f}", flush=True)
+    return {"agent": kind, "pair": pair, "runs": runs, "returns": log.returns.tolist(), "steps": log.steps.tolist(),
+            "reached": log.reached.tolist(), "seconds": sec}
+
+
+def _run_shard(args):
+    return run_shard(*args)
+
+
+def map_shards(cfg: PinballConfig, work: list[tuple[str, int, list[int]]], trees: dict):
+    """Run the shards ``work`` on ``cfg.engine``; yield each record as its shard finishes."""
+    args = [(cfg, kind, p, runs, trees[p]) for kind, p, runs in work]
+    if cfg.engine is Engine.ray:
+        try:
+            import ray
+        except ImportError:
+            raise ValueError("engine=ray needs the ray package (pip install -e '.[ray]')") from None
+        started = not ray.is_initialized()
+        if started:
+            ray.init(address=cfg.ray_address, num_cpus=None if cfg.ray_address else cfg.workers,
+                     include_dashboard=False, log_to_driver=True)
+        try:
+            task = ray.remote(num_cpus=1)(run_shard)
+            pending = [task.remote(*a) for a in args]
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                yield ray.get(done[0])
+        finally:
+            if started:
+                ray.shutdown()
+        return
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(min(cfg.workers, len(args))) as pool:
+        yield from pool.imap_unordered(_run_shard, args)
+        pool.close()  # let the workers exit on their own (see train.learn)
+        pool.join()
+
+
+def _window_cells(ret: np.ndarray) -> list[str]:
+    """``mean [q1, q3]`` over runs of each run's mean return over each ``WINDOW``-episode window."""
+    cells = []
+    for a in range(0, ret.shape[1], WINDOW):
+        per_run = ret[:, a:a + WINDOW].mean(1)
+        q1, q3 = np.percentile(per_run, [25, 75])
+        cells.append(f"{per_run.mean():,.0f} [{q1:,.0f}, {q3:,.0f}]")
+    return cells
+
+
+def summary_table(rows: dict[str, dict]) -> str:
+    """A markdown table: per line (agent, or CST on one pair) its runs, the mean return per
+    ``WINDOW``-episode window with the interquartile range of the runs' window means, the goal rate
+    overall and from episode 10, the median successful episode's steps over the last 10 episodes,
+    and its shards' seconds."""
+    E = next(iter(rows.values()))["returns"].shape[1]
+    late = min(9, E - 1)
+    head = " | ".join(f"ep {a + 1}-{min(a + WINDOW, E)}" for a in range(0, E, WINDOW))
+    lines = [f"| agent | runs | {head} | goal rate | goal rate, ep {late + 1}- | median successful steps, last 10 | "
+             "time |", "|---" * (6 + len(range(0, E, WINDOW))) + "|"]
+    for name, r in rows.items():
+        ret, reached, steps = r["returns"], r["reached"], r["steps"]
+        ok = steps[:, -10:][reached[:, -10:]]
+        med = f"{np.median(ok):,.0f}" if ok.size else "-"
+        lines.append(f"| {name} | {ret.shape[0]} | " + " | ".join(_window_cells(ret)) + f" | {reached.mean():.2f} | "
+                     f"{reached[:, late:].mean():.2f} | {med} | {r['seconds']:.0f} s |")
+    return "\n".join(lines)
+
+
+def _collect(records: list[dict], key) -> dict[str, dict]:
+    """Records grouped by ``key(record)``, run order, as arrays ``[runs, episodes]``."""
+    groups: dict[str, list] = {}
+    for rec in sorted(records, key=lambda r: r["runs"][0]):
+        groups.setdefault(key(rec), []).append(rec)
+    return {k: {"returns": np.concatenate([np.array(r["returns"]) for r in g]),
+                "steps": np.concatenate([np.array(r["steps"]) for r in g]),
+                "reached": np.concatenate([np.array(r["reached"], dtype=bool) for r in g]),
+                "seconds": sum(r["seconds"] for r in g)} for k, g in groups.items()}
+
+
+def write_csv(path: Path, records: list[dict]) -> None:
+    """One row per (agent, run, episode): agent, run, pair, episode (1-based), return, steps, reached."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["agent", "run", "pair", "episode", "return", "steps", "reached"])
+        for rec in sorted(records, key=lambda r: (FIGURE4_AGENTS.index(r["agent"]), r["runs"][0])):
+            for i, run in enumerate(rec["runs"]):
+                for e, (g, s, ok) in enumerate(zip(rec["returns"][i], rec["steps"][i], rec["reached"][i])):
+                    w.writerow([rec["agent"], run, rec["pair"], e + 1, g, s, int(ok)])
+
+
+def run(cfg: PinballConfig) -> dict:
+    """The whole Figure-4 experiment; returns the summary (also ``summary.json`` under ``cfg.out``)."""
+    from cst_torchrl.plotting import plot_learning_curves
+
+    work = shards(cfg)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if "prelearned" in cfg.fig4.agents:
+        Path(cfg.fig4.cache_dir).mkdir(parents=True, exist_ok=True)
+    t, t0 = cfg.train, time.perf_counter()
+    pairs = sorted({p for _, p, _ in work})
+    print(f"[1/3] figure4: {len(pairs)} demonstration pairs of {cfg.layout} (seeds {cfg.seed}-{cfg.seed + pairs[-1]})")
+    trees = build_pairs(cfg, pairs)
+    print(f"[2/3] {len(work)} shards ({', '.join(cfg.fig4.agents)} x {len(pairs)} pairs): {t.runs} runs x "
+          f"{t.episodes} episodes per agent, cap {t.max_actions} actions, engine {cfg.engine.value}", flush=True)
+    records = []
+    for rec in map_shards(cfg, work, trees):
+        records.append(rec)
+        print(f"  [{len(records)}/{len(work)}] {rec['agent']} pair {rec['pair']} done ({rec['seconds']:.0f} s; "
+              f"{time.perf_counter() - t0:.0f} s elapsed)", flush=True)
+    agents = _collect(records, lambda r: r["agent"])
+    agents = {a: agents[a] for a in cfg.fig4.agents}
+    per_pair = _collect([r for r in records if r["agent"] == "cst"], lambda r: f"cst pair {r['pair']}")
+    write_csv(out / "figure4.csv", records)
+    title = f"PinBall ({cfg.layout}): Figure 4"
+    plot_learning_curves({a: r["returns"] for a, r in agents.items()}, path=out / "figure4.png", title=title)
+    plot_learning_curves({a: r["reached"].astype(float) for a, r in agents.items()}, path=out / "goal_rate.png",
+                         ylabel="runs reaching the goal (fraction)", title=title, band=False)
+    if per_pair:
+        plot_learning_curves({k: r["returns"] for k, r in per_pair.items()}, path=out / "cst_pairs.png",
+                             title=f"{title}: CST per demonstration pair")
+        plot_learning_curves({k: r["reached"].astype(float) for k, r in per_pair.items()},
+                             path=out / "cst_pairs_goal_rate.png", ylabel="runs reaching the goal (fraction)",
+                             title=f"{title}: CST per demonstration pair", band=False)
+    table = summary_table(agents | per_pair)
+    seconds = time.perf_counter() - t0
+    (out / "figure4.md").write_text(table + "\n")
+    print(f"[3/3] wrote figure4.png, goal_rate.png, figure4.csv, figure4.md under {out}\n{table}")
+    summary = {"seconds": seconds, "engine": cfg.engine.value, "pairs": {p: len(trees[p]) for p in pairs},
+               "agents": {k: {"goal_rate": float(r["reached"].mean()), "mean_return": float(r["returns"].mean()),
+                              "mean_return_per_episode": r["returns"].mean(0).tolist(),
+                              "goal_rate_per_episode": r["reached"].mean(0).tolist(), "seconds": r["seconds"]}
+                          for k, r in (agents | per_pair).items()}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(f"done in {seconds:.0f} s; outputs in {out}")
+    return summary
