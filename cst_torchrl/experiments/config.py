@@ -17,8 +17,8 @@ from hydra.core.config_store import ConfigStore
 
 from cst_torchrl.agents.config import CSTConfig, FlatConfig, SkillChainingConfig
 
-__all__ = ["Logger", "Engine", "Figure4Config", "PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig", "TrainCommandConfig", "EnvConfig",
-           "DemoSourceConfig"]
+__all__ = ["Logger", "Engine", "Figure4Config", "PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig",
+           "TrainCommandConfig", "EnvConfig", "DemoSourceConfig"]
 
 
 @dataclass

@@ -170,8 +170,8 @@ def summary_table(rows: dict[str, dict]) -> str:
     E = next(iter(rows.values()))["returns"].shape[1]
     late = min(9, E - 1)
     head = " | ".join(f"ep {a + 1}-{min(a + WINDOW, E)}" for a in range(0, E, WINDOW))
-    lines = [f"| agent | runs | {head} | goal rate | goal rate, ep {late + 1}- | median successful steps, last 10 | "
-             "time |", "|---" * (6 + len(range(0, E, WINDOW))) + "|"]
+    lines = [(f"| agent | runs | {head} | goal rate | goal rate, ep {late + 1}- | median successful steps, "
+              "last 10 | time |"), "|---" * (6 + len(range(0, E, WINDOW))) + "|"]
     for name, r in rows.items():
         ret, reached, steps = r["returns"], r["reached"], r["steps"]
         ok = steps[:, -10:][reached[:, -10:]]

@@ -2,8 +2,8 @@
 
 demonstrations (automatic planner, or a recorded set) -> segmentation (the second demonstration
 of each pair biased toward the first's changepoints) -> skill tree -> Figure 3 -> CST agents and
-flat Sarsa agents trained from it -> learning curves (Figure 4 without its skill-chaining curves; ``figure4=true``: the whole
-Figure 4, :mod:`cst_torchrl.experiments.figure4`).
+flat Sarsa agents trained from it -> learning curves (Figure 4 without its skill-chaining curves;
+``figure4=true``: the whole Figure 4, :mod:`cst_torchrl.experiments.figure4`).
 Segmentation, merging and learning are ``cst-torchrl train``'s (:mod:`cst_torchrl.experiments.train`)
 with PinBall's preset (:func:`preset`).
 
