@@ -66,6 +66,15 @@ def test_bad_figure4_settings_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "unknown agent 'options_only'" in err and len(err.strip().splitlines()) == 1
     assert main(["pinball", *tiny(tmp_path / "out", "engine=spark")]) == 2
+    assert not (tmp_path / "out").exists()
+
+
+def test_ray_engine_without_ray_is_one_line_before_any_work(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if the [ray] extra were not installed
+    assert main(["pinball", *tiny(tmp_path / "out", "engine=ray")]) == 2
+    err = capsys.readouterr().err
+    assert "engine=ray needs the ray package (pip install -e '.[ray]')" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
 
 
 def test_ray_gives_the_same_numbers(local_run):

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import importlib.util
 import json
 import time
 from pathlib import Path
@@ -49,6 +50,8 @@ def shards(cfg: PinballConfig) -> list[tuple[str, int, list[int]]]:
                          f"{cfg.train.episodes})")
     if cfg.workers < 1:
         raise ValueError(f"workers={cfg.workers}: give at least 1")
+    if cfg.engine is Engine.ray and importlib.util.find_spec("ray") is None:
+        raise ValueError("engine=ray needs the ray package (pip install -e '.[ray]')")
     blocks = [b.tolist() for b in np.array_split(np.arange(R), f.pairs) if len(b)]
     return [(a, p, b) for a in f.agents for p, b in enumerate(blocks)]
 
@@ -126,10 +129,8 @@ def map_shards(cfg: PinballConfig, work: list[tuple[str, int, list[int]]], trees
     """Run the shards ``work`` on ``cfg.engine``; yield each record as its shard finishes."""
     args = [(cfg, kind, p, runs, trees[p]) for kind, p, runs in work]
     if cfg.engine is Engine.ray:
-        try:
-            import ray
-        except ImportError:
-            raise ValueError("engine=ray needs the ray package (pip install -e '.[ray]')") from None
+        import ray
+
         started = not ray.is_initialized()
         if started:
             ray.init(address=cfg.ray_address, num_cpus=None if cfg.ray_address else cfg.workers,
