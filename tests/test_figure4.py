@@ -66,6 +66,7 @@ def test_bad_figure4_settings_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "unknown agent 'options_only'" in err and len(err.strip().splitlines()) == 1
     assert main(["pinball", *tiny(tmp_path / "out", "engine=spark")]) == 2
+    assert main(["pinball", *tiny(tmp_path / "out", "fig4.agents=[cst,cst]")]) == 2
     assert not (tmp_path / "out").exists()
 
 

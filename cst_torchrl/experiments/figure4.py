@@ -45,6 +45,8 @@ def shards(cfg: PinballConfig) -> list[tuple[str, int, list[int]]]:
     unknown = sorted(set(f.agents) - set(FIGURE4_AGENTS))
     if unknown:
         raise ValueError(f"fig4.agents: unknown agent {unknown[0]!r} (known: {', '.join(FIGURE4_AGENTS)})")
+    if len(set(f.agents)) < len(f.agents) or not f.agents:
+        raise ValueError(f"fig4.agents: name each agent once, at least one (got {f.agents})")
     if f.pairs < 1 or R < 1 or cfg.train.episodes < 1:
         raise ValueError(f"figure4 needs fig4.pairs, train.runs and train.episodes >= 1 (got {f.pairs}, {R}, "
                          f"{cfg.train.episodes})")
