@@ -168,13 +168,13 @@ def _window_cells(ret: np.ndarray) -> list[str]:
 def summary_table(rows: dict[str, dict]) -> str:
     """A markdown table: per line (agent, or CST on one pair) its runs, the mean return per
     ``WINDOW``-episode window with the interquartile range of the runs' window means, the goal rate
-    overall and from episode 10, the median successful episode's steps over the last 10 episodes,
+    overall and from episode 10, the median successful episode's steps over the last 10 episodes (or all),
     and its shards' seconds."""
     E = next(iter(rows.values()))["returns"].shape[1]
     late = min(9, E - 1)
     head = " | ".join(f"ep {a + 1}-{min(a + WINDOW, E)}" for a in range(0, E, WINDOW))
     lines = [(f"| agent | runs | {head} | goal rate | goal rate, ep {late + 1}- | median successful steps, "
-              "last 10 | time |"), "|---" * (6 + len(range(0, E, WINDOW))) + "|"]
+              f"last {min(10, E)} episodes | time |"), "|---" * (6 + len(range(0, E, WINDOW))) + "|"]
     for name, r in rows.items():
         ret, reached, steps = r["returns"], r["reached"], r["steps"]
         ok = steps[:, -10:][reached[:, -10:]]
