@@ -1,6 +1,7 @@
 """The Figure-4 experiment (``cst-torchrl pinball figure4=true``), timed; replaces its section of RESULTS.md.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_figure4.py train.runs=2 train.episodes=5 fig4.prelearn_episodes=5
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_figure4.py \
+        train.runs=2 train.episodes=5 fig4.prelearn_episodes=5
 
 The arguments are ``cst-torchrl pinball`` overrides (``figure4=true`` and ``out=outputs/bench_figure4``
 are prepended; a later ``out=`` wins). The paper's scale: ``train.runs=20 train.episodes=50
@@ -19,7 +20,6 @@ from datetime import date
 from pathlib import Path
 
 import torch
-
 from results import write_section
 
 
