@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from cst_torchrl.skills.option import InitiationConfig, OptionConfig
+from cst_torchrl.skills.option import InitiationConfig, OptionConfig, OptionLearning
 
 __all__ = ["CSTConfig", "ManagerConfig", "FlatConfig", "OptionConfig", "InitiationConfig", "SkillChainingConfig"]
 
@@ -58,7 +58,7 @@ class FlatConfig:
 
 
 @dataclass
-class SkillChainingConfig:
+class SkillChainingConfig(OptionLearning):
     """Skill chaining (Konidaris & Barto 2009; :mod:`cst_torchrl.agents.skill_chaining`): the
     manager (as CST's, but ``replay`` passes of the whole demonstrated trajectories, 0: none, i.e.
     skill chaining from scratch), and the options it creates (docs/deviations.md, "Skill chaining",
@@ -69,12 +69,6 @@ class SkillChainingConfig:
     event and ``max_options`` options per run; the initiation classifiers' ``initiation`` settings."""
 
     manager: ManagerConfig = field(default_factory=lambda: ManagerConfig(replay=0))
-    order: int = 3
-    alpha: float = 0.0005
-    epsilon: float = 0.01
-    gamma: float = 1.0
-    termination_reward: float = 10000.0
-    update_inside_only: bool = True
     step_cap: int = 250
     gestation: int = 10
     max_children: int = 2

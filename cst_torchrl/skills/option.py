@@ -57,7 +57,7 @@ from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import InitiationClassifier, LinearQ, kernels
 from cst_torchrl.learners.kernels import view
 
-__all__ = ["Option", "OptionSet", "OptionConfig", "InitiationConfig", "demonstrated_pairs"]
+__all__ = ["Option", "OptionSet", "OptionConfig", "OptionLearning", "InitiationConfig", "demonstrated_pairs"]
 
 
 @dataclass
@@ -82,7 +82,23 @@ def _default_init() -> list:
 
 
 @dataclass
-class OptionConfig:
+class OptionLearning:
+    """The options' learners, as CST's options and skill chaining's share them: Q-learning over
+    an order-``order`` Fourier basis (paper: 3) with ``alpha`` (0.0005, scaled per feature),
+    ``epsilon`` (0.01), ``gamma`` (1); ``termination_reward`` on reaching the target, for non-root
+    options (10,000: PinBall's goal reward); ``update_inside_only``: learn only from steps inside the
+    option's own initiation set (a deviation)."""
+
+    order: int = 3
+    alpha: float = 0.0005
+    epsilon: float = 0.01
+    gamma: float = 1.0
+    termination_reward: float = 10000.0
+    update_inside_only: bool = True
+
+
+@dataclass
+class OptionConfig(OptionLearning):
     """Settings of the options built from a tree (module docstring); the defaults are the
     measured winners on PinBall (``benchmarks/RESULTS.md``, "PinBall learning"; deviations from
     the paper in docs/deviations.md).
@@ -104,12 +120,6 @@ class OptionConfig:
     """
 
     init: List[Any] = field(default_factory=_default_init)
-    order: int = 3
-    alpha: float = 0.0005
-    epsilon: float = 0.01
-    gamma: float = 1.0
-    termination_reward: float = 10000.0
-    update_inside_only: bool = True
     large_margin: float = 10000.0
     min_step_cap: int = 50
     max_step_cap: int = 500
