@@ -7,7 +7,9 @@ two overlap tests: the touching test (``overlap_share=0``: some pair of states w
 the library's (``SkillTree`` default: a share of each segment's states within 0.05 of the other's).
 Per seed and test: skills, whether the pair merged into one tree (one root), and where the chains
 part (the last shared skill's depth and each demonstration's first step outside the shared part).
-Seeds 0-4 are the paper's merge experiment (5 pairs).
+Seeds 0-4 are the paper's merge experiment (5 pairs). Also: whether the data-set prior
+(``EvidencePrior.from_rewards`` of the pair, the library's default without a preset) segments the
+pair exactly as the preset's prior does.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_pinball_trees.py [--seeds 0-19]
 [--no-write]``; it prints a table, replaces the "## PinBall trees over demonstration seeds"
@@ -18,6 +20,7 @@ per seed, coloured by skill, under the library's test with the bias).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import os
 import platform
@@ -72,10 +75,15 @@ def main(argv=None) -> None:
         obs = [td["observation"] for td in demos.trajectories]
         rew = [td["next", "reward"].reshape(-1) for td in demos.trajectories]
         row = {"seed": seed, "lengths": [len(o) for o in obs]}
+        data_det = dataclasses.replace(det, prior=det.prior_for(rew))
+        data_chains = segment_aligned(data_det, obs, rew, variance=BIAS_VARIANCE, generator=torch.Generator().manual_seed(seed))
         for aligned in (True, False):
             gen = torch.Generator().manual_seed(seed)
             chains = (segment_aligned(det, obs, rew, variance=BIAS_VARIANCE, generator=gen) if aligned
                       else [det.segment(o, r, generator=gen) for o, r in zip(obs, rew)])
+            if aligned:
+                row["data_prior_same"] = ([[(s.start, s.end, s.model) for s in c] for c in data_chains]
+                                          == [[(s.start, s.end, s.model) for s in c] for c in chains])
             for test, share in TESTS.items():
                 tree = SkillTree.from_chains(chains, obs, det.models, rewards=rew, merge_order=3, prior=det.prior,
                                              overlap_share=share)
@@ -122,7 +130,10 @@ def main(argv=None) -> None:
               f"without {count('library', False, paper)} of {len(paper)} (library test; touching: "
               f"{count('touching', True, paper)} and {count('touching', False, paper)}; paper: 5 and 3).",
               f"- Skills per tree, library test: median {skills[len(skills) // 2]}, range {skills[0]}-{skills[-1]}; "
-              f"the trees that differ from the touching test's: seeds {changed or 'none'}.", ""]
+              f"the trees that differ from the touching test's: seeds {changed or 'none'}.",
+              f"- The data-set prior (`EvidencePrior.from_rewards`, here {data_det.prior}) segments "
+              f"{sum(r['data_prior_same'] for r in rows)} of {len(rows)} pairs exactly as the preset's "
+              f"{det.prior} does (with the bias).", ""]
     text = "\n".join(lines)
     print(text)
     if args.no_write:

@@ -113,8 +113,8 @@ class SkillTree:
 
     def merge_stats(self, model: int, observation: Tensor, rewards: Tensor) -> SufficientStats:
         """The merge test's statistics of one segment (its ``observation [n, D]`` and ``rewards
-        [n]``) under the learner's basis, an order-``merge_order`` Fourier basis ``phi`` over model
-        ``model``'s abstraction, in first-difference form: row ``i`` has the features
+        [n]``) under the merge basis, a Fourier basis ``phi`` of order :meth:`merge_basis_order`
+        over model ``model``'s abstraction, in first-difference form: row ``i`` has the features
         ``phi(s_i) - gamma phi(s_{i+1})`` (``phi(s_n) = 0`` past the segment's end) and the target
         ``r_i``, so a value ``V = w . phi`` with ``V(s_i) = r_i + gamma V(s_{i+1})`` fits it. Its
         residuals are the rewards' own noise, independent from step to step, where those of the
@@ -174,6 +174,7 @@ class SkillTree:
         ids = [-1] * len(chain)
         parent, candidates = None, self.roots
         i = len(chain) - 1
+        stats = None
         while i >= 0:  # from the final segment backwards, as long as segments merge
             node, stats, terms = self._best_match(chain[i], observation, rewards, candidates)
             if node is None:
@@ -183,9 +184,10 @@ class SkillTree:
             ids[i], parent = node.id, node.id
             candidates = self.children(node.id)
             i -= 1
-        for j in range(i, -1, -1):  # the rest branches off
+        for j in range(i, -1, -1):  # the rest branches off (segment i's own statistics are in hand)
             s = chain[j]
-            stats = self.merge_stats(s.model, observation[s.start:s.end + 1], rewards[s.start:s.end + 1])
+            if j < i:
+                stats = self.merge_stats(s.model, observation[s.start:s.end + 1], rewards[s.start:s.end + 1])
             node = SkillNode(len(self.nodes), parent, s.model, s.model_name, stats, [(k, j)])
             self.nodes.append(node)
             ids[j], parent = node.id, node.id
@@ -193,10 +195,10 @@ class SkillTree:
         return ids
 
     def _best_match(self, seg: Segment, obs: Tensor, rewards: Tensor, candidates: list[SkillNode]
-                    ) -> tuple[SkillNode | None, SufficientStats | None, tuple[Tensor, Tensor] | None]:
+                    ) -> tuple[SkillNode | None, SufficientStats, tuple[Tensor, Tensor] | None]:
         """The candidate the segment merges with (overlap, then the largest evidence gain), if any,
-        with the segment's statistics under the node's abstraction and the terms of their merged
-        statistics. A node of another abstraction (with the segment's motor abstraction) is a
+        with the segment's statistics under the node's abstraction (without one: under its own)
+        and the terms of their merged statistics. A node of another abstraction (with the segment's motor abstraction) is a
         candidate too: merged = one model over both in the node's abstraction, separate = the node's
         model and the segment's own (docs/deviations.md, "merging across abstractions"). The
         separate model's evidence comes from the two sides' own terms (the block-diagonal model
@@ -206,7 +208,7 @@ class SkillTree:
         own_terms = own.terms(self.prior)
         under = {seg.model: own}  # the segment's statistics per abstraction
         motor = self.models[seg.model].abstraction.motor
-        best, best_gain, best_stats, best_terms = None, 0.0, None, None
+        best, best_gain, best_stats, best_terms = None, 0.0, own, None
         for node in candidates:
             if self.models[node.model].abstraction.motor != motor or not self.overlaps(node, obs[sl], node.model):
                 continue
