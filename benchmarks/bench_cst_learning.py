@@ -9,7 +9,7 @@ measurements: ``cap-*`` the options' step cap factor, ``ls-termination`` a least
 holds the termination reward (this script's own init step, not adopted), ``init-*-sweeps`` the
 initiation sets' sweeps per new point, ``*-alpha-*`` the learners' step sizes, ``imitation-ridge`` the regression imitation, the default before the classifier); all variants train
 ``--runs`` agents for ``--episodes`` episodes (cap ``--cap`` actions) from the same tree and seed,
-one process per variant (``--jobs`` at a time, one thread each).
+one process per variant (``--jobs`` at a time, one thread each); ``a+b`` applies variant ``a``, then ``b``.
 
     .venv/bin/python benchmarks/bench_cst_learning.py --tree outputs/pinball/skill_tree.pt --runs 20 --episodes 12
 
@@ -45,11 +45,11 @@ def _last_stop(c):  # the defaults before the Figure-4 run's
     c.options.init = [LeastSquares(), Imitation(margin=1000.0, scope="own")]
 
 
-def _frozen(c):  # options never learn (a reference, not a setting)
+def _frozen(c):  # options never learn (alpha 0: the default since issue 12's 50-episode runs)
     c.options.alpha = 0.0
 
 
-def _slow(c):  # options learn at a tenth of the step size
+def _slow(c):  # options learn at a tenth of the paper's step size
     c.options.alpha = 0.00005
 
 
@@ -142,9 +142,15 @@ VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywh
             "no-large-margin": _large_margin(0.0), "imitation-1000-large-margin-1000": _im_lm(1000.0),
             "cap-1x": _cap(1.0), "cap-1.5x": _cap(1.5), "cap-3x": _cap(3.0), "ls-termination": _ls_term,
             "init-1000-sweeps": _init_sweeps(1000), "init-3000-sweeps": _init_sweeps(3000),
-            "options-alpha-0.002": _alphas(options=0.002), "options-alpha-0.005": _alphas(options=0.005),
+            "options-alpha-0.0005": _alphas(options=0.0005), "options-alpha-0.002": _alphas(options=0.002), "options-alpha-0.005": _alphas(options=0.005),
             "manager-alpha-0.002": _alphas(manager=0.002),
             "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge}
+
+
+def apply_variant(name: str, config) -> None:
+    """Apply variant ``name`` to ``config``; ``a+b`` applies ``a``, then ``b``."""
+    for part in name.split("+"):
+        VARIANTS[part](config)
 
 
 def run_variant(name: str, tree_path: str, layout: str, runs: int, episodes: int, cap: int, seed: int,
@@ -155,7 +161,7 @@ def run_variant(name: str, tree_path: str, layout: str, runs: int, episodes: int
     from cst_torchrl.skills.tree import SkillTree
 
     config = CSTConfig()
-    VARIANTS[name](config)
+    apply_variant(name, config)
     agent = CSTAgent(SkillTree.load(tree_path), config)
     t = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -187,7 +193,7 @@ def main() -> None:
     p.add_argument("--out", default=None, help="keep each variant's per-episode CSV here")
     a = p.parse_args()
     names = a.variants.split(",")
-    unknown = [n for n in names if n not in VARIANTS]
+    unknown = [n for n in names for part in n.split("+") if part not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; known: {list(VARIANTS)}")
     jobs = [(n, a.tree, a.layout, a.runs, a.episodes, a.cap, a.seed, a.out) for n in names]

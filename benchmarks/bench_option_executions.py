@@ -38,7 +38,7 @@ def record(tree_path: str, seed: int, runs: int, episodes: int, variant: str, ca
     from envs.pinball import PinBallEnv
 
     cfg = CSTConfig()
-    bench.VARIANTS[variant](cfg)
+    bench.apply_variant(variant, cfg)
     tree = SkillTree.load(tree_path)
     env = PinBallEnv("pinball_hard_multi", batch_size=(runs,), dtype=torch.float64, seed=seed)
     tr = Trainer(CSTAgent(tree, cfg), env, episodes, runs, seed=seed, max_episode_steps=cap)

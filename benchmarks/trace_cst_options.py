@@ -40,7 +40,7 @@ p.add_argument("--out", default=None, help="an .npz of the per-run, per-episode 
 a = p.parse_args()
 torch.set_num_threads(1)
 cfg = CSTConfig()
-bench.VARIANTS[a.variant](cfg)
+bench.apply_variant(a.variant, cfg)
 tree = SkillTree.load(a.tree)
 agent = CSTAgent(tree, cfg)
 env = PinBallEnv("pinball_hard_multi", batch_size=(a.runs,), dtype=torch.float64, seed=a.seed)

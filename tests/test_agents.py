@@ -5,7 +5,8 @@ import csv
 import pytest
 import torch
 
-from cst_torchrl.agents import CSTAgent, CSTConfig, FlatAgent, FlatConfig, ManagerConfig, OptionConfig, train
+from cst_torchrl.agents import (CSTAgent, CSTConfig, FlatAgent, FlatConfig, ManagerConfig, OptionConfig,
+                                SkillChainingConfig, train)
 from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.skills import Segment, SkillChain
@@ -117,13 +118,14 @@ def test_flat_sarsa_learns_on_a_tiny_layout():
 
 
 def test_the_default_cst_agent_is_the_measured_one():
-    # the settings of the PinBall Figure-4 run (benchmarks/RESULTS.md): least squares + imitation over
-    # own and children's segments at margin 10,000, learning inside the initiation sets, 100 passes of
-    # manager replay, the large-margin step at 10,000
+    # the measured winners (benchmarks/RESULTS.md, docs/deviations.md): least squares + imitation over
+    # own and children's segments at margin 10,000, option policies that keep it (alpha 0), 100
+    # passes of manager replay; for options that learn, inside their sets and with the large margin
     c = CSTConfig()
     assert c.options.init == [LeastSquares(), Imitation(margin=10000.0, ridge=1e-4, scope="children")]
     assert c.options.update_inside_only and c.manager.replay == 100 and c.options.large_margin == 10000.0
-    assert (c.manager.order, c.options.order, c.options.alpha, c.options.epsilon) == (5, 3, 0.0005, 0.01)
+    assert (c.manager.order, c.options.order, c.options.alpha, c.options.epsilon) == (5, 3, 0.0, 0.01)
+    assert (c.manager.alpha, SkillChainingConfig().alpha) == (0.0005, 0.0005)  # skill chaining's options learn
 
 
 def test_manager_replay_learns_the_demonstrations_returns_of_their_option_chains():

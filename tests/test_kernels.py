@@ -158,6 +158,20 @@ def test_the_options_learning_step_equals_the_torch_path():
         torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-4)
         assert torch.equal(gen, gen_ref)  # the same draws
 
+    def frozen():  # CST's default, alpha 0: no update and no draw, on either path
+        opts = _options(2)
+        opts.large_margin = 3.0
+        opts.set_demonstrations(*demos)
+        grp = opts.groups[0]
+        grp.q.alpha = 0.0
+        gen = torch.Generator().manual_seed(7)
+        before = gen.get_state()
+        opts.learn(obs, action, reward, next_obs, target, run, option, rows, None,
+                   (grp.features(obs), grp.features(next_obs)), gen)
+        return torch.equal(grp.q.weight, _options(2).groups[0].q.weight), torch.equal(gen.get_state(), before)
+
+    assert _both(frozen) == ((True, True), (True, True))
+
 
 def test_the_managers_update_of_completed_choices_equals_the_torch_path():
     g = torch.Generator().manual_seed(8)

@@ -14,8 +14,12 @@ Every tree node becomes an option ``o``:
   option's longest demonstrated segment, at least ``min_step_cap`` = 50 and at most ``max_step_cap`` = 500) and when
   the episode ends. It does *not* end on leaving the option's own initiation set (skill chaining
   runs an option until its target or its time-out; the initiation set only gates the start).
-* **Policy**: Q-learning (alpha 0.0005 scaled per feature by ``1/||c||``, gamma 1, epsilon 0.01)
-  over an order-3 Fourier basis of the node's abstraction. Option reward = the domain reward, plus
+* **Policy**: Q-learning (the paper: alpha 0.0005 scaled per feature by ``1/||c||``, gamma 1,
+  epsilon 0.01) over an order-3 Fourier basis of the node's abstraction. CST's default is
+  ``OptionConfig.alpha = 0``: the policies keep their initialisation (below), and only the
+  initiation sets and the manager learn (a deviation, docs/deviations.md, 36, measured: Q-learning
+  made the PinBall agents worse on every Figure-4 tree; skill chaining's options, which start
+  from nothing, learn at 0.0005). Option reward = the domain reward, plus
   ``termination_reward`` on reaching the target for a non-root option (default 10,000, the
   PinBall goal reward: the paper, section 7, "each option reward can be obtained from [the domain
   reward] by adding in a termination reward"; without it a non-root option's demonstrated actions
@@ -109,12 +113,16 @@ class OptionConfig(OptionLearning):
             10,000; the paper: ``[Replay()]``). A mapping with a Hydra ``_target_`` is
             instantiated.
         order: Fourier order of the option policies (paper: 3).
-        alpha, epsilon, gamma: Q-learning (paper: 0.0005 scaled per feature, 0.01, 1).
+        alpha: the options' Q-learning step size, scaled per feature (**0: the policies keep their
+            initialisation**, a deviation, docs/deviations.md, 36: on the five Figure-4 trees
+            Q-learning at the paper's 0.0005, and at 0.00005, made the agents worse; the
+            initiation sets and the manager still learn).
+        epsilon, gamma: Q-learning (paper: 0.01, 1).
         termination_reward: added on reaching the target, non-root options (10,000: PinBall's goal reward).
         update_inside_only: learn only from steps inside the option's own initiation set (a deviation).
         large_margin: ``l`` of the large-margin step on demonstrated pairs after every TD update
             (:meth:`OptionSet.margin_update`; a deviation; 10,000, the imitation margin; 0: none,
-            the paper).
+            the paper); it acts only where ``alpha > 0``.
         step_cap_factor: an execution's step cap, in lengths of the option's longest demonstrated
             segment (2: skill chaining's window, a guess the paper leaves open).
         min_step_cap, max_step_cap: bounds of the step cap.
@@ -122,6 +130,7 @@ class OptionConfig(OptionLearning):
     """
 
     init: List[Any] = field(default_factory=_default_init)
+    alpha: float = 0.0
     large_margin: float = 10000.0
     step_cap_factor: float = 2.0
     min_step_cap: int = 50
@@ -436,6 +445,12 @@ class OptionSet(nn.Module):
                 grp.q.q_learning_update(grp.features(obs[rows]), action[rows], reward[rows], grp.features(next_obs[rows]),
                                         success[rows].bool(), run[rows], loc)
 
+    @property
+    def learning(self) -> bool:
+        """Whether the option policies learn (some group's ``alpha > 0``); with none, :meth:`learn`
+        does nothing (no draws either)."""
+        return any(grp.q.alpha > 0 for grp in self.groups)
+
     @torch.no_grad()
     def margin_update(self, run: Tensor, option: Tensor, generator: Optional[torch.Generator] = None) -> None:
         """The large-margin step (a deviation; DQfD, Hester et al. 2018) that keeps the
@@ -465,6 +480,8 @@ class OptionSet(nn.Module):
         (not a subclass's own ``q_update``), in two kernels (:func:`kernels.option_q_learning
         <cst_torchrl.learners.kernels.option_q_learning>`, :func:`kernels.option_margin
         <cst_torchrl.learners.kernels.option_margin>`), with the same draws."""
+        if not self.learning:
+            return
         if features is not None and kernels.compiled(reward) and type(self).q_update is OptionSet.q_update:
             self._compiled_learn(action, reward, success, run, option, rows, inside, features, generator, obs)
             return
