@@ -4,7 +4,10 @@ Each variant changes some settings of the default :class:`~cst_torchrl.agents.CS
 measured winners; the losers measured against them, ``terminate_outside``, ``demo_negatives`` and
 the ``subtree`` imitation scope, are no longer library features, their figures stay in
 ``benchmarks/RESULTS.md``; ``no-large-margin`` is the defaults before the large-margin step,
-``frozen-options`` and ``frozen-manager`` are references, alpha 0 at one level; issue 12's
+``frozen-manager`` a reference (the manager's alpha 0), ``frozen-options`` the options' alpha 0
+(the default since issue 12's 50-episode runs), ``options-alpha-0.0005`` the paper's rate (the
+default before); the large-margin and ``update_inside_only`` variants change nothing at alpha 0,
+so combine them with a rate, e.g. ``options-alpha-0.0005+no-large-margin``; issue 12's
 measurements: ``cap-*`` the options' step cap factor, ``ls-termination`` a least-squares start that
 holds the termination reward (this script's own init step, not adopted), ``init-*-sweeps`` the
 initiation sets' sweeps per new point, ``*-alpha-*`` the learners' step sizes, ``imitation-ridge`` the regression imitation, the default before the classifier); all variants train

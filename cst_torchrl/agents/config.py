@@ -7,7 +7,8 @@ check every override against them (an unknown key or a value of the wrong type i
 config is composed, before any work), and ``OmegaConf.to_object`` returns these very objects.
 
 Deviations from the paper (each named, measured and listed in docs/deviations.md): the options'
-``init`` (least squares + imitation, not replay), ``update_inside_only``, ``large_margin``, the
+``init`` (least squares + imitation, not replay), their ``alpha`` (0: the policies keep that
+initialisation), ``update_inside_only`` and ``large_margin`` (for options that learn), the
 manager's ``replay``.
 """
 
