@@ -10,7 +10,7 @@ default before); the large-margin and ``update_inside_only`` variants change not
 so combine them with a rate, e.g. ``options-alpha-0.0005+no-large-margin``; issue 12's
 measurements: ``cap-*`` the options' step cap factor, ``ls-termination`` a least-squares start that
 holds the termination reward (this script's own init step, not adopted), ``init-*-sweeps`` the
-initiation sets' sweeps per new point, ``*-alpha-*`` the learners' step sizes, ``imitation-ridge`` the regression imitation, the default before the classifier); all variants train
+initiation sets' sweeps per new point, ``negatives-*`` their pseudo-negatives per positive in the first fit, ``*-alpha-*`` the learners' step sizes, ``imitation-ridge`` the regression imitation, the default before the classifier); all variants train
 ``--runs`` agents for ``--episodes`` episodes (cap ``--cap`` actions) from the same tree and seed,
 one process per variant (``--jobs`` at a time, one thread each); ``a+b`` applies variant ``a``, then ``b``.
 
@@ -103,6 +103,12 @@ def _init_sweeps(n):
     return g
 
 
+def _negatives(ratio):
+    def g(c):
+        c.options.initiation.negative_ratio = ratio
+    return g
+
+
 def _alphas(options=None, manager=None):
     def g(c):
         if options is not None:
@@ -146,7 +152,7 @@ VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywh
             "cap-1x": _cap(1.0), "cap-1.5x": _cap(1.5), "cap-3x": _cap(3.0), "ls-termination": _ls_term,
             "init-1000-sweeps": _init_sweeps(1000), "init-3000-sweeps": _init_sweeps(3000),
             "options-alpha-0.0005": _alphas(options=0.0005), "options-alpha-0.002": _alphas(options=0.002), "options-alpha-0.005": _alphas(options=0.005),
-            "manager-alpha-0.002": _alphas(manager=0.002),
+            "manager-alpha-0.002": _alphas(manager=0.002), "negatives-2": _negatives(2.0), "negatives-4": _negatives(4.0),
             "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge}
 
 
