@@ -10,14 +10,17 @@ default before); the large-margin and ``update_inside_only`` variants change not
 so combine them with a rate, e.g. ``options-alpha-0.0005+no-large-margin``; issue 12's
 measurements: ``cap-*`` the options' step cap factor, ``ls-termination`` a least-squares start that
 holds the termination reward (this script's own init step, not adopted), ``init-*-sweeps`` the
-initiation sets' sweeps per new point, ``negatives-*`` their pseudo-negatives per positive in the first fit, ``*-alpha-*`` the learners' step sizes, ``imitation-ridge`` the regression imitation, the default before the classifier); all variants train
+initiation sets' sweeps per new point, ``negatives-*`` their pseudo-negatives per positive in
+the first fit, ``*-alpha-*`` the learners' step sizes, ``imitation-ridge`` the regression
+imitation, the default before the classifier); all variants train
 ``--runs`` agents for ``--episodes`` episodes (cap ``--cap`` actions) from the same tree and seed,
 one process per variant (``--jobs`` at a time, one thread each); ``a+b`` applies variant ``a``, then ``b``.
 
     .venv/bin/python benchmarks/bench_cst_learning.py --tree outputs/pinball/skill_tree.pt --runs 20 --episodes 12
 
 (the tree ``make demo`` writes, with the demonstrations' actions and rewards). Prints, per variant, the goal rate, the mean return and the median steps of
-every episode, and the option counts (starts, successes); ``--out DIR`` keeps each
+every episode, the option counts (starts, successes), and the first and last 10 episodes compared
+(mean return, runs that rose, median successful episode); ``--out DIR`` keeps each
 variant's per-episode CSV (``DIR/<variant>.csv``, as the training loop writes it).
 """
 
@@ -151,8 +154,9 @@ VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywh
             "no-large-margin": _large_margin(0.0), "imitation-1000-large-margin-1000": _im_lm(1000.0),
             "cap-1x": _cap(1.0), "cap-1.5x": _cap(1.5), "cap-3x": _cap(3.0), "ls-termination": _ls_term,
             "init-1000-sweeps": _init_sweeps(1000), "init-3000-sweeps": _init_sweeps(3000),
-            "options-alpha-0.0005": _alphas(options=0.0005), "options-alpha-0.002": _alphas(options=0.002), "options-alpha-0.005": _alphas(options=0.005),
-            "manager-alpha-0.002": _alphas(manager=0.002), "negatives-2": _negatives(2.0), "negatives-4": _negatives(4.0),
+            "options-alpha-0.0005": _alphas(options=0.0005), "options-alpha-0.002": _alphas(options=0.002),
+            "options-alpha-0.005": _alphas(options=0.005), "manager-alpha-0.002": _alphas(manager=0.002),
+            "negatives-2": _negatives(2.0), "negatives-4": _negatives(4.0),
             "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge}
 
 
@@ -215,7 +219,24 @@ def main() -> None:
             print("  goal rate    ", " ".join(f"{v:.2f}" for v in reached.mean(0)))
             print("  mean return  ", " ".join(f"{v:.0f}" for v in counts["returns"].mean(0)))
             print("  median steps ", " ".join(f"{int(v)}" for v in np.median(steps, 0)))
-            print("  option starts", counts["option_starts"], "successes", counts["option_successes"], flush=True)
+            print("  option starts", counts["option_starts"], "successes", counts["option_successes"])
+            print("  " + halves(counts["returns"], steps, reached), flush=True)
+
+
+def halves(returns: np.ndarray, steps: np.ndarray, reached: np.ndarray, k: int = 10) -> str:
+    """The first and the last ``k`` episodes of ``[runs, episodes]`` arrays: mean return, how many
+    runs rose, the interquartile range of the runs' late means, and the median successful episode."""
+    first, last = returns[:, :k].mean(1), returns[:, -k:].mean(1)
+    q = np.percentile(last, [25, 75])
+
+    def success(sl):
+        ok = reached[:, sl] > 0
+        return f"{np.median(steps[:, sl][ok]):.0f}" if ok.any() else "-"
+
+    E = returns.shape[1]
+    return (f"episodes 1-{k} -> {E - k + 1}-{E}: mean return {first.mean():.0f} -> {last.mean():.0f}, "
+            f"{int((last > first).sum())} of {len(first)} runs rose, runs' IQR {q[0]:.0f} to {q[1]:.0f}; "
+            f"median successful episode {success(slice(None, k))} -> {success(slice(-k, None))}")
 
 
 if __name__ == "__main__":

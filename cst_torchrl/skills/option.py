@@ -18,8 +18,8 @@ Every tree node becomes an option ``o``:
   epsilon 0.01) over an order-3 Fourier basis of the node's abstraction. CST's default is
   ``OptionConfig.alpha = 0``: the policies keep their initialisation (below), and only the
   initiation sets and the manager learn (a deviation, docs/deviations.md, 36, measured: Q-learning
-  made the PinBall agents worse on every Figure-4 tree; skill chaining's options, which start
-  from nothing, learn at 0.0005). Option reward = the domain reward, plus
+  made the PinBall agents worse on all eight trees measured; skill chaining's options, which
+  start from nothing, learn at 0.0005). Option reward = the domain reward, plus
   ``termination_reward`` on reaching the target for a non-root option (default 10,000, the
   PinBall goal reward: the paper, section 7, "each option reward can be obtained from [the domain
   reward] by adding in a termination reward"; without it a non-root option's demonstrated actions
@@ -114,8 +114,8 @@ class OptionConfig(OptionLearning):
             instantiated.
         order: Fourier order of the option policies (paper: 3).
         alpha: the options' Q-learning step size, scaled per feature (**0: the policies keep their
-            initialisation**, a deviation, docs/deviations.md, 36: on the five Figure-4 trees
-            Q-learning at the paper's 0.0005, and at 0.00005, made the agents worse; the
+            initialisation**, a deviation, docs/deviations.md, 36: on eight PinBall trees
+            Q-learning at the paper's 0.0005 made the agents worse over 50 episodes; the
             initiation sets and the manager still learn).
         epsilon, gamma: Q-learning (paper: 0.01, 1).
         termination_reward: added on reaching the target, non-root options (10,000: PinBall's goal reward).
