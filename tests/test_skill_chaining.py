@@ -148,6 +148,33 @@ def test_termination_reward_follows_each_runs_own_targets():
     torch.testing.assert_close(q, torch.stack([-1.0 * gain, 99.0 * gain]).float())  # root: no bonus
 
 
+def test_every_option_whose_set_holds_learns_off_policy_from_every_step():
+    """Konidaris & Barto 2009: a step updates each option of the row's run whose initiation set holds
+    at ``s``, executing or not, by Q-learning from zero weights (so ``delta = r``, plus the
+    termination reward where a non-root's target holds at ``s'``); not those whose set does not
+    hold, nor an inactive row's run."""
+    o = options(runs=2, termination_reward=100.0)
+    grow(o, state(0.05), state(0.5), goal=True, run=0)
+    set_region(o, 0, 0, 0.2)  # run 0, option 0: the goal's option, x >= 0.2
+    grow(o, state(0.1), state(0.3), run=0)
+    set_region(o, 0, 1, 0.1)  # option 1 targets option 0, x >= 0.1
+    grow(o, state(0.05), state(0.3), run=0)
+    set_region(o, 0, 2, 0.8)  # option 2 targets option 0, x >= 0.8: not at s
+    grow(o, state(0.05), state(0.5), goal=True, run=1)
+    set_region(o, 1, 0, 0.2)
+    assert o.active.sum(1).tolist() == [3, 1] and o.run_parent[0].tolist() == [-1, 0, 0]
+    s, s2, run = state(0.4).repeat(2, 1), state(0.45).repeat(2, 1), torch.tensor([0, 1])
+    no = torch.tensor([False, False])
+    o.learn(s, torch.tensor([3, 3]), torch.tensor([-1.0, -1.0]), s2, no, run, torch.tensor([-1, -1]), no,
+            goal=no, active=torch.tensor([True, False]))
+    grp = o.groups[0]
+    phi = grp.features(s[:1])[0]
+    gain = grp.q.alpha * (grp.q.step_scales * phi * phi).sum()
+    q = torch.stack([o.q_values(s, run, torch.full((2,), k))[:, 3] for k in range(3)], 1)  # [run, option]
+    torch.testing.assert_close(q, torch.tensor([[-1.0 * gain, 99.0 * gain, 0.0], [0.0, 0.0, 0.0]]).float())
+    assert (o.q_values(s, run, torch.zeros(2, dtype=torch.long))[:, :3] == 0).all()  # other actions untouched
+
+
 # ---------------------------------------------------------------------- a chain grown on PinBall
 def tiny_pinball(runs, seed=0):
     """An empty box with a large goal in the middle and four starts around it."""

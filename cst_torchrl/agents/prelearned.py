@@ -28,7 +28,7 @@ from cst_torchrl.manager import OptionManager
 __all__ = ["prelearn", "prelearn_key", "PrelearnedAgent", "PRELEARN_VERSION"]
 
 #: Part of the cache key: bump it when a code change alters what skill chaining learns.
-PRELEARN_VERSION = 2
+PRELEARN_VERSION = 3  # 3: the options learn off-policy (skills.growing.GrowingOptionSet.learn)
 
 
 def prelearn_key(agent: SkillChainingAgent, env_id: str, runs: int, episodes: int, seed: int,

@@ -5,7 +5,8 @@ every initiation set of its options, it creates an option to reach it; after a g
 (``gestation`` successful executions) the option's learned initiation set becomes a target event
 in turn, so the options chain back from the goal, and branch into a tree where one event gets
 several options (:class:`~cst_torchrl.skills.growing.GrowingOptionSet`). The options learn by
-Q-learning over an order-3 Fourier basis of their abstraction (PinBall: the full state), the
+Q-learning over an order-3 Fourier basis of their abstraction (PinBall: the full state),
+off-policy: every step updates each option whose initiation set holds there, executing or not; the
 manager by SMDP Sarsa over the primitives and the options whose initiation set holds: the same
 :class:`~cst_torchrl.manager.OptionManager` and :func:`~cst_torchrl.agents.train` loop as CST.
 

@@ -25,7 +25,8 @@ states from which the event was reached within the execution window), against th
 uniform pseudo-negatives drawn from ``generator``.
 
 The slot's other learners start as they were built: zero Q weights and the manager's untouched
-value for its choice (``ManagerConfig.initial_value``).
+value for its choice (``ManagerConfig.initial_value``). The options learn off-policy (:meth:`learn`):
+every step of a run updates every option of that run whose initiation set holds at its start.
 """
 
 from __future__ import annotations
@@ -124,6 +125,37 @@ class GrowingOptionSet(OptionSet):
             reward = reward + bonus.double() * self.termination_reward
         super().q_update(obs, action, reward, next_obs, success, run, option, add_termination_reward=False,
                          features=features)
+
+    #: The options learn off-policy from every step of their run (:meth:`learn`), executing or not.
+    off_policy = True
+
+    @torch.no_grad()
+    def learn(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor, run: Tensor,
+              option: Tensor, rows: Tensor, inside: Optional[Tensor] = None,
+              features: Optional[tuple[Tensor, Tensor]] = None, generator: Optional[torch.Generator] = None, *,
+              goal: Optional[Tensor] = None, next_inside: Optional[Tensor] = None,
+              active: Optional[Tensor] = None) -> None:
+        """Skill chaining's off-policy learning (Konidaris & Barto 2009): the step ``(s, a, r, s')``
+        of every ``active [B]`` env row (default all) updates, by Q-learning (:meth:`q_update`),
+        *every* option of the row's run whose initiation set holds at ``s`` (``inside [B, O]``, if
+        evaluated), the executing one or not; updates from outside a set are ignored. The step is
+        terminal for an option whose target holds at ``s'`` (``next_inside``: the sets at ``s'``, if
+        evaluated) or where ``goal [B]`` (the episode terminated; default: ``success``, the executing
+        options' targets). ``rows``, ``option`` and ``generator`` are unused: the executing option
+        learns as the others do."""
+        if not self.learning:
+            return
+        inside = self.contains(obs, run) if inside is None else inside
+        if active is not None:
+            inside = inside & active.reshape(-1, 1)
+        b, o = inside.nonzero(as_tuple=True)
+        if b.numel() == 0:
+            return
+        goal = success if goal is None else goal
+        hold = self.target_holds(next_obs, run, goal, inside=next_inside)[b, o] | goal.bool()[b]
+        grp = self.groups[0]
+        phi, next_phi = (grp.features(obs), grp.features(next_obs)) if features is None else features
+        self.q_update(obs[b], action[b], reward[b], next_obs[b], hold, run[b], o, features=(phi[b], next_phi[b]))
 
     @torch.no_grad()
     def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:

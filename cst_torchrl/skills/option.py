@@ -467,10 +467,15 @@ class OptionSet(nn.Module):
             i = grp.demo_first[loc] + (u_g * grp.demo_count[loc]).long().clamp(max=grp.demo_count[loc] - 1)
             grp.q.large_margin_update(grp.demo_phi[i], grp.demo_action[i], self.large_margin, r, loc)
 
+    #: Whether the options learn from steps they do not execute (:class:`~cst_torchrl.skills.growing.GrowingOptionSet`).
+    off_policy = False
+
     @torch.no_grad()
     def learn(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor, run: Tensor,
               option: Tensor, rows: Tensor, inside: Optional[Tensor] = None,
-              features: Optional[tuple[Tensor, Tensor]] = None, generator: Optional[torch.Generator] = None) -> None:
+              features: Optional[tuple[Tensor, Tensor]] = None, generator: Optional[torch.Generator] = None, *,
+              goal: Optional[Tensor] = None, next_inside: Optional[Tensor] = None,
+              active: Optional[Tensor] = None) -> None:
         """The executing options' learning from one step ``(s, a, r, s')`` of every env row ``[B]``:
         the rows ``rows [B]`` (bool, executing: ``option >= 0``) that :meth:`learns_at` get
         :meth:`q_update` (``success [B]``: the target reached or the episode terminated), then
@@ -479,7 +484,8 @@ class OptionSet(nn.Module):
         ``next_obs``, if computed. On the CPU with those features, and the rules of this class
         (not a subclass's own ``q_update``), in two kernels (:func:`kernels.option_q_learning
         <cst_torchrl.learners.kernels.option_q_learning>`, :func:`kernels.option_margin
-        <cst_torchrl.learners.kernels.option_margin>`), with the same draws."""
+        <cst_torchrl.learners.kernels.option_margin>`), with the same draws. ``goal``,
+        ``next_inside`` and ``active`` are for off-policy learners (:attr:`off_policy`)."""
         if not self.learning:
             return
         if features is not None and kernels.compiled(reward) and type(self).q_update is OptionSet.q_update:
