@@ -121,6 +121,18 @@ def _alphas(options=None, manager=None):
     return g
 
 
+def _option_epsilon(eps):
+    def g(c):
+        c.options.epsilon = eps
+    return g
+
+
+def _manager_epsilon(eps):
+    def g(c):
+        c.manager.epsilon = eps
+    return g
+
+
 def _ls_term_sweeps(c):
     _ls_term(c)
     _init_sweeps(1000)(c)
@@ -156,7 +168,8 @@ VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywh
             "init-1000-sweeps": _init_sweeps(1000), "init-3000-sweeps": _init_sweeps(3000),
             "options-alpha-0.0005": _alphas(options=0.0005), "options-alpha-0.002": _alphas(options=0.002),
             "options-alpha-0.005": _alphas(options=0.005), "manager-alpha-0.002": _alphas(manager=0.002),
-            "negatives-2": _negatives(2.0), "negatives-4": _negatives(4.0),
+            "negatives-2": _negatives(2.0), "negatives-4": _negatives(4.0), "options-epsilon-0": _option_epsilon(0.0),
+            "options-epsilon-0.001": _option_epsilon(0.001), "manager-epsilon-0.001": _manager_epsilon(0.001),
             "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge}
 
 

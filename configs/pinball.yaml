@@ -2,7 +2,8 @@
 # Every key is typed by cst_torchrl.experiments.config.PinballConfig (an unknown key or a wrong type
 # is refused); the CST agent's settings (train.cst.manager, train.cst.options) default to the
 # library's measured winners (cst_torchrl.agents.CSTConfig; README "Deviations"), e.g.
-#   train.cst.manager.replay=0 train.cst.options.update_inside_only=false train.cst.options.large_margin=0
+#   train.cst.manager.replay=0 train.cst.options.alpha=0.0005 train.cst.options.epsilon=0.01
+#   train.cst.options.update_inside_only=false train.cst.options.large_margin=0
 #   'train.cst.options.init=[{_target_: cst_torchrl.skills.option_init.Replay}]'   (the paper's)
 defaults:
   - pinball_schema

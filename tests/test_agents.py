@@ -119,13 +119,16 @@ def test_flat_sarsa_learns_on_a_tiny_layout():
 
 def test_the_default_cst_agent_is_the_measured_one():
     # the measured winners (benchmarks/RESULTS.md, docs/deviations.md): least squares + imitation over
-    # own and children's segments at margin 10,000, option policies that keep it (alpha 0), 100
-    # passes of manager replay; for options that learn, inside their sets and with the large margin
+    # own and children's segments at margin 10,000, option policies that keep it (alpha 0) and act on
+    # it greedily (epsilon 0), 100 passes of manager replay; for options that learn, inside their sets
+    # and with the large margin
     c = CSTConfig()
     assert c.options.init == [LeastSquares(), Imitation(margin=10000.0, ridge=1e-4, scope="children")]
     assert c.options.update_inside_only and c.manager.replay == 100 and c.options.large_margin == 10000.0
-    assert (c.manager.order, c.options.order, c.options.alpha, c.options.epsilon) == (5, 3, 0.0, 0.01)
-    assert (c.manager.alpha, SkillChainingConfig().alpha) == (0.0005, 0.0005)  # skill chaining's options learn
+    assert (c.manager.order, c.options.order, c.options.alpha, c.options.epsilon) == (5, 3, 0.0, 0.0)
+    assert (c.manager.alpha, c.manager.epsilon) == (0.0005, 0.01)
+    sc = SkillChainingConfig()
+    assert (sc.alpha, sc.epsilon) == (0.0005, 0.01)  # skill chaining's options learn, and explore
 
 
 def test_manager_replay_learns_the_demonstrations_returns_of_their_option_chains():

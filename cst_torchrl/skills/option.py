@@ -19,7 +19,9 @@ Every tree node becomes an option ``o``:
   ``OptionConfig.alpha = 0``: the policies keep their initialisation (below), and only the
   initiation sets and the manager learn (a deviation, docs/deviations.md, 36, measured: Q-learning
   made the PinBall agents worse on all eight trees measured; skill chaining's options, which
-  start from nothing, learn at 0.0005). Option reward = the domain reward, plus
+  start from nothing, learn at 0.0005), and act greedily, ``OptionConfig.epsilon = 0`` (37: a
+  policy that does not learn gains nothing from exploring, and a random PinBall action knocks the
+  ball off the demonstrated path). Option reward = the domain reward, plus
   ``termination_reward`` on reaching the target for a non-root option (default 10,000, the
   PinBall goal reward: the paper, section 7, "each option reward can be obtained from [the domain
   reward] by adding in a termination reward"; without it a non-root option's demonstrated actions
@@ -117,7 +119,9 @@ class OptionConfig(OptionLearning):
             initialisation**, a deviation, docs/deviations.md, 36: on eight PinBall trees
             Q-learning at the paper's 0.0005 made the agents worse over 50 episodes; the
             initiation sets and the manager still learn).
-        epsilon, gamma: Q-learning (paper: 0.01, 1).
+        epsilon: the options' exploration rate (**0: greedy**, a deviation, docs/deviations.md, 37;
+            the paper: 0.01; set it with ``alpha > 0``).
+        gamma: Q-learning's discount (paper: 1).
         termination_reward: added on reaching the target, non-root options (10,000: PinBall's goal reward).
         update_inside_only: learn only from steps inside the option's own initiation set (a deviation).
         large_margin: ``l`` of the large-margin step on demonstrated pairs after every TD update
@@ -131,6 +135,7 @@ class OptionConfig(OptionLearning):
 
     init: List[Any] = field(default_factory=_default_init)
     alpha: float = 0.0
+    epsilon: float = 0.0
     large_margin: float = 10000.0
     step_cap_factor: float = 2.0
     min_step_cap: int = 50
