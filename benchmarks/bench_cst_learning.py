@@ -51,35 +51,11 @@ def _last_stop(c):  # the defaults before the Figure-4 run's
     c.options.init = [LeastSquares(), Imitation(margin=1000.0, scope="own")]
 
 
-def _frozen(c):  # options never learn (alpha 0: the default since issue 12's 50-episode runs)
-    c.options.alpha = 0.0
-
-
-def _slow(c):  # options learn at a tenth of the paper's step size
-    c.options.alpha = 0.00005
-
-
-def _frozen_manager(c):  # the manager never learns (a reference)
-    c.manager.alpha = 0.0
-
-
-def _large_margin(l):
-    def f(c):
-        c.options.large_margin = l
-    return f
-
-
 def _im_lm(l):
     def f(c):
         c.options.init = [LeastSquares(), Imitation(margin=l)]
         c.options.large_margin = l
     return f
-
-
-def _cap(f):
-    def g(c):
-        c.options.step_cap_factor = f
-    return g
 
 
 class _LeastSquaresWithTermination(LeastSquares):
@@ -106,30 +82,14 @@ def _init_sweeps(n):
     return g
 
 
-def _negatives(ratio):
+def _set(path: str, value):
+    """A variant that sets the config's dotted ``path`` (e.g. ``"options.epsilon"``) to ``value``."""
+    *parents, name = path.split(".")
+
     def g(c):
-        c.options.initiation.negative_ratio = ratio
-    return g
-
-
-def _alphas(options=None, manager=None):
-    def g(c):
-        if options is not None:
-            c.options.alpha = options
-        if manager is not None:
-            c.manager.alpha = manager
-    return g
-
-
-def _option_epsilon(eps):
-    def g(c):
-        c.options.epsilon = eps
-    return g
-
-
-def _manager_epsilon(eps):
-    def g(c):
-        c.manager.epsilon = eps
+        for part in parents:
+            c = getattr(c, part)
+        setattr(c, name, value)
     return g
 
 
@@ -161,15 +121,17 @@ def _ridge(c):
 
 
 VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywhere": _learn_anywhere,
-            "last-stop": _last_stop, "frozen-options": _frozen, "frozen-manager": _frozen_manager,
-            "slow-options": _slow, "large-margin-1000": _large_margin(1000.0),
-            "no-large-margin": _large_margin(0.0), "imitation-1000-large-margin-1000": _im_lm(1000.0),
-            "cap-1x": _cap(1.0), "cap-1.5x": _cap(1.5), "cap-3x": _cap(3.0), "ls-termination": _ls_term,
+            "last-stop": _last_stop, "frozen-options": _set("options.alpha", 0.0), "frozen-manager": _set("manager.alpha", 0.0),
+            "slow-options": _set("options.alpha", 0.00005), "large-margin-1000": _set("options.large_margin", 1000.0),
+            "no-large-margin": _set("options.large_margin", 0.0), "imitation-1000-large-margin-1000": _im_lm(1000.0),
+            "cap-1x": _set("options.step_cap_factor", 1.0), "cap-1.5x": _set("options.step_cap_factor", 1.5),
+            "cap-3x": _set("options.step_cap_factor", 3.0), "ls-termination": _ls_term,
             "init-1000-sweeps": _init_sweeps(1000), "init-3000-sweeps": _init_sweeps(3000),
-            "options-alpha-0.0005": _alphas(options=0.0005), "options-alpha-0.002": _alphas(options=0.002),
-            "options-alpha-0.005": _alphas(options=0.005), "manager-alpha-0.002": _alphas(manager=0.002),
-            "negatives-2": _negatives(2.0), "negatives-4": _negatives(4.0), "options-epsilon-0": _option_epsilon(0.0),
-            "options-epsilon-0.001": _option_epsilon(0.001), "manager-epsilon-0.001": _manager_epsilon(0.001),
+            "options-alpha-0.0005": _set("options.alpha", 0.0005), "options-alpha-0.002": _set("options.alpha", 0.002),
+            "options-alpha-0.005": _set("options.alpha", 0.005), "manager-alpha-0.002": _set("manager.alpha", 0.002),
+            "negatives-2": _set("options.initiation.negative_ratio", 2.0),
+            "negatives-4": _set("options.initiation.negative_ratio", 4.0),
+            "options-epsilon-0": _set("options.epsilon", 0.0), "manager-epsilon-0.001": _set("manager.epsilon", 0.001),
             "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge}
 
 

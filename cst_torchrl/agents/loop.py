@@ -21,8 +21,8 @@ unsynchronised (a short episode is followed at once by the run's next one), unti
    ``Q(s_0, c) += alpha (G + Q(s, c') - Q(s_0, c))``.
 2. ``env.step``: ``s'``, ``r``.
 3. Executing options: Q-learning on ``(s, a, r, s')`` (only from inside the option's initiation
-   set with ``OptionSet.update_inside_only``; options that learn ``off_policy``, skill chaining's,
-   update every option whose set holds at ``s`` instead), terminal where the target holds at ``s'``
+   set with ``OptionSet.update_inside_only``; skill chaining's options learn off-policy instead:
+   every option whose set holds at ``s``), terminal where the target holds at ``s'``
    (or the episode terminated); an execution that reached its target (success) or hit its step cap
    (failure) adds its start state to the option's initiation data with that label. Options that
    grow (skill chaining's :class:`~cst_torchrl.skills.growing.GrowingOptionSet`) then see every
@@ -257,10 +257,9 @@ class Trainer:
         done = st.done
         # 3. executing options: Q-learning, initiation refinement
         if opts is not None:
-            if st.any_executing or opts.off_policy:
-                opts.learn(obs, action, reward, next_obs, st.target, run, option, st.executing, inside,
-                           None if next_option_phi is None else (rows.option_phi, next_option_phi), self.generator,
-                           goal=goal, next_inside=rows.inside, active=active)
+            opts.learn(obs, action, reward, next_obs, st.target, run, option, st.executing, inside,
+                       None if next_option_phi is None else (rows.option_phi, next_option_phi), self.generator,
+                       goal=goal, next_inside=rows.inside, active=active)
             if st.any_executing:
                 if st.any_labelled:
                     j = st.labelled.nonzero().squeeze(-1)

@@ -126,9 +126,6 @@ class GrowingOptionSet(OptionSet):
         super().q_update(obs, action, reward, next_obs, success, run, option, add_termination_reward=False,
                          features=features)
 
-    #: The options learn off-policy from every step of their run (:meth:`learn`), executing or not.
-    off_policy = True
-
     @torch.no_grad()
     def learn(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor, run: Tensor,
               option: Tensor, rows: Tensor, inside: Optional[Tensor] = None,
@@ -140,9 +137,9 @@ class GrowingOptionSet(OptionSet):
         *every* option of the row's run whose initiation set holds at ``s`` (``inside [B, O]``, if
         evaluated), the executing one or not; updates from outside a set are ignored. The step is
         terminal for an option whose target holds at ``s'`` (``next_inside``: the sets at ``s'``, if
-        evaluated) or where ``goal [B]`` (the episode terminated; default: ``success``, the executing
-        options' targets). ``rows``, ``option`` and ``generator`` are unused: the executing option
-        learns as the others do."""
+        evaluated) or where ``goal [B]`` (the episode terminated; ``None``: nowhere, and no root's
+        target holds). ``success``, ``rows``, ``option`` and ``generator`` are unused: the executing
+        option learns as the others do."""
         if not self.learning:
             return
         inside = self.contains(obs, run) if inside is None else inside
@@ -151,8 +148,9 @@ class GrowingOptionSet(OptionSet):
         b, o = inside.nonzero(as_tuple=True)
         if b.numel() == 0:
             return
-        goal = success if goal is None else goal
-        hold = self.target_holds(next_obs, run, goal, inside=next_inside)[b, o] | goal.bool()[b]
+        hold = self.target_holds(next_obs, run, goal, inside=next_inside)[b, o]
+        if goal is not None:
+            hold |= goal.reshape(-1).bool()[b]
         grp = self.groups[0]
         phi, next_phi = (grp.features(obs), grp.features(next_obs)) if features is None else features
         self.q_update(obs[b], action[b], reward[b], next_obs[b], hold, run[b], o, features=(phi[b], next_phi[b]))

@@ -472,9 +472,6 @@ class OptionSet(nn.Module):
             i = grp.demo_first[loc] + (u_g * grp.demo_count[loc]).long().clamp(max=grp.demo_count[loc] - 1)
             grp.q.large_margin_update(grp.demo_phi[i], grp.demo_action[i], self.large_margin, r, loc)
 
-    #: Whether the options learn from steps they do not execute (:class:`~cst_torchrl.skills.growing.GrowingOptionSet`).
-    off_policy = False
-
     @torch.no_grad()
     def learn(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor, run: Tensor,
               option: Tensor, rows: Tensor, inside: Optional[Tensor] = None,
@@ -490,8 +487,9 @@ class OptionSet(nn.Module):
         (not a subclass's own ``q_update``), in two kernels (:func:`kernels.option_q_learning
         <cst_torchrl.learners.kernels.option_q_learning>`, :func:`kernels.option_margin
         <cst_torchrl.learners.kernels.option_margin>`), with the same draws. ``goal``,
-        ``next_inside`` and ``active`` are for off-policy learners (:attr:`off_policy`)."""
-        if not self.learning:
+        ``next_inside`` and ``active`` are for off-policy learners
+        (:meth:`GrowingOptionSet.learn <cst_torchrl.skills.growing.GrowingOptionSet.learn>`)."""
+        if not self.learning or not bool(rows.any()):
             return
         if features is not None and kernels.compiled(reward) and type(self).q_update is OptionSet.q_update:
             self._compiled_learn(action, reward, success, run, option, rows, inside, features, generator, obs)
