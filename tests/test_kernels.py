@@ -248,3 +248,54 @@ def test_skill_chainings_own_targets_per_run_in_the_kernels():
     assert out[1][(option > 0)].any()  # some non-root options reach their run's target
     for a, b in zip(out, ref):
         assert torch.equal(a, b)
+
+
+def test_skill_chainings_off_policy_learning_step_equals_the_torch_path():
+    """Every (row, option) whose set holds at ``s`` learns, terminal where its own run's target holds
+    at ``s'`` or the episode ends, with the termination reward for non-roots (``GrowingOptionSet.learn``)."""
+    from cst_torchrl.skills.growing import GrowingOptionSet
+
+    g = torch.Generator().manual_seed(12)
+    B, R, O, A = 60, 2, 4, 3
+    obs, nxt = torch.rand(B, 2, generator=g, dtype=torch.float64), torch.rand(B, 2, generator=g, dtype=torch.float64)
+    run = torch.randint(0, R, (B,), generator=g)
+    inside, next_inside = torch.rand(B, O, generator=g) < 0.5, torch.rand(B, O, generator=g) < 0.5
+    goal, active = torch.rand(B, generator=g) < 0.2, torch.rand(B, generator=g) < 0.8
+    action, reward = torch.randint(0, A, (B,), generator=g), -torch.rand(B, generator=g, dtype=torch.float64)
+    w0 = torch.randn(R, O, A, 9, generator=g, dtype=torch.float64)
+
+    def rules():
+        opts = GrowingOptionSet(R, FULL, O, 2, num_actions=A, order=2, alpha=0.1, termination_reward=50.0)
+        opts.active[:] = True
+        opts.run_parent.copy_(torch.tensor([[-1, 0, 1, 0], [-1, -1, 0, 2]]))
+        grp = opts.groups[0]
+        grp.q.weight.copy_(w0.to(grp.q.weight.dtype))
+        feats = (grp.features(obs), grp.features(nxt))
+        opts.learn(obs, action, reward, nxt, goal, run, torch.full((B,), -1), goal, inside, feats, goal=goal,
+                   next_inside=next_inside, active=active)
+        return grp.q.weight.clone()
+
+    out, ref = _both(rules)
+    assert not torch.equal(out, w0.to(out.dtype))
+    torch.testing.assert_close(out, ref)
+
+
+def test_skill_chainings_trajectory_record_equals_the_torch_path():
+    """Rows append their states, restart where ``s`` is not their previous ``s'`` (a reset) and wrap at the cap."""
+    from cst_torchrl.skills.growing import GrowingOptionSet
+
+    g = torch.Generator().manual_seed(13)
+    x = torch.rand(12, 3, 2, generator=g, dtype=torch.float64)  # [steps, rows, D]
+
+    def rules():
+        opts = GrowingOptionSet(3, FULL, 2, 2, num_actions=3, order=2, step_cap=4)
+        for t in range(11):
+            nxt = x[t + 1].clone()
+            nxt[1] += float(t % 5 == 0)  # row 1's next state is not its next s every fifth step: a reset
+            opts.record(x[t], nxt)
+        return opts.recent.clone(), opts.recent_count.clone(), opts.last.clone()
+
+    out, ref = _both(rules)
+    assert out[1].tolist() != [11, 11, 11]  # row 1 restarted
+    for a, b in zip(out, ref):
+        assert torch.equal(a, b)

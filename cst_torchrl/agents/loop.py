@@ -266,7 +266,7 @@ class Trainer:
                     opts.refine(start[j], rows.success[j], run[j], option[j])
                     rows.inside = None  # the refined sets changed
                     self.log.count_outcomes(j, option[j], rows.success[j])
-            if self.grows and opts.grow(obs, next_obs, goal, run, active):
+            if self.grows and opts.grow(obs, next_obs, goal, run, active, next_inside=rows.inside):
                 rows.inside = None  # a new option (skill chaining)
         # 4. episode ends
         if st.any_finished:

@@ -18,7 +18,8 @@ from torch import Tensor
 
 __all__ = ["view", "compiled", "torch_reference", "logistic_descent", "linear_q_values", "linear_td_update",
            "large_margin_update", "epsilon_greedy", "polynomial_logits", "manager_decide", "option_act",
-           "option_termination", "option_q_learning", "option_margin",
+           "option_termination", "option_q_learning", "option_off_policy_q_learning", "record_transitions",
+           "option_margin",
            "smdp_completed", "loop_rows"]
 
 _ENABLED = True
@@ -309,6 +310,70 @@ def option_q_learning(W, scales, phi, next_phi, num_options, run, local, parent,
     linear_td_update(W, scales, phi_n, block[:n], act, rew, next_n, np.full(n, -1, dtype=np.int64),
                      np.empty(0, dtype=np.int64), term, gamma, alpha, np.empty(n, dtype=W.dtype))
     return n
+
+
+@njit(cache=True)
+def option_off_policy_q_learning(W, scales, phi, next_phi, num_options, run, local, run_parent, inside, next_inside,
+                                 active, goal, action, reward, termination_reward, gamma, alpha):
+    """Skill chaining's off-policy Q-learning of one step (:meth:`GrowingOptionSet.learn
+    <cst_torchrl.skills.growing.GrowingOptionSet.learn>`) on full-batch rows ``[B]``: every pair
+    ``(b, o)`` with ``active[b]`` and ``inside[b, o]`` (the sets at ``s``), in row-major order, gets
+    :func:`linear_td_update` (Q-learning) under block ``run * num_options + local[o]`` of
+    ``W [K, A, m]``, terminal where ``goal[b]`` (the episode terminated: a root's target) or the
+    option's target holds at ``s'`` (``next_inside[b, p]``, ``p = run_parent[run[b], o] >= 0``),
+    with ``reward`` (float64) plus ``termination_reward`` for a non-root option's terminal step,
+    cast to ``W``'s dtype. ``phi, next_phi [B, m]``. Returns the number of updates."""
+    B, O = inside.shape
+    m = phi.shape[1]
+    n = 0
+    for b in range(B):
+        if active[b]:
+            for o in range(O):
+                if inside[b, o]:
+                    n += 1
+    phi_n, next_n = np.empty((n, m), dtype=phi.dtype), np.empty((n, m), dtype=phi.dtype)
+    blk, act = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    rew, term = np.empty(n, dtype=W.dtype), np.empty(n, dtype=np.bool_)
+    j = 0
+    for b in range(B):
+        if not active[b]:
+            continue
+        for o in range(O):
+            if not inside[b, o]:
+                continue
+            p = run_parent[run[b], o]
+            hold = goal[b] or (p >= 0 and next_inside[b, p])
+            phi_n[j], next_n[j] = phi[b], next_phi[b]
+            blk[j], act[j], term[j] = run[b] * num_options + local[o], action[b], hold
+            r = reward[b]
+            if termination_reward != 0.0:
+                r = r + (1.0 if hold and p >= 0 else 0.0) * termination_reward
+            rew[j] = r
+            j += 1
+    linear_td_update(W, scales, phi_n, blk, act, rew, next_n, np.full(n, -1, dtype=np.int64),
+                     np.empty(0, dtype=np.int64), term, gamma, alpha, np.empty(n, dtype=W.dtype))
+    return n
+
+
+@njit(cache=True)
+def record_transitions(obs, next_obs, recent, recent_count, last):
+    """Skill chaining's trajectories (:meth:`GrowingOptionSet.record
+    <cst_torchrl.skills.growing.GrowingOptionSet.record>`), in place: row ``b`` of ``obs [B, D]``
+    restarts its trajectory (``recent_count[b] = 0``) where it differs from ``last[b]`` (the row's
+    previous ``next_obs``), is written to ``recent[b, recent_count[b] % cap]`` (``recent [B, cap, D]``),
+    counted, and ``last[b] = next_obs[b]``."""
+    B, D = obs.shape
+    cap = recent.shape[1]
+    for b in range(B):
+        for d in range(D):
+            if obs[b, d] != last[b, d]:
+                recent_count[b] = 0
+                break
+        i = recent_count[b] % cap
+        for d in range(D):
+            recent[b, i, d] = obs[b, d]
+            last[b, d] = next_obs[b, d]
+        recent_count[b] += 1
 
 
 @njit(cache=True)

@@ -37,6 +37,8 @@ import torch
 from torch import Tensor
 
 from cst_torchrl.basis import Abstraction
+from cst_torchrl.learners import kernels
+from cst_torchrl.learners.kernels import view
 from cst_torchrl.skills.option import OptionSet
 
 __all__ = ["GrowingOptionSet"]
@@ -143,6 +145,9 @@ class GrowingOptionSet(OptionSet):
         if not self.learning:
             return
         inside = self.contains(obs, run) if inside is None else inside
+        if kernels.compiled(reward) and features is not None and goal is not None and next_inside is not None:
+            self._compiled_learn_off_policy(action, reward, run, inside, features, goal, next_inside, active)
+            return
         if active is not None:
             inside = inside & active.reshape(-1, 1)
         b, o = inside.nonzero(as_tuple=True)
@@ -154,6 +159,21 @@ class GrowingOptionSet(OptionSet):
         grp = self.groups[0]
         phi, next_phi = (grp.features(obs), grp.features(next_obs)) if features is None else features
         self.q_update(obs[b], action[b], reward[b], next_obs[b], hold, run[b], o, features=(phi[b], next_phi[b]))
+
+    def _compiled_learn_off_policy(self, action, reward, run, inside, features, goal, next_inside, active) -> None:
+        """:meth:`learn` on the CPU with the features, ``goal`` and ``next_inside`` given, in one kernel
+        (:func:`kernels.option_off_policy_q_learning <cst_torchrl.learners.kernels.option_off_policy_q_learning>`)."""
+        q = self.groups[0].q
+        R, O, A, m = q.weight.shape
+        B = run.shape[0]
+        active = torch.ones(B, dtype=torch.bool) if active is None else active.reshape(-1)
+        phi, next_phi = (f.to(q.weight.dtype).contiguous() for f in features)
+        kernels.option_off_policy_q_learning(
+            view(q.weight.view(R * O, A, m)), view(q.step_scales), view(phi), view(next_phi), O,
+            view(run.long().contiguous()), view(self.local), view(self.run_parent), view(inside.contiguous()),
+            view(next_inside.contiguous()), view(active.contiguous()), view(goal.reshape(-1).bool().contiguous()),
+            view(action.long().contiguous()), view(reward.to(torch.float64).contiguous()), float(self.termination_reward),
+            float(q.gamma), float(q.alpha))
 
     @torch.no_grad()
     def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:
@@ -175,6 +195,10 @@ class GrowingOptionSet(OptionSet):
         if obs.shape[0] != self.recent.shape[0]:
             raise ValueError(f"GrowingOptionSet: transitions of {obs.shape[0]} rows, built for {self.recent.shape[0]}")
         obs = obs.to(self.recent.dtype)
+        if kernels.compiled(self.recent):
+            kernels.record_transitions(view(obs.contiguous()), view(next_obs.to(self.recent.dtype).contiguous()),
+                                       view(self.recent), view(self.recent_count), view(self.last))
+            return
         self.recent_count.masked_fill_((obs != self.last).any(1), 0)
         at = torch.arange(obs.shape[0], device=obs.device)
         self.recent[at, self.recent_count % self.recent.shape[1]] = obs
@@ -188,15 +212,18 @@ class GrowingOptionSet(OptionSet):
         return self.recent[row, idx]
 
     @torch.no_grad()
-    def grow(self, obs: Tensor, next_obs: Tensor, goal: Tensor, run: Tensor, rows: Optional[Tensor] = None) -> bool:
+    def grow(self, obs: Tensor, next_obs: Tensor, goal: Tensor, run: Tensor, rows: Optional[Tensor] = None,
+             next_inside: Optional[Tensor] = None) -> bool:
         """Record the transitions ``obs -> next_obs [B, D]`` of every env row (runs ``run [B]``)
         and create the options they call for (module docstring); ``goal [B]``: ``next_obs`` is the
-        task's goal; ``rows [B]`` (bool): the rows that may create (default all). Returns whether
-        any option was created."""
+        task's goal; ``rows [B]`` (bool): the rows that may create (default all); ``next_inside
+        [B, O]``: :meth:`contains` at ``next_obs``, if evaluated. Returns whether any option was created."""
         self.record(obs, next_obs)
         goal, mature = goal.reshape(-1, 1).bool(), self.mature[run]
         # the events first (most steps enter none), the initiation sets at obs only then
-        events = torch.cat([goal, mature & self.contains(next_obs, run) if bool(mature.any()) else mature], 1)
+        if bool(mature.any()):
+            mature = mature & (self.contains(next_obs, run) if next_inside is None else next_inside)
+        events = torch.cat([goal, mature], 1)
         if rows is not None:
             events &= rows.reshape(-1, 1)
         if not bool(events.any()):
