@@ -131,6 +131,9 @@ VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywh
             "options-alpha-0.005": _set("options.alpha", 0.005), "manager-alpha-0.002": _set("manager.alpha", 0.002),
             "negatives-2": _set("options.initiation.negative_ratio", 2.0),
             "negatives-4": _set("options.initiation.negative_ratio", 4.0),
+            "negatives-0.5": _set("options.initiation.negative_ratio", 0.5),
+            "negatives-0.25": _set("options.initiation.negative_ratio", 0.25),
+            "negatives-0.1": _set("options.initiation.negative_ratio", 0.1),
             "options-epsilon-0": _set("options.epsilon", 0.0), "manager-epsilon-0.001": _set("manager.epsilon", 0.001),
             "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge}
 

@@ -4,6 +4,7 @@
 # library's measured winners (cst_torchrl.agents.CSTConfig; README "Deviations"), e.g.
 #   train.cst.manager.replay=0 train.cst.options.alpha=0.0005 train.cst.options.epsilon=0.01
 #   train.cst.options.update_inside_only=false train.cst.options.large_margin=0
+#   train.cst.options.initiation.negative_ratio=1.0
 #   'train.cst.options.init=[{_target_: cst_torchrl.skills.option_init.Replay}]'   (the paper's)
 defaults:
   - pinball_schema

@@ -1,6 +1,7 @@
 """The training loop: checkpoint/resume, logs, and a flat agent that learns on a tiny layout."""
 
 import csv
+import math
 
 import pytest
 import torch
@@ -101,7 +102,8 @@ def test_cst_loop_runs_options_and_refines_their_initiation_sets():
     assert (log.option_starts.sum((0, 1)) >= log.option_successes.sum((0, 1))).all()
     assert (log.choices >= log.primitive_choices).all() and (log.choices > 0).all()
     init = man.options.groups[0].initiation
-    assert (init.size > 60).any()  # refinement added points to the first fit's 60 (+ pseudo-negatives)
+    first = 30 + math.ceil(30 * agent.config.options.initiation.negative_ratio)  # 30 segment states + pseudo-negatives
+    assert (init.size > first).any()  # refinement added points to the first fit's
 
 
 @pytest.mark.slow  # about 25 s; `make test` and CI run the slow set too
@@ -127,8 +129,10 @@ def test_the_default_cst_agent_is_the_measured_one():
     assert c.options.update_inside_only and c.manager.replay == 100 and c.options.large_margin == 10000.0
     assert (c.manager.order, c.options.order, c.options.alpha, c.options.epsilon) == (5, 3, 0.0, 0.0)
     assert (c.manager.alpha, c.manager.epsilon) == (0.0005, 0.01)
+    assert c.options.initiation.negative_ratio == 0.25  # first fits wide enough for the segments' ends
     sc = SkillChainingConfig()
     assert (sc.alpha, sc.epsilon) == (0.0005, 0.01)  # skill chaining's options learn, and explore
+    assert sc.initiation.negative_ratio == 1.0
 
 
 def test_manager_replay_learns_the_demonstrations_returns_of_their_option_chains():

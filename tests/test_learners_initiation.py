@@ -166,3 +166,20 @@ def test_compiled_sweeps_equal_the_torch_reference():
         clfs.append(clf)
     assert clfs[0].fitted.all()
     torch.testing.assert_close(clfs[0].weight, clfs[1].weight, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("ratio", [1.0, 0.25])
+def test_first_fit_holds_where_the_density_exceeds_ratio_times_uniform(ratio):
+    # logistic regression of samples against `ratio` uniform pseudo-negatives per sample fits the
+    # log density ratio: a quadratic logit is exact for a Gaussian, so the set is the interval where
+    # N(x; mu, s) >= ratio (the box [0, 1] has uniform density 1): |x - mu| <= s sqrt(2 ln(1 / (ratio s sqrt(2 pi))))
+    mu, s, n = 0.5, 0.1, 8000
+    x = mu + s * torch.randn(n, 1, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    clf = InitiationClassifier(1, 1, Abstraction("x", columns=(0,), low=(0.0,), high=(1.0,)), negative_ratio=ratio,
+                               l2=0.0, capacity=2 * n)
+    clf.fit(x, 0, 0, generator=torch.Generator().manual_seed(1), sweeps=20000)
+    half = s * (2 * torch.log(torch.tensor(1 / (ratio * s * (2 * torch.pi) ** 0.5)))).sqrt().item()
+    grid = torch.linspace(0, 1, 2001, dtype=torch.float64).unsqueeze(1)
+    inside = grid[clf.contains(grid, torch.zeros(2001, dtype=torch.long), torch.zeros(2001, dtype=torch.long))]
+    assert inside.min().item() == pytest.approx(mu - half, abs=0.01)
+    assert inside.max().item() == pytest.approx(mu + half, abs=0.01)

@@ -71,7 +71,8 @@ class InitiationConfig:
     """Settings of the options' initiation classifiers (:class:`~cst_torchrl.learners.InitiationClassifier`):
     polynomial ``order`` (paper: 2), learning rate ``lr`` (paper: 0.1), ``sweeps_per_point``
     (paper: 100) capped at ``max_sweeps`` a call, ``negative_ratio`` uniform pseudo-negatives per
-    positive in the first fit, ``capacity`` stored points per (run, option)."""
+    positive in the first fit (1; CST's options: 0.25, :class:`OptionConfig`), ``capacity`` stored
+    points per (run, option)."""
 
     order: int = 2
     lr: float = 0.1
@@ -130,7 +131,10 @@ class OptionConfig(OptionLearning):
         step_cap_factor: an execution's step cap, in lengths of the option's longest demonstrated
             segment (2: skill chaining's window, a guess the paper leaves open).
         min_step_cap, max_step_cap: bounds of the step cap.
-        initiation: the initiation classifiers' settings.
+        initiation: the initiation classifiers' settings (**0.25 pseudo-negatives per positive in
+            the first fit**, a deviation, docs/deviations.md, 38: with 1 the set, a Gaussian
+            envelope of the segment's states, leaves out the segment's far ends, the demonstrations'
+            start states among them; skill chaining keeps 1).
     """
 
     init: List[Any] = field(default_factory=_default_init)
@@ -140,7 +144,7 @@ class OptionConfig(OptionLearning):
     step_cap_factor: float = 2.0
     min_step_cap: int = 50
     max_step_cap: int = 500
-    initiation: InitiationConfig = field(default_factory=InitiationConfig)
+    initiation: InitiationConfig = field(default_factory=lambda: InitiationConfig(negative_ratio=0.25))
 
     def __post_init__(self):
         from cst_torchrl.skills.option_init import INIT_STEPS, InitStep
