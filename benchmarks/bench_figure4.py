@@ -39,6 +39,9 @@ def main() -> None:
     title = (f"## Figure 4, all agents ({date.today()} · {platform.node() or 'vm'} · {platform.machine()}, nproc "
              f"{mp.cpu_count()} · torch {torch.__version__} · 1 thread a process)")
     t = cfg.train
+    paper = ("This is the paper's scale." if (t.runs, t.episodes, cfg.fig4.prelearn_episodes) == (20, 50, 250) else
+             "The paper's scale: `bench_figure4.py train.runs=20 train.episodes=50 fig4.prelearn_episodes=250` "
+             "(not run here).")
     lines = [title, "", f"`OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_figure4.py {' '.join(sys.argv[1:])}` "
              f"({seconds:.0f} s wall, engine {cfg.engine.value} with {cfg.workers} workers, pre-learning cache "
              f"{warm}): {t.runs} runs per agent x {t.episodes} episodes, cap {t.max_actions} actions, "
@@ -47,8 +50,7 @@ def main() -> None:
              f"{cfg.seed} + p). Mean return per 5-episode window over the runs [interquartile range of the runs' "
              "window means]; `time`: the agent's shards' seconds, summed.", "",
              (Path(cfg.out) / "figure4.md").read_text().rstrip(), "",
-             f"Figures: `{cfg.out}/figure4.png`, `goal_rate.png`, `cst_pairs.png`. The paper's scale: "
-             "`bench_figure4.py train.runs=20 train.episodes=50 fig4.prelearn_episodes=250` (not run here).", ""]
+             f"Figures: `{cfg.out}/figure4.png`, `goal_rate.png`, `cst_pairs.png`. " + paper, ""]
     text = "\n".join(lines)
     print(text)
     write_section(title, text)
