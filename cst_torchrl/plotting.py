@@ -61,8 +61,9 @@ def plot_segmentation(target: torch.Tensor, chain: SkillChain, *, ax=None, title
 
 def plot_learning_curves(curves: dict[str, np.ndarray], *, path: str | Path, ylabel: str = "return",
                          xlabel: str = "episode", title: str | None = None, band: bool = True):
-    """Mean and (``band``) interquartile band of each ``[runs, episodes]`` array, one line per name."""
-    fig = Figure(figsize=(6, 3.6))
+    """Mean and (``band``) interquartile band of each ``[runs, episodes]`` array, one line per name;
+    the legend sits to the right of the axes, off the curves."""
+    fig = Figure(figsize=(7.5, 3.6))
     ax = fig.subplots()
     for name, c in curves.items():
         c = np.asarray(c, dtype=float)
@@ -74,6 +75,6 @@ def plot_learning_curves(curves: dict[str, np.ndarray], *, path: str | Path, yla
     ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title, fontsize=10)
-    ax.legend(frameon=False, fontsize=8)
+    ax.legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
