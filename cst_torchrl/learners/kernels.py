@@ -276,6 +276,28 @@ def option_termination(inside, parent, goal, option, steps, step_cap, ended, suc
 
 
 @njit(cache=True)
+def _option_updates(W, scales, phi, next_phi, learn, block, terminal, bonus, action, reward, termination_reward, gamma,
+                    alpha):
+    """Q-learning (:func:`linear_td_update`) of ``n`` option updates from full-batch rows: update
+    ``j`` is row ``learn[j]``'s step under weight block ``block[j]``, terminal where
+    ``terminal[j]``, with the row's ``reward`` (float64) plus ``termination_reward`` where
+    ``bonus[j]``, cast to ``W``'s dtype (the shared rule of the two option kernels below)."""
+    n, m = learn.shape[0], phi.shape[1]
+    phi_n, next_n = np.empty((n, m), dtype=phi.dtype), np.empty((n, m), dtype=phi.dtype)
+    act, rew = np.empty(n, dtype=np.int64), np.empty(n, dtype=W.dtype)
+    for j in range(n):
+        b = learn[j]
+        phi_n[j], next_n[j] = phi[b], next_phi[b]
+        act[j] = action[b]
+        r = reward[b]
+        if termination_reward != 0.0:
+            r = r + (1.0 if bonus[j] else 0.0) * termination_reward
+        rew[j] = r
+    linear_td_update(W, scales, phi_n, block, act, rew, next_n, np.full(n, -1, dtype=np.int64),
+                     np.empty(0, dtype=np.int64), terminal, gamma, alpha, np.empty(n, dtype=W.dtype))
+
+
+@njit(cache=True)
 def option_q_learning(W, scales, phi, next_phi, num_options, run, local, parent, option, rows, inside, inside_only,
                       action, reward, success, termination_reward, gamma, alpha, block):
     """The executing options' intra-option Q-learning of one step (:meth:`OptionSet.learn
@@ -287,28 +309,17 @@ def option_q_learning(W, scales, phi, next_phi, num_options, run, local, parent,
     ``W [K, A, m]``, with ``reward`` (float64) plus ``termination_reward`` where ``success`` holds
     for a non-root option, cast to ``W``'s dtype; ``success`` is terminal. ``phi, next_phi
     [B, m]``. Writes the learning rows' blocks to ``block[:n]`` and returns ``n``."""
-    B, m = phi.shape
-    learn = np.empty(B, dtype=np.int64)
+    B = phi.shape[0]
+    learn, term, bonus = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.bool_), np.empty(B, dtype=np.bool_)
     n = 0
     for b in range(B):
         o = option[b]
         if rows[b] and o >= 0 and (not inside_only or inside[b, o]):
-            learn[n] = b
+            learn[n], block[n] = b, run[b] * num_options + local[o]
+            term[n], bonus[n] = success[b], success[b] and parent[o] >= 0
             n += 1
-    phi_n, next_n = np.empty((n, m), dtype=phi.dtype), np.empty((n, m), dtype=phi.dtype)
-    act, rew, term = np.empty(n, dtype=np.int64), np.empty(n, dtype=W.dtype), np.empty(n, dtype=np.bool_)
-    for j in range(n):
-        b = learn[j]
-        o = option[b]
-        phi_n[j], next_n[j] = phi[b], next_phi[b]
-        block[j] = run[b] * num_options + local[o]
-        act[j], term[j] = action[b], success[b]
-        r = reward[b]
-        if termination_reward != 0.0:
-            r = r + (1.0 if success[b] and parent[o] >= 0 else 0.0) * termination_reward
-        rew[j] = r
-    linear_td_update(W, scales, phi_n, block[:n], act, rew, next_n, np.full(n, -1, dtype=np.int64),
-                     np.empty(0, dtype=np.int64), term, gamma, alpha, np.empty(n, dtype=W.dtype))
+    _option_updates(W, scales, phi, next_phi, learn[:n], block[:n], term[:n], bonus[:n], action, reward,
+                    termination_reward, gamma, alpha)
     return n
 
 
@@ -324,34 +335,20 @@ def option_off_policy_q_learning(W, scales, phi, next_phi, num_options, run, loc
     with ``reward`` (float64) plus ``termination_reward`` for a non-root option's terminal step,
     cast to ``W``'s dtype. ``phi, next_phi [B, m]``. Returns the number of updates."""
     B, O = inside.shape
-    m = phi.shape[1]
+    learn, block = np.empty(B * O, dtype=np.int64), np.empty(B * O, dtype=np.int64)
+    term, bonus = np.empty(B * O, dtype=np.bool_), np.empty(B * O, dtype=np.bool_)
     n = 0
-    for b in range(B):
-        if active[b]:
-            for o in range(O):
-                if inside[b, o]:
-                    n += 1
-    phi_n, next_n = np.empty((n, m), dtype=phi.dtype), np.empty((n, m), dtype=phi.dtype)
-    blk, act = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
-    rew, term = np.empty(n, dtype=W.dtype), np.empty(n, dtype=np.bool_)
-    j = 0
     for b in range(B):
         if not active[b]:
             continue
         for o in range(O):
-            if not inside[b, o]:
-                continue
-            p = run_parent[run[b], o]
-            hold = goal[b] or (p >= 0 and next_inside[b, p])
-            phi_n[j], next_n[j] = phi[b], next_phi[b]
-            blk[j], act[j], term[j] = run[b] * num_options + local[o], action[b], hold
-            r = reward[b]
-            if termination_reward != 0.0:
-                r = r + (1.0 if hold and p >= 0 else 0.0) * termination_reward
-            rew[j] = r
-            j += 1
-    linear_td_update(W, scales, phi_n, blk, act, rew, next_n, np.full(n, -1, dtype=np.int64),
-                     np.empty(0, dtype=np.int64), term, gamma, alpha, np.empty(n, dtype=W.dtype))
+            if inside[b, o]:
+                p = run_parent[run[b], o]
+                hold = goal[b] or (p >= 0 and next_inside[b, p])
+                learn[n], block[n], term[n], bonus[n] = b, run[b] * num_options + local[o], hold, hold and p >= 0
+                n += 1
+    _option_updates(W, scales, phi, next_phi, learn[:n], block[:n], term[:n], bonus[:n], action, reward,
+                    termination_reward, gamma, alpha)
     return n
 
 
