@@ -61,22 +61,28 @@ class Abstraction:
     def dim(self) -> int:
         return len(self.columns)
 
-    def __call__(self, observation: Tensor) -> Tensor:
-        """``[..., D]`` observation -> ``[..., d]`` in ``[0, 1]``."""
-        if observation.shape[-1] <= max(self.columns):
+    def bounds(self, dtype: torch.dtype, device=None, columns_of: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """``(columns [d] long, low [d], high - low [d])`` as tensors of ``dtype`` on ``device``
+        (made once per dtype and device); ``columns_of``: the observation's width, refused if this
+        view reads beyond it."""
+        if columns_of is not None and columns_of <= max(self.columns):
             raise ValueError(
                 f"abstraction {self.name!r} reads column {max(self.columns)} but the observation "
-                f"has {observation.shape[-1]} columns"
+                f"has {columns_of} columns"
             )
-        key = (observation.dtype, observation.device)
+        key = (dtype, torch.device(device if device is not None else "cpu"))
         cached = self._cached.get(key)
-        if cached is None:  # the columns and bounds as tensors, made once per dtype and device
-            d = observation.device
-            low = torch.tensor(self.low, dtype=observation.dtype, device=d)
-            cached = self._cached[key] = (torch.tensor(self.columns, device=d), low,
-                                          torch.tensor(self.high, dtype=observation.dtype, device=d) - low)
-        x = observation.index_select(-1, cached[0])
-        return ((x - cached[1]) / cached[2]).clamp(0.0, 1.0)
+        if cached is None:
+            low = torch.tensor(self.low, dtype=dtype, device=key[1])
+            cached = self._cached[key] = (torch.tensor(self.columns, device=key[1]), low,
+                                          torch.tensor(self.high, dtype=dtype, device=key[1]) - low)
+        return cached
+
+    def __call__(self, observation: Tensor) -> Tensor:
+        """``[..., D]`` observation -> ``[..., d]`` in ``[0, 1]``."""
+        columns, low, span = self.bounds(observation.dtype, observation.device, observation.shape[-1])
+        x = observation.index_select(-1, columns)
+        return ((x - low) / span).clamp(0.0, 1.0)
 
 
 class _Basis:
@@ -122,12 +128,17 @@ class FourierBasis(_Basis):
         )
         self._cast: dict = {}
 
-    def __call__(self, x: Tensor) -> Tensor:
+    def __call__(self, x: Tensor, out: Tensor | None = None) -> Tensor:
+        """``[..., d] -> [..., m]``; ``out``: a ``[B, m]`` tensor to write them into (``x [B, d]``;
+        the same numbers, no new tensors)."""
         key = (x.dtype, x.device)
         ct = self._cast.get(key)
         if ct is None:  # the coefficients' transpose, made once per dtype and device
             ct = self._cast[key] = self.coefficients.to(dtype=x.dtype, device=x.device).T
-        return torch.cos(torch.pi * (x @ ct))
+        if out is None:
+            return torch.cos(torch.pi * (x @ ct))
+        torch.mm(x, ct, out=out)
+        return torch.cos(out.mul_(torch.pi), out=out)
 
     def step_scales(self) -> Tensor:
         """Per-feature learning-rate scale ``1 / ||c||_2`` (1 for ``c = 0``), shape ``[m]``."""

@@ -334,3 +334,106 @@ def test_resume_mid_chain_equals_an_uninterrupted_run(tmp_path):
     assert all(torch.equal(sd[k], sd2[k]) for k in sd)
     sd0 = part.manager.options.state_dict()
     assert not all(torch.equal(sd0[k], sd2[f"options.{k}"]) for k in sd0)  # the options went on learning
+
+
+def _state(tr):
+    """Everything a training run holds: learners, log, generator, the env's balls."""
+    out = dict(tr.manager.state_dict())
+    out |= {f"log.{k}": v for k, v in tr.log.state_dict().items()}
+    out["generator"], out["balls"] = tr.generator.get_state(), tr.td.get("state").clone()
+    return out
+
+
+def _same(a, b):
+    """Equal, bit for bit, NaN where NaN (unfinished episodes)."""
+    if a.is_floating_point() and b.is_floating_point():
+        return a.shape == b.shape and torch.equal(a.isnan(), b.isnan()) and torch.equal(a.nan_to_num(), b.nan_to_num())
+    return torch.equal(a, b)
+
+
+@pytest.mark.parametrize("envs_per_run", [1, 2])
+def test_the_compiled_step_equals_the_general_one(envs_per_run):
+    """Skill chaining's compiled loop step (``Trainer._compiled_step``) against the general one,
+    from the same seeds, through option creation, gestation, maturity, executions and episode ends:
+    every learner tensor, log entry, generator state and ball equal at every 100th step."""
+    runs, B = 2, 2 * envs_per_run
+    trs = [Trainer(tiny_agent(), tiny_pinball(B), episodes=20, runs=runs, seed=3, envs_per_run=envs_per_run,
+                   max_episode_steps=200, compiled_step=c) for c in (True, False)]
+    assert trs[0].compiled_step and not trs[1].compiled_step
+    steps = 0
+    while not trs[1].finished:
+        for tr in trs:
+            tr.step()
+        steps += 1
+        if steps % 100 == 0 or trs[1].finished:
+            a, b = (_state(tr) for tr in trs)
+            assert a.keys() == b.keys()
+            bad = [k for k in a if not _same(a[k], b[k])]
+            assert not bad, f"step {steps}: {bad[:5]}"
+    o = trs[0].manager.options
+    assert trs[0].finished and o.mature.any() and (o.successes > 0).any()  # options grew, executed and matured
+    assert (o.run_parent >= 0).any() and trs[0].log.option_successes.sum() > 0
+
+
+def test_a_checkpoint_moves_between_the_compiled_and_the_general_step(tmp_path):
+    from cst_torchrl.agents import train
+
+    kw = dict(episodes=6, runs=2, seed=1, max_episode_steps=100, progress=False)
+    ref = train(tiny_agent(), tiny_pinball(2, seed=1), **kw)
+    for first, then in ((True, False), (False, True)):
+        path = tmp_path / f"run{first}.pt"
+        tr = Trainer(tiny_agent(), tiny_pinball(2, seed=1), 6, 2, seed=1, max_episode_steps=100, compiled_step=first)
+        for _ in range(400):
+            tr.step()
+        assert tr.manager.options.active.any()
+        tr.save(path)
+        tr2 = Trainer(tiny_agent(), tiny_pinball(2, seed=7), 6, 2, seed=1, max_episode_steps=100, compiled_step=then)
+        tr2.load_state_dict(torch.load(path, weights_only=True), str(path))
+        while not tr2.finished:
+            tr2.step()
+        assert torch.equal(tr2.log.returns, ref.returns)
+        sd, sd2 = ref.manager.state_dict(), tr2.manager.state_dict()
+        assert all(torch.equal(sd[k], sd2[k]) for k in sd)
+
+
+def test_the_growth_events_kernel_creates_what_grow_creates():
+    """``kernels.growth_events`` + ``GrowingOptionSet.create`` (the compiled step's growth) against
+    ``GrowingOptionSet.grow`` on random transitions of 3 runs with mature, gestating and free
+    slots: the same options from the same rows, none from inside a set."""
+    from cst_torchrl.learners import kernels
+    from cst_torchrl.learners.kernels import view
+
+    g = torch.Generator().manual_seed(4)
+    B = 90
+    run = torch.arange(B) % 3
+    s, s2 = (torch.rand(B, 4, generator=g) * torch.tensor([1.0, 1.0, 0.0, 0.0]) for _ in range(2))
+    s2[:30, 0] = s[:30, 0] = 0.9  # rows inside run's mature set x >= 0.6 at both states: no option
+    goal, rows = torch.rand(B, generator=g) < 0.2, torch.rand(B, generator=g) < 0.9
+    goal[30::3] = True  # run 0 enters the goal, which has no room for a third root
+    made = []
+    for compiled in (False, True):
+        o = options(runs=3, capacity=4, rows=B, generator=torch.Generator().manual_seed(1))
+        for r in range(3):
+            o.active[r, :2] = True
+            o.run_parent[r, :2] = torch.tensor([-1, 0])
+            set_region(o, r, 0, 0.6)  # mature
+            set_region(o, r, 1, 0.3 + 0.2 * r)
+        o.gestating[1, 1] = True  # run 1's second option still gestates
+        o.active[2, 2] = True  # run 2: three options, one free slot
+        o.run_parent[2, 2] = 1
+        set_region(o, 2, 2, 0.95)
+        o.active[0, 2] = True  # run 0: a second root, so no room at the goal
+        set_region(o, 0, 2, 0.99)
+        if compiled:
+            o.record(s, s2)
+            events = torch.zeros(B, 5, dtype=torch.bool)
+            kernels.growth_events(view(goal), view(o.contains(s2, run)), view(o.contains(s, run)), view(rows),
+                                  view(run), view(o.active), view(o.gestating), view(o.run_parent), o.max_children,
+                                  view(events))
+            o.create(events, s, run)
+        else:
+            o.grow(s, s2, goal, run, rows)
+        made.append(o.state_dict())
+    assert all(torch.equal(made[0][k], made[1][k]) for k in made[0])
+    assert int(made[0]["active"].sum()) > 8  # options were created ...
+    assert not bool(made[0]["active"][:, 3].all())  # ... not in every slot

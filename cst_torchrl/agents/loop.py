@@ -37,6 +37,19 @@ frames would delay every update by a batch and a loss module's gradient step is 
 TD rule. The loop uses TorchRL's env interface (``env.step_mdp``: the env's precomputed
 ``step_mdp``) and loggers instead.
 
+The compiled step: skill chaining's agents (a :class:`~cst_torchrl.skills.growing.GrowingOptionSet`
+of one abstraction, shared with the manager) on the CPU with a batched env take
+:meth:`Trainer._compiled_step` instead of the general :meth:`Trainer.step`. It runs the same kernels on
+the same inputs in the same order and draws the same uniforms, so its numbers are the general
+step's, bit for bit (``tests/test_skill_chaining.py`` compares the two over whole runs); it keeps
+the manager's per-row state in the loop's own tensors rather than in the tensordict's ``"cst"``
+entries (written there for checkpoints, so either step resumes the other's), computes the
+abstraction once a state for the features and the initiation sets, and does the options' work
+after the env's step in one kernel and the growth's events in another. It is about 2-3x faster a
+step at 20 rows (``benchmarks/bench_skill_chaining_step.py``); skill chaining's 250 pre-learning
+episodes are most of the Figure-4 experiment. ``Trainer(..., compiled_step=False)`` takes the
+general step.
+
 Checkpoints (``torch.save``, loadable with ``weights_only=True``) hold every learner tensor, the
 generator state, the env rows' states (``reset(td, set_state=True)`` with a ``"state"`` key and the
 env's ``rng_state``, where the env has them: ``PinBallEnv`` does, and its resume is exact; other
@@ -47,8 +60,10 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from types import SimpleNamespace
 from typing import NamedTuple, Optional
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torch import Tensor
@@ -57,7 +72,7 @@ from cst_torchrl.actions import discrete_actions
 from cst_torchrl.agents.episodes import EpisodeLog
 from cst_torchrl.learners import kernels
 from cst_torchrl.learners.kernels import view
-from cst_torchrl.manager import Known, OptionManager
+from cst_torchrl.manager import STATE_KEYS, Known, OptionManager, OptionState, greedy_now
 
 __all__ = ["TrainResult", "Trainer", "train", "evaluate", "EvalResult", "CHECKPOINT_FORMAT"]
 
@@ -164,10 +179,13 @@ def _reset_rows(env, td, done: Tensor):
 
 
 class Trainer:
-    """One training run of ``agent`` on ``env`` (see the module docstring); :func:`train` drives it."""
+    """One training run of ``agent`` on ``env`` (see the module docstring); :func:`train` drives it.
+    ``compiled_step=False``: skill chaining on the CPU takes the general step too (module
+    docstring, "The compiled step"; the same numbers, slower)."""
 
     def __init__(self, agent, env, episodes: int, runs: int, seed: int = 0, envs_per_run: int = 1,
-                 max_episode_steps: int = 10000, observation_key="observation", device=None):
+                 max_episode_steps: int = 10000, observation_key="observation", device=None,
+                 compiled_step: bool = True):
         self.agent, self.env, self.key = agent, env, observation_key
         self.R, self.E, self.episodes, self.seed = int(runs), int(envs_per_run), int(episodes), int(seed)
         self.B = self.R * self.E
@@ -194,6 +212,17 @@ class Trainer:
         self._active: Optional[Tensor] = None  # the rows whose run is short of its episodes, while valid
         self.total = 0
         self.td = env.reset()
+        # skill chaining on the CPU: the compiled step (module docstring), unless asked for the general one
+        self.compiled_step = bool(compiled_step) and self.grows and kernels.compiled(self.manager.q.weight) \
+            and len(self.manager.options.groups) == 1 and bs == (self.B,)
+        if self.compiled_step:
+            D = self.obs(self.td).shape[-1]
+            self._state = OptionState.empty(self.B, D, self.obs(self.td).dtype)
+            self._started = False
+            self._flags = tuple(torch.zeros(self.B, dtype=torch.bool) for _ in range(6))
+            self._action = torch.zeros(self.B, dtype=torch.long)
+            self._events = torch.zeros(self.B, 1 + self.manager.num_options, dtype=torch.bool)
+            self._views = self._feature_buffers = None
 
     @property
     def finished(self) -> bool:
@@ -205,6 +234,9 @@ class Trainer:
     @torch.no_grad()
     def step(self) -> None:
         """One loop step for every row (module docstring, steps 1-4)."""
+        if self.compiled_step:
+            self._compiled_step()
+            return
         B, man, opts, rows, run = self.B, self.manager, self.manager.options, self.rows, self.run
         if self._active is None:  # changes only when an episode is recorded
             self._active = self.log.active(run)
@@ -284,9 +316,165 @@ class Trainer:
             td = _reset_rows(self.env, td, done)
         self.td = td
 
+    def _bind(self) -> SimpleNamespace:
+        """Numpy views of the learners' and the loop's tensors that :meth:`_compiled_step` updates in
+        place (made again after a checkpoint is loaded, which replaces some of them)."""
+        man, opts, log, st = self.manager, self.manager.options, self.log, self._state
+        grp = opts.groups[0]
+        A, O, W, Wo = man.num_actions, man.num_options, man.q.weight, grp.q.weight
+        R, _, Ao, m = Wo.shape
+        v = SimpleNamespace(**{k: view(t) for k, t in dict(
+            W=W.view(man.num_runs, A + O, -1), scales=man.q.step_scales, Wo=Wo.view(R * O, Ao, m),
+            scales_o=grp.q.step_scales, run=self.run, local=opts.local, run_parent=opts.run_parent,
+            step_cap=opts.step_cap, gestating=opts.gestating, slot_active=opts.active, recent=opts.recent,
+            recent_count=opts.recent_count, last=opts.last, option=st.option, steps=st.steps, choice=st.choice,
+            start=st.start, action=self._action, events=self._events, row_choices=log.row_choices,
+            row_primitives=log.row_primitives, row_starts=log.row_starts, row_successes=log.row_successes,
+            **{f: getattr(self.rows, f) for f in _Rows.FIELDS}).items()})
+        v.flags = tuple(view(t) for t in self._flags)
+        v.prev = np.empty_like(v.choice)
+        B, D = st.start.shape
+        v.cast = tuple(np.empty((B, D), dtype=v.recent.dtype) for _ in range(2))
+        v.q_work, v.qo_work = man._work(self.B, A + O, W.dtype), man._work(self.B, Ao, Wo.dtype)[0]
+        v.slots = opts.active[self.run]  # [B, O]: the slots that hold an option, per row
+        v.parent = view(opts.targets(self.run).contiguous())
+        return v
+
+    def _at(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """At observations ``obs [B, D]``: the manager's and the options' features
+        (``OptionManager.features``, ``_Group.features``) and the options' initiation sets
+        (``GrowingOptionSet.contains``), the same numbers by fewer calls: the abstraction (which
+        the three share) in one kernel (:func:`kernels.abstract <cst_torchrl.learners.kernels.abstract>`),
+        the features into the one of two pairs of buffers that the rows' current features do not hold."""
+        man, opts = self.manager, self.manager.options
+        grp = opts.groups[0]
+        init = grp.initiation
+        if self._feature_buffers is None:
+            B, dt = obs.shape[0], man.q.weight.dtype
+            if not (man.abstraction == grp.abstraction == init.abstraction
+                    and grp.q.weight.dtype == init.weight.dtype == dt):
+                raise ValueError("the compiled step needs one abstraction and dtype for the manager and the options")
+            self._feature_buffers = [(torch.empty(B, man.basis.num_features, dtype=dt),
+                                      torch.empty(B, grp.basis.num_features, dtype=dt)) for _ in range(2)]
+            self._unit = torch.empty(B, man.abstraction.dim, dtype=dt)
+            self._bounds = tuple(view(t) for t in man.abstraction.bounds(dt, columns_of=obs.shape[-1]))
+        phi, option_phi = next(p for p in self._feature_buffers if p[0] is not self.rows.phi)
+        u = self._unit
+        kernels.abstract(view(obs), *self._bounds, view(u))
+        z = torch.empty(obs.shape[0], opts.num_options, dtype=u.dtype)
+        kernels.polynomial_logits(view(u), view(init._exponents), view(init.weight), self._views.run, view(z))
+        return man.basis(u, out=phi), grp.basis(u, out=option_phi), (torch.sigmoid(z) >= 0.5) & self._views.slots
+
+    def _contains(self, obs: Tensor) -> Tensor:
+        """``GrowingOptionSet.contains(obs, run)`` (``[B, O]``)."""
+        z = self.manager.options.groups[0].initiation.logits(obs, self.run)
+        return (torch.sigmoid(z) >= 0.5) & self._views.slots
+
+    def _compiled_step(self) -> None:
+        """:meth:`step` for skill chaining on the CPU (module docstring, "The compiled step"): the
+        same kernels on the same inputs in the same order, so the same numbers, with the manager's
+        per-row state in the loop's own tensors (``_state``) instead of the tensordict's ``"cst"``
+        entries, the work around the decisions in :func:`kernels.decision_bookkeeping
+        <cst_torchrl.learners.kernels.decision_bookkeeping>`, the options' part after the env's
+        step in :func:`kernels.skill_chaining_after_step
+        <cst_torchrl.learners.kernels.skill_chaining_after_step>` and their growth's events in
+        :func:`kernels.growth_events <cst_torchrl.learners.kernels.growth_events>`."""
+        B, man, opts, rows, run, g = self.B, self.manager, self.manager.options, self.rows, self.run, self.generator
+        if self._views is None:
+            self._views = self._bind()
+        v = self._views
+        if self._active is None:
+            self._active = self.log.active(run)
+            self._active_view = view(self._active)
+        st, grp, log = self._state, opts.groups[0], self.log
+        A, O = man.num_actions, man.num_options
+        td = self.td
+        obs = self.obs(td).contiguous()
+        if rows.phi is None:
+            rows.phi, rows.option_phi, inside = self._at(obs)
+            rows.inside = inside if rows.inside is None else rows.inside
+        if rows.inside is None:
+            rows.inside = self._contains(obs)
+        inside = rows.inside
+        if rows.phi_start is None:  # the running choices' start features (none yet: the state's)
+            rows.phi_start = man.features(st.start) if self._started else rows.phi.clone()
+        phi, option_phi, vin, obs_v = view(rows.phi), view(rows.option_phi), view(inside), view(obs)
+        # 1. the manager's decisions (OptionManager.step), the options' actions, the SMDP update
+        greedy = greedy_now()
+        decision, done, _, _, labelled, finished = self._flags
+        f_dec, f_done, f_exe, f_tgt, f_lab, f_fin = v.flags
+        np.copyto(v.prev, v.choice)
+        u = torch.rand(B * (2 * (A + O) + 1), generator=g)
+        any_executing = kernels.manager_decide(
+            phi, v.W, v.run, vin, v.parent, v.option, v.steps, v.choice, v.ended, view(u),
+            0.0 if greedy else man.q.epsilon, A, *v.q_work, f_dec, obs_v, v.start, v.start)
+        if any_executing:
+            u = torch.rand(B * (2 * opts.num_actions + 1), generator=g)
+            kernels.option_act(option_phi, v.Wo, O, v.run, v.local, v.option, v.choice, view(u),
+                               0.0 if greedy else grp.q.epsilon, v.qo_work, v.action)
+        else:
+            np.copyto(v.action, v.choice)
+        kernels.decision_bookkeeping(self._started, v.W.reshape(-1, *v.W.shape[1:]), v.scales, view(rows.phi_start),
+                                     phi, v.prev, v.choice, v.G, v.k, f_dec, self._active_view, v.run, man.q.gamma,
+                                     man.q.alpha, A, v.row_choices, v.row_primitives, v.row_starts, v.steps)
+        self._started = True
+        # 2. act
+        td.set("action", self.actions.encode(self._action.clone()))
+        td = self.env.step(td)
+        nxt = td.get("next")
+        next_obs = self.obs(nxt).contiguous()
+        reward = _flat(nxt, "reward", B).to(torch.float64).contiguous()
+        goal = _flat(nxt, "terminated", B).bool().contiguous()
+        env_done = _flat(nxt, "done", B).bool().contiguous()
+        self.total += 1
+        next_phi, next_option_phi, next_inside = self._at(next_obs)
+        # 3. the options' termination, the rows' bookkeeping, off-policy learning, trajectories
+        q_o = grp.q
+        vgoal = view(goal)
+        any_executing, refines, any_finished, any_done = kernels.skill_chaining_after_step(
+            vin, view(next_inside), v.run, v.run_parent, v.step_cap, v.gestating, v.option, v.steps, f_dec,
+            self._active_view, view(reward), vgoal, view(env_done), self.max_episode_steps, v.ended, v.success, v.G,
+            v.k, v.ep_ret, v.ep_steps, f_done, f_exe, f_tgt, f_lab, f_fin, opts.learning, v.Wo, v.scales_o,
+            option_phi, view(next_option_phi), v.local, v.action, opts.termination_reward, q_o.gamma, q_o.alpha, obs_v,
+            view(next_obs), *v.cast, v.recent, v.recent_count, v.last, v.row_successes)
+        inside_now = inside
+        if refines:  # a gestating option's initiation set learns: the sets at s and s' change
+            j = labelled.nonzero().squeeze(-1)
+            opts.refine(st.start[j], rows.success[j], run[j], st.option[j])
+            inside_now, next_inside = self._contains(obs), self._contains(next_obs)
+        if kernels.growth_events(vgoal, view(next_inside), view(inside_now), self._active_view, v.run, v.slot_active,
+                                 v.gestating, v.run_parent, opts.max_children, v.events) \
+                and opts.create(self._events, obs, run):
+            next_inside = None  # a new option (its set holds somewhere)
+            self._views = None  # its slot's target and rows changed
+        # 4. episode ends
+        if any_finished:
+            i = finished.nonzero().squeeze(-1)
+            nxt_choice = man.choose(next_obs[i], run[i])
+            man.smdp_update(st.start[i], st.choice[i], rows.G[i], rows.k[i], next_obs[i], nxt_choice, goal[i], run[i],
+                            rows.phi_start[i], next_phi[i])
+            log.record(i, rows.ep_ret[i], rows.ep_steps[i], goal[i])
+            self._active = None
+        td = self.env.step_mdp(td)
+        rows.phi, rows.option_phi, rows.inside = next_phi, next_option_phi, next_inside
+        if any_done:
+            for f in _Rows.FIELDS:  # rows.clear, in place (the views stay valid)
+                getattr(rows, f).masked_fill_(done, 0)
+            rows.inside = rows.phi = rows.option_phi = None
+            td.set("_reset", done.reshape(*self.env.batch_size, 1))
+            td = self.env.reset(td)
+            td.pop("_reset", None)
+            st.option.masked_fill_(done, -1)
+            st.steps.masked_fill_(done, 0)
+            st.choice.masked_fill_(done, -1)
+        self.td = td
+
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
         env = self.env
+        if self.compiled_step and self._started:  # the manager's state goes where the general step keeps it
+            self.td.set("cst", TensorDict(dict(zip(STATE_KEYS, self._state)), batch_size=[self.B]).reshape(
+                self.env.batch_size))
         td_state = self.td.exclude("next", "_reset").to_dict()
         return {
             "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "agent": self.agent.name,
@@ -320,6 +508,11 @@ class Trainer:
             self.td = self.env.reset().update(saved.select("cst"))
         if d.get("env_rng") is not None and hasattr(self.env, "set_rng_state"):
             self.env.set_rng_state(d["env_rng"])
+        self._views = None
+        if self.compiled_step and "cst" in saved.keys():
+            for mine, k in zip(self._state, STATE_KEYS):
+                mine.copy_(_flat(saved.get("cst"), k, self.B, *mine.shape[1:]))
+            self._started = True
 
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)

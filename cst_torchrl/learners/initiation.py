@@ -46,6 +46,7 @@ from __future__ import annotations
 
 from typing import Optional
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -121,6 +122,7 @@ class InitiationClassifier(nn.Module):
         self.abstraction = abstraction
         self.basis = PolynomialBasis(d, order)
         self._exponents = self.basis.coefficients.long()  # [F, d], for the compiled logits
+        self._scratch: dict = {}
         self.num_runs, self.num_options, self.dim = int(num_runs), int(num_options), d
         self.lr, self.capacity = float(lr), int(capacity)
         self.sweeps_per_point, self.max_sweeps = int(sweeps_per_point), int(max_sweeps)
@@ -137,6 +139,13 @@ class InitiationClassifier(nn.Module):
     @property
     def num_features(self) -> int:
         return self.basis.num_features
+
+    def _work(self, B: int) -> np.ndarray:
+        """The compiled logits' scratch ``[B, d]`` (made once per size)."""
+        w = self._scratch.get(B)
+        if w is None:
+            w = self._scratch[B] = np.empty((B, self.dim), dtype=view(self.weight[:0]).dtype)
+        return w
 
     # ------------------------------------------------------------------ features
     def normalise(self, x: Tensor) -> Tensor:
@@ -159,8 +168,14 @@ class InitiationClassifier(nn.Module):
         ``run_idx=None`` -> ``[R, E, O]`` (one batched matmul)."""
         if run_idx is not None and option_idx is None and kernels.compiled(self.weight):
             out = torch.empty(x.shape[0], self.num_options, dtype=self.weight.dtype)
-            kernels.polynomial_logits(view(self.normalise(x).contiguous()), view(self._exponents),
-                                      view(self.weight), view(run_idx.long().contiguous()), view(out))
+            run = view(run_idx.long().contiguous())
+            if self.abstraction is not None and x.dim() == 2:
+                columns, low, span = self.abstraction.bounds(self.weight.dtype, columns_of=x.shape[-1])
+                kernels.initiation_logits(view(x.contiguous()), view(columns), view(low), view(span), view(self._exponents),
+                                          view(self.weight), run, self._work(x.shape[0]), view(out))
+            else:
+                kernels.polynomial_logits(view(self.normalise(x).contiguous()), view(self._exponents),
+                                          view(self.weight), run, view(out))
             return out
         f = self.features(x)
         if run_idx is None:

@@ -17,10 +17,11 @@ from numba import njit
 from torch import Tensor
 
 __all__ = ["view", "compiled", "torch_reference", "logistic_descent", "linear_q_values", "linear_td_update",
-           "large_margin_update", "epsilon_greedy", "polynomial_logits", "manager_decide", "option_act",
+           "large_margin_update", "epsilon_greedy", "polynomial_logits", "abstract", "initiation_logits", "manager_decide", "option_act",
            "option_termination", "option_q_learning", "option_off_policy_q_learning", "record_transitions",
            "option_margin",
-           "smdp_completed", "loop_rows"]
+           "smdp_completed", "loop_rows", "skill_chaining_after_step", "growth_events", "count_choices",
+           "decision_bookkeeping"]
 
 _ENABLED = True
 
@@ -153,25 +154,31 @@ def large_margin_update(W, scales, phi, block, expert, margin, alpha, v):
 
 
 @njit(cache=True)
+def _pick(q, mask, u_tie, u_explore, u_flag, epsilon, b):
+    """Row ``b`` of :func:`epsilon_greedy`."""
+    A = q.shape[1]
+    best = -np.inf
+    for a in range(A):
+        if mask[b, a] and q[b, a] > best:
+            best = q[b, a]
+    pick, top = 0, -2.0
+    explore = u_flag[b] < epsilon
+    for a in range(A):
+        if not mask[b, a]:
+            continue
+        u = u_explore[b, a] if explore else (u_tie[b, a] if q[b, a] == best else -1.0)
+        if u > top:
+            pick, top = a, u
+    return pick
+
+
+@njit(cache=True)
 def epsilon_greedy(q, mask, u_tie, u_explore, u_flag, epsilon, out):
     """The epsilon-greedy rule of :func:`~cst_torchrl.learners.epsilon_greedy` on drawn uniforms:
     ``out[b]`` = the allowed action of largest ``u_explore[b]`` where ``u_flag[b] < epsilon``, else
     the best allowed action of ``q [B, A]`` (ties: the largest ``u_tie[b]``). ``mask [B, A]`` bool."""
-    B, A = q.shape
-    for b in range(B):
-        best = -np.inf
-        for a in range(A):
-            if mask[b, a] and q[b, a] > best:
-                best = q[b, a]
-        pick, top = 0, -2.0
-        explore = u_flag[b] < epsilon
-        for a in range(A):
-            if not mask[b, a]:
-                continue
-            u = u_explore[b, a] if explore else (u_tie[b, a] if q[b, a] == best else -1.0)
-            if u > top:
-                pick, top = a, u
-        out[b] = pick
+    for b in range(q.shape[0]):
+        out[b] = _pick(q, mask, u_tie, u_explore, u_flag, epsilon, b)
 
 
 @njit(cache=True, fastmath=True)
@@ -198,6 +205,26 @@ def polynomial_logits(u, exponents, W, run, out):
 
 
 @njit(cache=True)
+def abstract(x, columns, low, span, u):
+    """An abstraction (:class:`~cst_torchrl.basis.Abstraction`) of observations ``x [B, D]`` as
+    the torch path computes it, cast first to the dtype of ``low, span [d]`` and ``u [B, d]``:
+    ``u[b, j] = clamp((x[b, columns[j]] - low[j]) / span[j], 0, 1)``."""
+    for b in range(x.shape[0]):
+        for j in range(columns.shape[0]):
+            u[b, j] = x[b, columns[j]]  # the cast to u's dtype
+            v = (u[b, j] - low[j]) / span[j]
+            u[b, j] = min(max(v, 0.0), 1.0)
+
+
+@njit(cache=True)
+def initiation_logits(x, columns, low, span, exponents, W, run, u, out):
+    """:func:`polynomial_logits` of raw observations ``x [B, D]``: their abstraction first
+    (:func:`abstract` into the work array ``u [B, d]``)."""
+    abstract(x, columns, low, span, u)
+    polynomial_logits(u, exponents, W, run, out)
+
+
+@njit(cache=True)
 def _uniforms(u, B, n):
     """``u [B (2 n + 1)]`` as the three draws of :func:`epsilon_greedy`: ``u_tie, u_explore [B, n]``, ``u_flag [B]``."""
     return u[:B * n].reshape(B, n), u[B * n:2 * B * n].reshape(B, n), u[2 * B * n:]
@@ -218,19 +245,20 @@ def manager_decide(phi, W, block, inside, parent, option, steps, choice, ended, 
     ``[B, A + O]``, ``[B]``. Returns whether an option executes in any row."""
     B = phi.shape[0]
     O = inside.shape[1]
-    linear_q_values(W, phi, block, q)
-    for b in range(B):
-        for a in range(num_actions):
-            mask[b, a] = True
-        for o in range(O):
-            p = parent[b, o]
-            mask[b, num_actions + o] = inside[b, o] and not (p >= 0 and inside[b, p])
     u_tie, u_explore, u_flag = _uniforms(u, B, num_actions + O)
-    epsilon_greedy(q, mask, u_tie, u_explore, u_flag, epsilon, new)
     executing = False
-    for b in range(B):
+    for b in range(B):  # only the rows that decide need values, of their allowed choices only
         need[b] = option[b] < 0 or ended[b]
         if need[b]:
+            for a in range(num_actions):
+                mask[b, a] = True
+            for o in range(O):
+                p = parent[b, o]
+                mask[b, num_actions + o] = inside[b, o] and not (p >= 0 and inside[b, p])
+            for a in range(num_actions + O):
+                if mask[b, a]:
+                    q[b, a] = _q(W, block[b], a, phi, b)
+            new[b] = _pick(q, mask, u_tie, u_explore, u_flag, epsilon, b)
             choice[b] = new[b]
             option[b] = new[b] - num_actions if new[b] >= num_actions else -1
             steps[b] = 0
@@ -444,3 +472,118 @@ def loop_rows(decision, reward, goal, env_done, option, active, ended, success, 
         any_e, any_l = any_e or executing[b], any_l or labelled[b]
         any_f, any_d = any_f or finished[b], any_d or done[b]
     return any_e, any_l, any_f, any_d
+
+
+@njit(cache=True)
+def skill_chaining_after_step(inside, next_inside, run, run_parent, step_cap, gestating, option, steps, decision,
+                              active, reward, goal, env_done, max_steps, ended, success, G, k, ep_ret, ep_steps,
+                              done, executing, target, labelled, finished, learning, W, scales, phi, next_phi, local,
+                              action, termination_reward, gamma, alpha, obs, next_obs, cast_obs, cast_next, recent,
+                              recent_count, last, row_successes):
+    """Skill chaining's part of one loop step after the env's (:meth:`Trainer.step
+    <cst_torchrl.agents.loop.Trainer.step>` steps 2-3 through :class:`~cst_torchrl.skills.growing.GrowingOptionSet`),
+    the kernels of the torch-facing calls in their order: the options' termination at ``s'``
+    (:func:`option_termination` with each row's run's targets ``run_parent [R, O]``, into
+    ``ended, success [B]``), the rows' bookkeeping (:func:`loop_rows`), where ``learning`` the
+    options' off-policy Q-learning (:func:`option_off_policy_q_learning`), the ended executions'
+    successes per row and option (``row_successes [B, O]``,
+    :meth:`EpisodeLog.count_outcomes <cst_torchrl.agents.episodes.EpisodeLog.count_outcomes>`) and
+    the trajectories' record (:func:`record_transitions` of ``obs, next_obs [B, D]`` cast to the
+    record's dtype in the work arrays ``cast_obs, cast_next``). ``inside, next_inside [B, O]``: the
+    initiation sets at ``s`` and ``s'``. Returns whether any row is executing, labelled with its
+    option still gestating (``gestating [R, O]``: its initiation set learns), finished, done."""
+    B, O = inside.shape
+    parent = np.empty((B, O), dtype=np.int64)
+    for b in range(B):
+        for o in range(O):
+            parent[b, o] = run_parent[run[b], o]
+    option_termination(next_inside, parent, goal, option, steps, step_cap, ended, success)
+    any_e, any_l, any_f, any_d = loop_rows(decision, reward, goal, env_done, option, active, ended, success, max_steps,
+                                           G, k, ep_ret, ep_steps, done, executing, target, labelled, finished)
+    if learning:
+        option_off_policy_q_learning(W, scales, phi, next_phi, O, run, local, run_parent, inside, next_inside, active,
+                                     goal, action, reward, termination_reward, gamma, alpha)
+    refines = False
+    if any_l:
+        for b in range(B):
+            if labelled[b]:
+                row_successes[b, option[b]] += 1 if success[b] else 0
+                refines = refines or gestating[run[b], option[b]]
+    for b in range(B):
+        for d in range(obs.shape[1]):
+            cast_obs[b, d], cast_next[b, d] = obs[b, d], next_obs[b, d]
+    record_transitions(cast_obs, cast_next, recent, recent_count, last)
+    return any_e, refines, any_f, any_d
+
+
+@njit(cache=True)
+def growth_events(goal, next_inside, inside, rows, run, slot_active, gestating, run_parent, max_children, events):
+    """The target events that create options (:meth:`GrowingOptionSet.grow
+    <cst_torchrl.skills.growing.GrowingOptionSet.grow>`) in ``events [B, 1 + O]`` (column 0 the
+    goal, ``1 + p`` the mature option ``p``'s initiation set): row ``b`` (``rows[b]``) entered the
+    event at ``s'`` (``goal [B]``, ``next_inside [B, O]``) from ``s`` outside every initiation set
+    of its run (``inside [B, O]``), and the event has room (fewer than ``max_children`` options of
+    the run target it, and the run has a free slot; ``slot_active, gestating, run_parent [R, O]``).
+    Returns whether any row has an event."""
+    B, O = inside.shape
+    R = slot_active.shape[0]
+    children = np.zeros((R, O + 1), dtype=np.int64)
+    used = np.zeros(R, dtype=np.int64)
+    counted = False
+    hit = False
+    for b in range(B):
+        outside = True
+        for o in range(O):
+            outside = outside and not inside[b, o]
+        r = run[b]
+        events[b, 0] = goal[b] and rows[b] and outside
+        for o in range(O):
+            events[b, 1 + o] = (rows[b] and outside and slot_active[r, o] and not gestating[r, o]
+                                and next_inside[b, o])
+        seen = False
+        for e in range(O + 1):
+            seen = seen or events[b, e]
+        if not seen:
+            continue
+        if not counted:  # the runs' children per event, once
+            for rr in range(R):
+                for o in range(O):
+                    if slot_active[rr, o]:
+                        children[rr, run_parent[rr, o] + 1] += 1
+                        used[rr] += 1
+            counted = True
+        for e in range(O + 1):
+            events[b, e] = events[b, e] and children[r, e] < max_children and used[r] < O
+            hit = hit or events[b, e]
+    return hit
+
+
+@njit(cache=True)
+def count_choices(decision, active, choice, num_actions, row_choices, row_primitives, row_starts):
+    """:meth:`EpisodeLog.count_choices <cst_torchrl.agents.episodes.EpisodeLog.count_choices>` of
+    the new decisions (``decision & active [B]``) of ``choice [B]``: per row its choices,
+    primitive choices and option starts ``row_starts [B, O]``."""
+    for b in range(decision.shape[0]):
+        if decision[b] and active[b]:
+            row_choices[b] += 1
+            if choice[b] < num_actions:
+                row_primitives[b] += 1
+            else:
+                row_starts[b, choice[b] - num_actions] += 1
+
+
+@njit(cache=True)
+def decision_bookkeeping(completes, W, scales, phi_start, phi, prev_choice, choice, G, k, decision, active, block,
+                         gamma, alpha, num_actions, row_choices, row_primitives, row_starts, steps):
+    """The loop's work after the manager's decisions (:meth:`Trainer.step
+    <cst_torchrl.agents.loop.Trainer.step>`, step 1): where ``completes``, the SMDP update of the
+    choices ``prev_choice [B]`` completed here (:func:`smdp_completed`, toward the new ``choice``);
+    then the deciding rows' start features (``phi_start[b] = phi[b]``), their counts
+    (:func:`count_choices`) and every row's choice one step longer (``steps += 1``)."""
+    if completes:
+        smdp_completed(W, scales, phi_start, phi, prev_choice, choice, G, k, decision, active, block, gamma, alpha)
+    for b in range(phi.shape[0]):
+        if decision[b]:
+            phi_start[b] = phi[b]
+        steps[b] += 1
+    count_choices(decision, active, choice, num_actions, row_choices, row_primitives, row_starts)

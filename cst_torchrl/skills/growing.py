@@ -176,16 +176,18 @@ class GrowingOptionSet(OptionSet):
             float(q.gamma), float(q.alpha))
 
     @torch.no_grad()
-    def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:
+    def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> bool:
         """Gestating options learn their initiation sets from the executions' start states and
-        count their successes; at ``gestation`` successes an option matures. Mature sets are fixed."""
+        count their successes; at ``gestation`` successes an option matures. Mature sets are fixed.
+        Returns whether any set changed (an execution of a gestating option among them)."""
         g = self.gestating[run, option]
         if not bool(g.any()):
-            return
+            return False
         start_obs, success, run, option = start_obs[g], success[g].bool(), run[g], option[g]
         super().refine(start_obs, success, run, option)
         self.successes.index_put_((run, option), success.long(), accumulate=True)
         self.gestating &= self.successes < self.gestation
+        return True
 
     # ------------------------------------------------------------------ growth
     @torch.no_grad()
@@ -234,6 +236,13 @@ class GrowingOptionSet(OptionSet):
         children.scatter_add_(1, self.run_parent + 1, self.active.long())
         room = (children < self.max_children) & (self.active.sum(1, keepdim=True) < O)
         events &= room[run]
+        return self.create(events, obs, run)
+
+    @torch.no_grad()
+    def create(self, events: Tensor, obs: Tensor, run: Tensor) -> bool:
+        """The options that ``events [B, 1 + O]`` call for (:meth:`grow`'s, with room: column 0
+        the goal, ``1 + p`` option ``p``'s set), entered from ``obs [B, D]`` by rows of runs
+        ``run [B]``: one per run, its lowest row's first event. Returns whether any was created."""
         hit = events.any(1).nonzero().squeeze(-1)
         if hit.numel() and self.generator is None:
             raise ValueError("GrowingOptionSet.grow needs its generator (the first fits' pseudo-negatives)")
