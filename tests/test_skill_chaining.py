@@ -351,28 +351,41 @@ def _same(a, b):
     return torch.equal(a, b)
 
 
-@pytest.mark.parametrize("envs_per_run", [1, 2])
-def test_the_compiled_step_equals_the_general_one(envs_per_run):
+@pytest.mark.parametrize("variant", ["one env a run", "two envs a run", "options frozen", "greedy", "pre-learned"])
+def test_the_compiled_step_equals_the_general_one(variant, tmp_path):
     """Skill chaining's compiled loop step (``Trainer._compiled_step``) against the general one,
-    from the same seeds, through option creation, gestation, maturity, executions and episode ends:
-    every learner tensor, log entry, generator state and ball equal at every 100th step."""
-    runs, B = 2, 2 * envs_per_run
-    trs = [Trainer(tiny_agent(), tiny_pinball(B), episodes=20, runs=runs, seed=3, envs_per_run=envs_per_run,
+    from the same seeds: every learner tensor, log entry, generator state and ball equal at every
+    100th step. The first two runs go through option creation, gestation, maturity, executions and
+    episode ends; the others: options that do not learn (alpha 0), greedy acting (TorchRL's
+    deterministic exploration), and agents that start from a pre-learning file."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    runs, E, episodes = 2, 2 if variant == "two envs a run" else 1, 20
+    agent = tiny_agent(alpha=0.0) if variant == "options frozen" else tiny_agent()
+    if variant in ("greedy", "pre-learned", "options frozen"):
+        episodes = 8
+    if variant == "pre-learned":
+        agent = PrelearnedAgent.from_file(prelearn(tiny_agent(), tiny_pinball(2), 2, 10, seed=5, cache_dir=tmp_path,
+                                                   env_id="tiny", max_episode_steps=200))
+    trs = [Trainer(agent, tiny_pinball(runs * E), episodes=episodes, runs=runs, seed=3, envs_per_run=E,
                    max_episode_steps=200, compiled_step=c) for c in (True, False)]
     assert trs[0].compiled_step and not trs[1].compiled_step
     steps = 0
-    while not trs[1].finished:
-        for tr in trs:
-            tr.step()
-        steps += 1
-        if steps % 100 == 0 or trs[1].finished:
-            a, b = (_state(tr) for tr in trs)
-            assert a.keys() == b.keys()
-            bad = [k for k in a if not _same(a[k], b[k])]
-            assert not bad, f"step {steps}: {bad[:5]}"
+    with set_exploration_type(ExplorationType.DETERMINISTIC if variant == "greedy" else ExplorationType.RANDOM):
+        while not trs[1].finished:
+            for tr in trs:
+                tr.step()
+            steps += 1
+            if steps % 100 == 0 or trs[1].finished:
+                a, b = (_state(tr) for tr in trs)
+                assert a.keys() == b.keys()
+                bad = [k for k in a if not _same(a[k], b[k])]
+                assert not bad, f"step {steps}: {bad[:5]}"
     o = trs[0].manager.options
-    assert trs[0].finished and o.mature.any() and (o.successes > 0).any()  # options grew, executed and matured
-    assert (o.run_parent >= 0).any() and trs[0].log.option_successes.sum() > 0
+    assert trs[0].finished and o.active.any()
+    if variant in ("one env a run", "two envs a run"):  # options grew, executed and matured, in chains
+        assert o.mature.any() and (o.successes > 0).any() and (o.run_parent >= 0).any()
+        assert trs[0].log.option_successes.sum() > 0
 
 
 def test_a_checkpoint_moves_between_the_compiled_and_the_general_step(tmp_path):
@@ -389,11 +402,26 @@ def test_a_checkpoint_moves_between_the_compiled_and_the_general_step(tmp_path):
         tr.save(path)
         tr2 = Trainer(tiny_agent(), tiny_pinball(2, seed=7), 6, 2, seed=1, max_episode_steps=100, compiled_step=then)
         tr2.load_state_dict(torch.load(path, weights_only=True), str(path))
-        while not tr2.finished:
-            tr2.step()
-        assert torch.equal(tr2.log.returns, ref.returns)
-        sd, sd2 = ref.manager.state_dict(), tr2.manager.state_dict()
-        assert all(torch.equal(sd[k], sd2[k]) for k in sd)
+        for t in (tr, tr2):  # the resumed run, and the one that saved going on
+            while not t.finished:
+                t.step()
+            assert torch.equal(t.log.returns, ref.returns)
+            sd, sd2 = ref.manager.state_dict(), t.manager.state_dict()
+            assert all(torch.equal(sd[k], sd2[k]) for k in sd)
+    # a checkpoint of step 0, loaded into a compiled trainer that has stepped
+    fresh = Trainer(tiny_agent(), tiny_pinball(2, seed=1), 6, 2, seed=1, max_episode_steps=100)
+    fresh.save(tmp_path / "zero.pt")
+    used = Trainer(tiny_agent(), tiny_pinball(2, seed=1), 6, 2, seed=1, max_episode_steps=100)
+    for _ in range(50):
+        used.step()
+    assert (used._state.choice >= 0).all()
+    used.load_state_dict(torch.load(tmp_path / "zero.pt", weights_only=True), "zero.pt")
+    assert not used._started and (used._state.choice == -1).all() and (used._state.option == -1).all()
+    while not used.finished:
+        used.step()
+    assert torch.equal(used.log.returns, ref.returns)
+    sd, sd2 = ref.manager.state_dict(), used.manager.state_dict()
+    assert all(torch.equal(sd[k], sd2[k]) for k in sd)
 
 
 def test_the_growth_events_kernel_creates_what_grow_creates():

@@ -213,8 +213,7 @@ class Trainer:
         self.total = 0
         self.td = env.reset()
         # skill chaining on the CPU: the compiled step (module docstring), unless asked for the general one
-        self.compiled_step = bool(compiled_step) and self.grows and kernels.compiled(self.manager.q.weight) \
-            and len(self.manager.options.groups) == 1 and bs == (self.B,)
+        self.compiled_step = bool(compiled_step) and self._compiles(env)
         if self.compiled_step:
             D = self.obs(self.td).shape[-1]
             self._state = OptionState.empty(self.B, D, self.obs(self.td).dtype)
@@ -223,6 +222,24 @@ class Trainer:
             self._action = torch.zeros(self.B, dtype=torch.long)
             self._events = torch.zeros(self.B, 1 + self.manager.num_options, dtype=torch.bool)
             self._views = self._feature_buffers = None
+
+    def _compiles(self, env) -> bool:
+        """Whether :meth:`_compiled_step` can stand for :meth:`step`: a ``GrowingOptionSet`` of one
+        abstraction and Fourier basis shared with the manager, one env row per ``rows`` of its
+        record, learners and env on the CPU with the kernels on (outside ``torch_reference``)."""
+        from cst_torchrl.basis import FourierBasis
+        from cst_torchrl.skills.growing import GrowingOptionSet
+
+        man, opts = self.manager, self.manager.options
+        if type(opts) is not GrowingOptionSet or len(opts.groups) != 1:
+            return False
+        grp = opts.groups[0]
+        dt = man.q.weight.dtype
+        return (kernels.compiled(man.q.weight) and torch.device(env.device or "cpu").type == "cpu"
+                and tuple(env.batch_size) == (self.B,) and opts.recent.shape[0] == self.B
+                and man.abstraction == grp.abstraction == grp.initiation.abstraction
+                and grp.q.weight.dtype == grp.initiation.weight.dtype == dt
+                and type(man.basis) is FourierBasis and type(grp.basis) is FourierBasis)
 
     @property
     def finished(self) -> bool:
@@ -235,6 +252,9 @@ class Trainer:
     def step(self) -> None:
         """One loop step for every row (module docstring, steps 1-4)."""
         if self.compiled_step:
+            if not kernels.compiled(self.manager.q.weight):
+                raise RuntimeError("this Trainer took skill chaining's compiled step when it was built: build it inside "
+                                   "kernels.torch_reference() for the torch path, or with compiled_step=False")
             self._compiled_step()
             return
         B, man, opts, rows, run = self.B, self.manager, self.manager.options, self.rows, self.run
@@ -318,7 +338,8 @@ class Trainer:
 
     def _bind(self) -> SimpleNamespace:
         """Numpy views of the learners' and the loop's tensors that :meth:`_compiled_step` updates in
-        place (made again after a checkpoint is loaded, which replaces some of them)."""
+        place (made again after a checkpoint is loaded, which replaces some of them, and after an
+        option is created, which changes the rows' targets and slots)."""
         man, opts, log, st = self.manager, self.manager.options, self.log, self._state
         grp = opts.groups[0]
         A, O, W, Wo = man.num_actions, man.num_options, man.q.weight, grp.q.weight
@@ -343,17 +364,15 @@ class Trainer:
     def _at(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """At observations ``obs [B, D]``: the manager's and the options' features
         (``OptionManager.features``, ``_Group.features``) and the options' initiation sets
-        (``GrowingOptionSet.contains``), the same numbers by fewer calls: the abstraction (which
+        (``GrowingOptionSet.contains``: the classifier's logits, ``sigmoid >= 0.5``, the used
+        slots), the same numbers by fewer calls: the abstraction (which
         the three share) in one kernel (:func:`kernels.abstract <cst_torchrl.learners.kernels.abstract>`),
         the features into the one of two pairs of buffers that the rows' current features do not hold."""
         man, opts = self.manager, self.manager.options
         grp = opts.groups[0]
         init = grp.initiation
-        if self._feature_buffers is None:
+        if self._feature_buffers is None:  # one abstraction and dtype for all three (_compiles)
             B, dt = obs.shape[0], man.q.weight.dtype
-            if not (man.abstraction == grp.abstraction == init.abstraction
-                    and grp.q.weight.dtype == init.weight.dtype == dt):
-                raise ValueError("the compiled step needs one abstraction and dtype for the manager and the options")
             self._feature_buffers = [(torch.empty(B, man.basis.num_features, dtype=dt),
                                       torch.empty(B, grp.basis.num_features, dtype=dt)) for _ in range(2)]
             self._unit = torch.empty(B, man.abstraction.dim, dtype=dt)
@@ -364,11 +383,6 @@ class Trainer:
         z = torch.empty(obs.shape[0], opts.num_options, dtype=u.dtype)
         kernels.polynomial_logits(view(u), view(init._exponents), view(init.weight), self._views.run, view(z))
         return man.basis(u, out=phi), grp.basis(u, out=option_phi), (torch.sigmoid(z) >= 0.5) & self._views.slots
-
-    def _contains(self, obs: Tensor) -> Tensor:
-        """``GrowingOptionSet.contains(obs, run)`` (``[B, O]``)."""
-        z = self.manager.options.groups[0].initiation.logits(obs, self.run)
-        return (torch.sigmoid(z) >= 0.5) & self._views.slots
 
     def _compiled_step(self) -> None:
         """:meth:`step` for skill chaining on the CPU (module docstring, "The compiled step"): the
@@ -394,7 +408,7 @@ class Trainer:
             rows.phi, rows.option_phi, inside = self._at(obs)
             rows.inside = inside if rows.inside is None else rows.inside
         if rows.inside is None:
-            rows.inside = self._contains(obs)
+            rows.inside = opts.contains(obs, run)
         inside = rows.inside
         if rows.phi_start is None:  # the running choices' start features (none yet: the state's)
             rows.phi_start = man.features(st.start) if self._started else rows.phi.clone()
@@ -414,7 +428,7 @@ class Trainer:
                                0.0 if greedy else grp.q.epsilon, v.qo_work, v.action)
         else:
             np.copyto(v.action, v.choice)
-        kernels.decision_bookkeeping(self._started, v.W.reshape(-1, *v.W.shape[1:]), v.scales, view(rows.phi_start),
+        kernels.decision_bookkeeping(self._started, v.W, v.scales, view(rows.phi_start),
                                      phi, v.prev, v.choice, v.G, v.k, f_dec, self._active_view, v.run, man.q.gamma,
                                      man.q.alpha, A, v.row_choices, v.row_primitives, v.row_starts, v.steps)
         self._started = True
@@ -441,7 +455,7 @@ class Trainer:
         if refines:  # a gestating option's initiation set learns: the sets at s and s' change
             j = labelled.nonzero().squeeze(-1)
             opts.refine(st.start[j], rows.success[j], run[j], st.option[j])
-            inside_now, next_inside = self._contains(obs), self._contains(next_obs)
+            inside_now, next_inside = opts.contains(obs, run), opts.contains(next_obs, run)
         if kernels.growth_events(vgoal, view(next_inside), view(inside_now), self._active_view, v.run, v.slot_active,
                                  v.gestating, v.run_parent, opts.max_children, v.events) \
                 and opts.create(self._events, obs, run):
@@ -472,10 +486,9 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
         env = self.env
-        if self.compiled_step and self._started:  # the manager's state goes where the general step keeps it
-            self.td.set("cst", TensorDict(dict(zip(STATE_KEYS, self._state)), batch_size=[self.B]).reshape(
-                self.env.batch_size))
         td_state = self.td.exclude("next", "_reset").to_dict()
+        if self.compiled_step and self._started:  # the manager's state, where the general step keeps it
+            td_state["cst"] = {k: v.clone() for k, v in zip(STATE_KEYS, self._state)}
         return {
             "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "agent": self.agent.name,
             "runs": self.R, "episodes": self.episodes, "envs_per_run": self.E, "seed": self.seed,
@@ -503,16 +516,18 @@ class Trainer:
         self.total = int(d["total_steps"])
         saved = TensorDict(d["env_td"], batch_size=self.env.batch_size)
         if "state" in saved.keys() and getattr(self.env, "_supports_set_state", False):
-            self.td = self.env.reset(saved.clone(), set_state=True).update(saved.select("cst"))
+            self.td = self.env.reset(saved.clone(), set_state=True).update(saved.select("cst", strict=False))
         else:  # the env cannot be put back: its episodes restart (not exact)
-            self.td = self.env.reset().update(saved.select("cst"))
+            self.td = self.env.reset().update(saved.select("cst", strict=False))
         if d.get("env_rng") is not None and hasattr(self.env, "set_rng_state"):
             self.env.set_rng_state(d["env_rng"])
         self._views = None
-        if self.compiled_step and "cst" in saved.keys():
-            for mine, k in zip(self._state, STATE_KEYS):
-                mine.copy_(_flat(saved.get("cst"), k, self.B, *mine.shape[1:]))
-            self._started = True
+        if self.compiled_step:  # the saved manager state, or none yet (a checkpoint of step 0)
+            cst = saved.get("cst", None)
+            fresh = OptionState.empty(self.B, self._state.start.shape[-1], self._state.start.dtype)
+            for mine, k, empty in zip(self._state, STATE_KEYS, fresh):
+                mine.copy_(empty if cst is None else _flat(cst, k, self.B, *mine.shape[1:]))
+            self._started = cst is not None
 
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -533,7 +548,7 @@ def _load_checkpoint(path: Path) -> dict:
 def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: int = 1,
           max_episode_steps: int = 10000, checkpoint_path=None, resume: bool = False, checkpoint_every: int = 20000,
           stop_after_steps: Optional[int] = None, progress: bool = True, logger=None, log_path=None,
-          observation_key="observation", device=None) -> TrainResult:
+          observation_key="observation", device=None, compiled_step: bool = True) -> TrainResult:
     """Train ``runs`` independent agents for ``episodes`` episodes each (module docstring); the
     trained learners are returned and kept as ``agent.manager`` (for :func:`evaluate`, :func:`save_agent
     <cst_torchrl.agents.save_agent>`).
@@ -561,8 +576,11 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
         observation_key: the observation's key.
         device: of the learners (default: the env's; built on the CPU, then moved; not exercised on
             a GPU in this project's tests).
+        compiled_step: ``False``: skill chaining takes the general step too (module docstring,
+            "The compiled step"; the same numbers).
     """
-    tr = Trainer(agent, env, episodes, runs, seed, envs_per_run, max_episode_steps, observation_key, device)
+    tr = Trainer(agent, env, episodes, runs, seed, envs_per_run, max_episode_steps, observation_key, device,
+                 compiled_step)
     ckpt = Path(checkpoint_path) if checkpoint_path is not None else None
     if resume and ckpt is not None and ckpt.exists():
         tr.load_state_dict(_load_checkpoint(ckpt), str(ckpt))

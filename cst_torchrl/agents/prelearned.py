@@ -85,9 +85,10 @@ class PrelearnedAgent(SkillChainingAgent):
         more to do: no replay, the options come learnt)."""
         _, saved = load_agent(self.source)
         n = actions if isinstance(actions, int) else actions.n
-        if (saved.num_runs, saved.num_actions) != (runs, n):
-            raise ValueError(f"{self.source}: pre-learned for {saved.num_runs} runs of {saved.num_actions} actions, "
-                             f"asked {runs} runs of {n}")
+        rows = saved.options.recent.shape[0]
+        if (saved.num_runs, saved.num_actions, rows) != (runs, n, runs * envs_per_run):
+            raise ValueError(f"{self.source}: pre-learned for {saved.num_runs} runs of {saved.num_actions} actions "
+                             f"({rows} env rows), asked {runs} runs of {n} ({runs * envs_per_run} env rows)")
         saved.options.generator = generator
         manager = self.fresh_manager(saved.options, runs, actions, generator, envs_per_run)
         return manager.to(device) if device is not None else manager

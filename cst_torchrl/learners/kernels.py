@@ -17,11 +17,10 @@ from numba import njit
 from torch import Tensor
 
 __all__ = ["view", "compiled", "torch_reference", "logistic_descent", "linear_q_values", "linear_td_update",
-           "large_margin_update", "epsilon_greedy", "polynomial_logits", "abstract", "initiation_logits", "manager_decide", "option_act",
-           "option_termination", "option_q_learning", "option_off_policy_q_learning", "record_transitions",
-           "option_margin",
-           "smdp_completed", "loop_rows", "skill_chaining_after_step", "growth_events", "count_choices",
-           "decision_bookkeeping"]
+           "large_margin_update", "epsilon_greedy", "polynomial_logits", "abstract", "initiation_logits",
+           "manager_decide", "option_act", "option_termination", "option_q_learning", "option_off_policy_q_learning",
+           "record_transitions", "option_margin", "smdp_completed", "loop_rows", "skill_chaining_after_step",
+           "growth_events", "count_choices", "decision_bookkeeping"]
 
 _ENABLED = True
 
@@ -242,7 +241,8 @@ def manager_decide(phi, W, block, inside, parent, option, steps, choice, ended, 
     a root's target, the goal, never holds here).
     ``need [B]`` marks the new decisions, whose choices start at ``obs [B, D]`` (``new_start [B, D]``:
     ``obs`` there, ``start`` elsewhere); ``q, mask, new`` are work arrays ``[B, A + O]``,
-    ``[B, A + O]``, ``[B]``. Returns whether an option executes in any row."""
+    ``[B, A + O]``, ``[B]``, written only in the deciding rows (``q`` only where ``mask``).
+    Returns whether an option executes in any row."""
     B = phi.shape[0]
     O = inside.shape[1]
     u_tie, u_explore, u_flag = _uniforms(u, B, num_actions + O)

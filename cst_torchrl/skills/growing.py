@@ -245,7 +245,7 @@ class GrowingOptionSet(OptionSet):
         ``run [B]``: one per run, its lowest row's first event. Returns whether any was created."""
         hit = events.any(1).nonzero().squeeze(-1)
         if hit.numel() and self.generator is None:
-            raise ValueError("GrowingOptionSet.grow needs its generator (the first fits' pseudo-negatives)")
+            raise ValueError("GrowingOptionSet.create needs its generator (the first fits' pseudo-negatives)")
         made = set()
         for b in hit.tolist():
             r = int(run[b])
