@@ -43,7 +43,7 @@ of one abstraction, shared with the manager) on the CPU with a batched env take
 the same inputs in the same order and draws the same uniforms, so its numbers are the general
 step's, bit for bit (``tests/test_skill_chaining.py`` compares the two over whole runs); it keeps
 the manager's per-row state in the loop's own tensors rather than in the tensordict's ``"cst"``
-entries (written there for checkpoints, so either step resumes the other's), computes the
+entries (a checkpoint holds it there, so either step resumes the other's), computes the
 abstraction once a state for the features and the initiation sets, and does the options' work
 after the env's step in one kernel and the growth's events in another. It is about 2-3x faster a
 step at 20 rows (``benchmarks/bench_skill_chaining_step.py``); skill chaining's 250 pre-learning
