@@ -89,8 +89,9 @@ def main():
     for name, agent in agents.items():
         r = measure(agent, a.runs, a.steps, a.repeat, a.warmup)
         c, w = r["cpu"], r["wall"]
-        line = (f"| {name} | {r['options']:.1f} | {c[True]:.3f} ms ({w[True]:.3f}) | {c[False]:.3f} ms ({w[False]:.3f}) | "
-                f"**{c[False] / c[True]:.2f}x** | {'yes' if r['equal'] else '**no**'} |")
+        line = (f"| {name} | {r['options']:.1f} | {c[True]:.3f} ms ({w[True]:.3f}) | "
+                f"{c[False]:.3f} ms ({w[False]:.3f}) | **{c[False] / c[True]:.2f}x** | "
+                f"{'yes' if r['equal'] else '**no**'} |")
         print(line)
         rows.append(line)
         if not r["equal"]:

@@ -253,8 +253,8 @@ class Trainer:
         """One loop step for every row (module docstring, steps 1-4)."""
         if self.compiled_step:
             if not kernels.compiled(self.manager.q.weight):
-                raise RuntimeError("this Trainer took skill chaining's compiled step when it was built: build it inside "
-                                   "kernels.torch_reference() for the torch path, or with compiled_step=False")
+                raise RuntimeError("this Trainer took skill chaining's compiled step when it was built: build it "
+                                   "inside kernels.torch_reference() for the torch path, or with compiled_step=False")
             self._compiled_step()
             return
         B, man, opts, rows, run = self.B, self.manager, self.manager.options, self.rows, self.run
@@ -446,7 +446,7 @@ class Trainer:
         q_o = grp.q
         vgoal = view(goal)
         any_executing, refines, any_finished, any_done = kernels.skill_chaining_after_step(
-            vin, view(next_inside), v.run, v.run_parent, v.step_cap, v.gestating, v.option, v.steps, f_dec,
+            vin, view(next_inside), v.run, v.run_parent, v.parent, v.step_cap, v.gestating, v.option, v.steps, f_dec,
             self._active_view, view(reward), vgoal, view(env_done), self.max_episode_steps, v.ended, v.success, v.G,
             v.k, v.ep_ret, v.ep_steps, f_done, f_exe, f_tgt, f_lab, f_fin, opts.learning, v.Wo, v.scales_o,
             option_phi, view(next_option_phi), v.local, v.action, opts.termination_reward, q_o.gamma, q_o.alpha, obs_v,

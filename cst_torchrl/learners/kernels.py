@@ -475,17 +475,17 @@ def loop_rows(decision, reward, goal, env_done, option, active, ended, success, 
 
 
 @njit(cache=True)
-def skill_chaining_after_step(inside, next_inside, run, run_parent, step_cap, gestating, option, steps, decision,
-                              active, reward, goal, env_done, max_steps, ended, success, G, k, ep_ret, ep_steps,
-                              done, executing, target, labelled, finished, learning, W, scales, phi, next_phi, local,
-                              action, termination_reward, gamma, alpha, obs, next_obs, cast_obs, cast_next, recent,
-                              recent_count, last, row_successes):
+def skill_chaining_after_step(inside, next_inside, run, run_parent, parent, step_cap, gestating, option, steps,
+                              decision, active, reward, goal, env_done, max_steps, ended, success, G, k, ep_ret,
+                              ep_steps, done, executing, target, labelled, finished, learning, W, scales, phi, next_phi,
+                              local, action, termination_reward, gamma, alpha, obs, next_obs, cast_obs, cast_next,
+                              recent, recent_count, last, row_successes):
     """Skill chaining's part of one loop step after the env's (:meth:`Trainer.step
     <cst_torchrl.agents.loop.Trainer.step>` steps 2-3 through :class:`~cst_torchrl.skills.growing.GrowingOptionSet`),
     the kernels of the torch-facing calls in their order: the options' termination at ``s'``
-    (:func:`option_termination` with each row's run's targets ``run_parent [R, O]``, into
-    ``ended, success [B]``), the rows' bookkeeping (:func:`loop_rows`), where ``learning`` the
-    options' off-policy Q-learning (:func:`option_off_policy_q_learning`), the ended executions'
+    (:func:`option_termination` with each row's targets ``parent [B, O]``, its run's
+    ``run_parent [R, O]``, into ``ended, success [B]``), the rows' bookkeeping (:func:`loop_rows`),
+    where ``learning`` the options' off-policy Q-learning (:func:`option_off_policy_q_learning`), the ended executions'
     successes per row and option (``row_successes [B, O]``,
     :meth:`EpisodeLog.count_outcomes <cst_torchrl.agents.episodes.EpisodeLog.count_outcomes>`) and
     the trajectories' record (:func:`record_transitions` of ``obs, next_obs [B, D]`` cast to the
@@ -493,10 +493,6 @@ def skill_chaining_after_step(inside, next_inside, run, run_parent, step_cap, ge
     initiation sets at ``s`` and ``s'``. Returns whether any row is executing, labelled with its
     option still gestating (``gestating [R, O]``: its initiation set learns), finished, done."""
     B, O = inside.shape
-    parent = np.empty((B, O), dtype=np.int64)
-    for b in range(B):
-        for o in range(O):
-            parent[b, o] = run_parent[run[b], o]
     option_termination(next_inside, parent, goal, option, steps, step_cap, ended, success)
     any_e, any_l, any_f, any_d = loop_rows(decision, reward, goal, env_done, option, active, ended, success, max_steps,
                                            G, k, ep_ret, ep_steps, done, executing, target, labelled, finished)

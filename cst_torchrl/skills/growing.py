@@ -176,18 +176,16 @@ class GrowingOptionSet(OptionSet):
             float(q.gamma), float(q.alpha))
 
     @torch.no_grad()
-    def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> bool:
+    def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:
         """Gestating options learn their initiation sets from the executions' start states and
-        count their successes; at ``gestation`` successes an option matures. Mature sets are fixed.
-        Returns whether any set changed (an execution of a gestating option among them)."""
+        count their successes; at ``gestation`` successes an option matures. Mature sets are fixed."""
         g = self.gestating[run, option]
         if not bool(g.any()):
-            return False
+            return
         start_obs, success, run, option = start_obs[g], success[g].bool(), run[g], option[g]
         super().refine(start_obs, success, run, option)
         self.successes.index_put_((run, option), success.long(), accumulate=True)
         self.gestating &= self.successes < self.gestation
-        return True
 
     # ------------------------------------------------------------------ growth
     @torch.no_grad()
