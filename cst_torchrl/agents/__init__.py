@@ -6,11 +6,11 @@ from .config import CSTConfig, FlatConfig, InitiationConfig, ManagerConfig, Opti
 from .cst_agent import CSTAgent
 from .episodes import EpisodeLog
 from .flat import FlatAgent
-from .loop import CHECKPOINT_FORMAT, EvalResult, TrainResult, Trainer, evaluate, train
+from .loop import CHECKPOINT_FORMAT, EvalResult, TrainingInterrupted, TrainResult, Trainer, evaluate, train
 from .saved import load_agent, save_agent
 from .skill_chaining import SkillChainingAgent
 from .prelearned import PrelearnedAgent, prelearn
 
 __all__ = ["CSTAgent", "CSTConfig", "FlatConfig", "ManagerConfig", "OptionConfig", "InitiationConfig", "FlatAgent",
            "EpisodeLog", "TrainResult", "Trainer", "train", "evaluate", "EvalResult", "save_agent", "load_agent",
-           "CHECKPOINT_FORMAT", "SkillChainingAgent", "SkillChainingConfig", "PrelearnedAgent", "prelearn"]
+           "CHECKPOINT_FORMAT", "TrainingInterrupted", "SkillChainingAgent", "SkillChainingConfig", "PrelearnedAgent", "prelearn"]

@@ -74,10 +74,19 @@ from cst_torchrl.learners import kernels
 from cst_torchrl.learners.kernels import view
 from cst_torchrl.manager import STATE_KEYS, Known, OptionManager, OptionState, greedy_now
 
-__all__ = ["TrainResult", "Trainer", "train", "evaluate", "EvalResult", "CHECKPOINT_FORMAT"]
+__all__ = ["TrainResult", "Trainer", "train", "evaluate", "EvalResult", "CHECKPOINT_FORMAT", "TrainingInterrupted"]
 
 CHECKPOINT_FORMAT = "cst-torchrl/training-checkpoint"
 CHECKPOINT_VERSION = 2
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`train`: raised after the run's state was written to ``checkpoint``
+    (``None``: the run had no checkpoint path, nothing was kept); ``resume=True`` continues it."""
+
+    def __init__(self, checkpoint: Optional[Path]):
+        super().__init__(str(checkpoint))
+        self.checkpoint = checkpoint
 
 
 class TrainResult(NamedTuple):
@@ -591,16 +600,23 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
         bar = tqdm(total=tr.R * episodes, initial=tr.log.num_done, desc=f"{agent.name} episodes", unit="ep")
     sink = tr.log.sink(log_path, logger, agent.name)
     last_ckpt = tr.total
-    while not tr.finished and (stop_after_steps is None or tr.total < stop_after_steps):
-        before = tr.log.num_done
-        tr.step()
-        if tr.log.num_done > before:
-            sink.flush()
-            if bar is not None:
-                bar.update(tr.log.num_done - before)
-        if ckpt is not None and tr.total - last_ckpt >= checkpoint_every:
+    try:
+        while not tr.finished and (stop_after_steps is None or tr.total < stop_after_steps):
+            before = tr.log.num_done
+            tr.step()
+            if tr.log.num_done > before:
+                sink.flush()
+                if bar is not None:
+                    bar.update(tr.log.num_done - before)
+            if ckpt is not None and tr.total - last_ckpt >= checkpoint_every:
+                tr.save(ckpt)
+                last_ckpt = tr.total
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        if ckpt is not None:
             tr.save(ckpt)
-            last_ckpt = tr.total
+        raise TrainingInterrupted(ckpt) from None
     if ckpt is not None:
         tr.save(ckpt)
     if bar is not None:
