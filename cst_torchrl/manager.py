@@ -22,10 +22,9 @@ from step to step and reset it, per env, on (partial) resets):
 ``Categorical`` action spec, a one-hot vector for ``OneHot``), ``("cst", "action")`` (its index),
 ``("cst", "decision")`` (bool: a new choice was made at this state) and ``("cst",
 "option_ended")`` / ``("cst", "option_success")`` (bool: the option executing up to this state
-terminated here / reached its target). A caller that has already evaluated some of the step's
-inputs at this state (the training loop, :mod:`cst_torchrl.agents.loop`) passes them as
-``forward(td, known=Known(...))`` (:class:`Known`: the options' termination, their initiation
-sets, the manager's and the options' features), plain tensors beside the tensordict. Under
+terminated here / reached its target). The training loop (:mod:`cst_torchrl.agents.loop`) calls
+the same rules at tensor level (:meth:`OptionManager.decide`, :meth:`OptionManager.complete`) on its
+own per-row state and one :class:`~cst_torchrl.learners.Observed` per state. Under
 ``torchrl.envs.utils.set_exploration_type(ExplorationType.DETERMINISTIC)`` (or ``MODE``) both the
 manager and the options act greedily (epsilon 0). Rewards are not seen by the policy; the SMDP
 return of a choice is accumulated by the training loop.
@@ -36,6 +35,7 @@ flattened batch of ``B = R * E`` belongs to run ``b // E`` (``envs_per_run = E``
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
 import numpy as np
@@ -44,14 +44,25 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
+from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
+from cst_torchrl._kernels import manager as kernels
 from cst_torchrl.actions import DiscreteActions
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
-from cst_torchrl.learners import LinearQ, epsilon_greedy, kernels
-from cst_torchrl.learners.kernels import view
+from cst_torchrl.learners import LinearQ, Observed, TDConfig, epsilon_greedy
 
-__all__ = ["Known", "OptionManager", "OptionState", "greedy_now"]
+__all__ = ["ChoiceReturns", "OptionManager", "OptionState", "SarsaConfig", "greedy_now"]
 
 STATE_KEYS = ("option", "option_steps", "choice", "choice_start")
+
+
+@dataclass
+class SarsaConfig(TDConfig):
+    """The manager's SMDP Sarsa: Fourier ``order`` (paper: 5) over its abstraction, ``alpha``
+    (0.0005, scaled per feature), ``gamma`` (1), ``epsilon`` (0.01), and ``initial_value``, every
+    choice's value before learning (the paper: 0)."""
+
+    order: int = 5
+    initial_value: float = 0.0
 
 
 def greedy_now() -> bool:
@@ -61,48 +72,62 @@ def greedy_now() -> bool:
     return exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
 
 
-class OptionState(NamedTuple):
-    """Per-env manager state (flat ``[B]`` tensors; ``start`` is ``[B, D]``)."""
+class OptionState:
+    """Per-env manager state, updated in place: ``option`` (-1: none), ``steps`` (of the current
+    choice), ``choice`` (-1: none yet), flat ``[B]`` long, and ``start [B, D]`` (where the choice
+    was made). Unpacks as ``option, steps, choice, start``; :attr:`np` are their numpy views."""
 
-    option: Tensor
-    steps: Tensor
-    choice: Tensor
-    start: Tensor
+    _fields = ("option", "steps", "choice", "start")
+    __slots__ = (*_fields, "_np")
+
+    def __init__(self, option: Tensor, steps: Tensor, choice: Tensor, start: Tensor):
+        self.option, self.steps, self.choice, self.start, self._np = option, steps, choice, start, None
+
+    def __iter__(self):
+        return iter((self.option, self.steps, self.choice, self.start))
+
+    @property
+    def np(self) -> tuple:
+        """Numpy views of ``(option, steps, choice, start)`` (CPU tensors; for the kernels)."""
+        if self._np is None:
+            self._np = tuple(view(t) for t in self)
+        return self._np
+
+    def _asdict(self) -> dict:
+        return dict(zip(self._fields, self))
 
     @classmethod
     def empty(cls, batch: int, obs_dim: int, dtype=torch.float32, device=None) -> "OptionState":
         z = torch.zeros(batch, dtype=torch.long, device=device)
         return cls(z - 1, z.clone(), z - 1, torch.zeros(batch, obs_dim, dtype=dtype, device=device))
 
+    def reset(self, rows: Tensor) -> None:
+        """No option and no choice in the rows ``rows [B]`` (bool; a new episode)."""
+        self.option.masked_fill_(rows, -1)
+        self.steps.masked_fill_(rows, 0)
+        self.choice.masked_fill_(rows, -1)
 
-class Known(NamedTuple):
-    """What a caller has already evaluated at the current state, flat, each ``None`` if not: the
-    executing options' termination ``ended`` / ``success [B]`` (:meth:`OptionSet.terminates`), the
-    options' initiation sets ``inside [B, O]``, the manager's features ``features [B, m]`` and the
-    (one abstraction group) options' ``option_features [B, m_o]``."""
 
-    ended: Optional[Tensor] = None
-    success: Optional[Tensor] = None
-    inside: Optional[Tensor] = None
-    features: Optional[Tensor] = None
-    option_features: Optional[Tensor] = None
+class ChoiceReturns(NamedTuple):
+    """What the running choices have earned, for :meth:`OptionManager.decide` to learn from those
+    that complete (:meth:`OptionManager.complete`): the manager's features where each started
+    ``start_features [B, m]`` (updated in place where a new choice starts), their return ``reward``
+    (float64) and ``duration`` (long) ``[B]``, the ``active`` rows ``[B]`` (bool), and whether
+    any choice runs yet (``completes``)."""
+
+    start_features: Tensor
+    reward: Tensor
+    duration: Tensor
+    active: Tensor
+    completes: bool
 
 
 def _as(v: Tensor, shape: tuple, dtype: torch.dtype) -> Tensor:
-    """``v`` reshaped to ``shape`` and cast to ``dtype`` (itself when it already is)."""
-    return v if v.dtype == dtype and v.shape == shape else v.reshape(shape).to(dtype)
+    """``v`` reshaped to ``shape`` and cast to ``dtype``, as a new tensor (the state is updated in place)."""
+    return v.reshape(shape).to(dtype).clone()
 
 
-class StepOut(NamedTuple):
-    action: Tensor      # [B] primitive action to take
-    state: OptionState  # the state after this decision (steps already counted)
-    decision: Tensor    # [B] bool: a new choice was made here
-    ended: Tensor       # [B] bool: the option executing up to here terminated here
-    success: Tensor     # [B] bool: ... by reaching its target
-    prev: OptionState   # the state before (for the loop's bookkeeping)
-
-
-class OptionManager(TensorDictModuleBase):
+class OptionManager(TensorDictModuleBase, KernelModule):
     """SMDP Sarsa over primitive actions and options (module docstring).
 
     Args:
@@ -110,47 +135,47 @@ class OptionManager(TensorDictModuleBase):
             i.e. a flat Sarsa agent).
         abstraction: the manager's view of the observation (PinBall: the full state).
         num_runs: ``R``.
+        config: :class:`SarsaConfig` (``order``, ``alpha``, ``gamma``, ``epsilon``, ``initial_value``).
         actions: the primitive actions: a :class:`~cst_torchrl.actions.DiscreteActions` (from
             the env's action spec, :func:`~cst_torchrl.actions.discrete_actions`) or their
             number ``A`` (taken as indices).
-        order: Fourier order (paper: 5).
-        alpha, gamma, epsilon: Sarsa parameters (paper: 0.0005, 1, 0.01).
         envs_per_run: ``E`` (env ``b`` belongs to run ``b // E``).
         observation_key: the observation's key.
         generator: the ``torch.Generator`` of all exploration draws (manager and options).
-        initial_value: every choice's value before learning (paper: 0).
+        dtype: of the values; backend: ``"auto"``, ``"torch"`` or ``"numba"`` (:mod:`cst_torchrl._kernels`).
     """
 
-    def __init__(self, options, abstraction: Abstraction, num_runs: int, *, actions: DiscreteActions | int, order: int = 5,
-                 alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01, envs_per_run: int = 1,
-                 observation_key="observation", generator: Optional[torch.Generator] = None,
-                 dtype: torch.dtype = torch.float32, initial_value: float = 0.0):
+    def __init__(self, options, abstraction: Abstraction, num_runs: int, config: SarsaConfig, *,
+                 actions: DiscreteActions | int, envs_per_run: int = 1, observation_key="observation",
+                 generator: Optional[torch.Generator] = None, dtype: torch.dtype = torch.float32,
+                 backend: str = "auto"):
         super().__init__()
-        self.options = options
-        self.abstraction = abstraction
-        self.basis = FourierBasis(abstraction.dim, order)
+        self.options, self.abstraction, self.config = options, abstraction, config
+        self.backend = check_backend(backend)
+        self.basis = FourierBasis(abstraction.dim, config.order)
         if isinstance(actions, int):
             actions = DiscreteActions(actions, False, torch.long)
         self.actions = actions
-        num_actions = actions.n
-        self.num_runs, self.num_actions, self.envs_per_run = int(num_runs), int(num_actions), int(envs_per_run)
+        self.num_runs, self.num_actions, self.envs_per_run = int(num_runs), int(actions.n), int(envs_per_run)
         self.num_options = 0 if options is None else options.num_options
         if options is not None and options.num_runs != self.num_runs:
             raise ValueError(f"OptionSet has {options.num_runs} runs, the manager {num_runs}")
-        self.q = LinearQ.from_basis(self.basis, num_runs, num_actions + self.num_options, 1,
-                                    alpha=alpha, gamma=gamma, epsilon=epsilon, dtype=dtype)
-        self.q.weight[..., 0] = initial_value  # the Fourier basis's constant feature: Q = initial_value everywhere
+        self.q = LinearQ.from_basis(self.basis, num_runs, self.num_actions + self.num_options, 1, config, dtype=dtype,
+                                    backend=backend)
+        self.q.weight[..., 0] = config.initial_value  # the constant feature: Q = initial_value everywhere
         self.generator = generator if generator is not None else torch.Generator()
         self.observation_key = observation_key
         self._runs: dict = {}
-        self._scratch: dict = {}
         self.in_keys = [observation_key] + [("cst", k) for k in STATE_KEYS]
         self.out_keys = ["action"] + [("cst", k) for k in ("action", *STATE_KEYS, "decision", "option_ended",
                                                             "option_success")]
 
     # ------------------------------------------------------------------ tensor-level API
-    def features(self, obs: Tensor) -> Tensor:
-        return abstract_features(self.abstraction, self.basis, obs, self.q.weight.dtype)
+    def features(self, s) -> Tensor:
+        """The manager's features ``[B, m]`` at ``s`` (an :class:`Observed`, which keeps them, or observations ``[B, D]``)."""
+        if isinstance(s, Observed):
+            return s.features(self.abstraction, self.basis, self.q.weight.dtype, self.backend)
+        return abstract_features(self.abstraction, self.basis, s, self.q.weight.dtype)
 
     def run_index(self, batch: int, device=None) -> Tensor:
         """The run of each of ``batch`` env rows, ``[batch]`` long (made once per size and device)."""
@@ -159,140 +184,129 @@ class OptionManager(TensorDictModuleBase):
             self._runs[key] = torch.arange(batch, device=device) // self.envs_per_run
         return self._runs[key]
 
-    def mask(self, obs: Tensor, run: Tensor, inside: Optional[Tensor] = None) -> Tensor:
-        """Allowed choices ``[B, A + O]``: every primitive, and the available options (``inside``:
-        the options' initiation sets at ``obs``, if already evaluated)."""
-        prim = torch.ones(obs.shape[0], self.num_actions, dtype=torch.bool, device=obs.device)
+    def mask(self, s: Observed) -> Tensor:
+        """Allowed choices ``[B, A + O]``: every primitive, and the options available at ``s``."""
+        prim = torch.ones(s.obs.shape[0], self.num_actions, dtype=torch.bool, device=s.obs.device)
         if self.options is None:
             return prim
-        return torch.cat([prim, self.options.available(obs, run, inside)], 1)
+        return torch.cat([prim, self.options.available(s)], 1)
 
-    def choose(self, obs: Tensor, run: Tensor, epsilon: Optional[float] = None,
-               inside: Optional[Tensor] = None) -> Tensor:
-        """Epsilon-greedy choices among the allowed ones at ``obs [B, D]``: ``[B]`` long."""
-        q = self.q.q_values(self.features(obs), run, torch.zeros_like(run))
+    def choose(self, s: Observed, epsilon: Optional[float] = None) -> Tensor:
+        """Epsilon-greedy choices among the allowed ones at ``s``: ``[B]`` long."""
+        q = self.q.q_values(self.features(s), s.run, torch.zeros_like(s.run))
         eps = self.q.epsilon if epsilon is None else epsilon
-        return epsilon_greedy(q, eps, self.generator, self.mask(obs, run, inside))
+        return epsilon_greedy(q, eps, self.generator, self.mask(s), backend=self.backend)
 
-    def step(self, obs: Tensor, state: OptionState, run: Optional[Tensor] = None,
-             termination: Optional[tuple[Tensor, Tensor]] = None, epsilon: Optional[float] = None,
-             inside: Optional[Tensor] = None, features: Optional[tuple] = None) -> StepOut:
-        """One decision for every env at ``obs [B, D]`` given the current per-env state.
-
-        Ends options whose termination holds here (target or step cap; ``termination = (ended,
-        success)`` passes an :meth:`OptionSet.terminates` result already computed at ``obs``),
-        makes a new choice where no option runs, and returns the primitive action (index) of every
-        env. ``epsilon`` overrides both levels' exploration rate (0: greedy); ``inside [B, O]``
-        passes the options' initiation sets at ``obs``, if already evaluated; ``features = (phi,
-        option_phi)`` the manager's and the (one-group) options' features there, either ``None``."""
-        B = obs.shape[0]
-        run = self.run_index(B, obs.device) if run is None else run
+    @torch.no_grad()
+    def decide(self, s: Observed, state: OptionState, ended: Tensor, greedy: bool = False,
+               returns: Optional[ChoiceReturns] = None) -> tuple[Tensor, Tensor]:
+        """One decision for every env row at ``s``, in place on ``state``: rows whose option
+        ended here (``ended [B]``, :meth:`OptionSet.terminates`) or that run none choose anew
+        (epsilon-greedily; ``greedy``: epsilon 0 at both levels), every row's choice counts the step.
+        With ``returns`` (:class:`ChoiceReturns`), the choices completed here learn (:meth:`complete`).
+        Returns the primitive ``action [B]`` (index) and the new ``decision [B]`` (bool)."""
+        if (self.options is None or len(self.options.groups) == 1) and uses_kernels(self.backend, self.q.weight):
+            return self._decide_kernels(s, state, ended, greedy, returns)
         option, steps, choice, start = state
-        if termination is not None:
-            ended, success = termination
-        elif self.options is not None:
-            ended, success = self.options.terminates(obs, run, option, steps, inside=inside)
-        else:
-            ended = success = torch.zeros(B, dtype=torch.bool, device=obs.device)
-        if kernels.compiled(self.q.weight) and (self.options is None or len(self.options.groups) == 1):
-            return self._compiled_step(obs, state, run, ended, success, epsilon, inside, features or (None, None))
+        prev = choice.clone()
         need = (option < 0) | ended
-        new = self.choose(obs, run, epsilon=epsilon, inside=inside)
-        choice = torch.where(need, new, choice)
+        new = self.choose(s, epsilon=0.0 if greedy else None)
+        choice.copy_(torch.where(need, new, choice))
         is_opt = choice >= self.num_actions
-        option = torch.where(need, torch.where(is_opt, choice - self.num_actions, -1), option)
-        steps = torch.where(need, torch.zeros_like(steps), steps)
-        start = torch.where(need.unsqueeze(-1), obs.to(start.dtype), start)
+        option.copy_(torch.where(need, torch.where(is_opt, choice - self.num_actions, -1), option))
+        steps.copy_(torch.where(need, torch.zeros_like(steps), steps) + 1)
+        start.copy_(torch.where(need.unsqueeze(-1), s.obs.to(start.dtype), start))
+        action = choice.clone()
         if self.options is not None and bool((option >= 0).any()):
-            opt_action = self.options.act(obs, run, option, self.generator, epsilon)
-            action = torch.where(option >= 0, opt_action, choice)
-        else:
-            action = choice
-        return StepOut(action, OptionState(option, steps + 1, choice, start), need, ended, success, state)
+            action = self.options.act(s, option, choice, self.generator, greedy)
+        if returns is not None:
+            self.complete(s, returns.start_features, prev, returns.reward, returns.duration, choice, need,
+                          returns.active, returns.completes)
+        return action, need
 
-    def _compiled_step(self, obs: Tensor, state: OptionState, run: Tensor, ended: Tensor, success: Tensor,
-                       epsilon: Optional[float], inside: Optional[Tensor], features: tuple) -> StepOut:
-        """:meth:`step` on the CPU with one abstraction group: the decision and the options' actions
-        in two kernels (:func:`~cst_torchrl.learners.kernels.manager_decide`,
-        :func:`~cst_torchrl.learners.kernels.option_act`), drawing what :meth:`choose` and
-        :meth:`OptionSet.act <cst_torchrl.skills.option.OptionSet.act>` draw, in the same order
-        (each level's three arrays of uniforms in one draw: the CPU generator fills in order, so
-        the numbers are the same)."""
-        B, A, O, g = obs.shape[0], self.num_actions, self.num_options, self.generator
-        W = self.q.weight
-        option, steps, choice = (t.long().clone() for t in state[:3])
-        opts = self.options
+    def _decide_kernels(self, s: Observed, state: OptionState, ended: Tensor, greedy: bool,
+                        returns: Optional[ChoiceReturns]) -> tuple[Tensor, Tensor]:
+        """:meth:`decide` on the CPU with one abstraction group: the decision (and the completed
+        choices' update) in one kernel (:func:`~cst_torchrl._kernels.manager.decide_and_complete`),
+        drawing what :meth:`choose` draws (its three arrays of uniforms in one draw: the CPU
+        generator fills in order, the same numbers), then the options' actions
+        (:meth:`OptionSet.act <cst_torchrl.skills.option.OptionSet.act>`)."""
+        B, A, O, opts = s.obs.shape[0], self.num_actions, self.num_options, self.options
         if opts is None:
             inside, parent = torch.zeros(B, 0, dtype=torch.bool), torch.zeros(B, 0, dtype=torch.long)
         else:
-            inside, parent = (opts.contains(obs, run) if inside is None else inside), opts.targets(run)
-        eps = self.q.epsilon if epsilon is None else epsilon
-        u = torch.rand(B * (2 * (A + O) + 1), generator=g)
-        need, start = torch.empty(B, dtype=torch.bool), torch.empty_like(state.start)
-        phi, option_phi = features
-        executing = kernels.manager_decide(
-            view((self.features(obs) if phi is None else phi).contiguous()), view(W.view(self.num_runs, A + O, -1)),
-            view(run.long().contiguous()), view(inside.contiguous()), view(parent), view(option), view(steps),
-            view(choice), view(ended.contiguous()), view(u), float(eps), A, *self._work(B, A + O, W.dtype), view(need),
-            view(obs.contiguous()), view(state.start.contiguous()), view(start))
-        action = choice
+            inside, parent = opts.contains(s), opts.targets_at(s)
+        u = torch.rand(B * (2 * (A + O) + 1), generator=self.generator)
+        need = torch.empty(B, dtype=torch.bool)
+        option, steps, choice, start = state.np
+        q, mask, new, prev = self._work(B)
+        phi, W = self.features(s), self.q.np("weight", (self.num_runs, A + O, -1))
+        args = (view(phi), W, s.run_np, view(inside), view(parent), option, steps, choice, view(ended), view(u),
+                0.0 if greedy else self.q.epsilon, A, q, mask, new, view(need), view(s.obs.to(state.start.dtype)),
+                start)
+        if returns is None:
+            executing = kernels.manager_decide(*args, start)
+        else:
+            executing = kernels.decide_and_complete(
+                *args, prev, bool(returns.completes), self.q.np("step_scales"), view(returns.start_features),
+                view(returns.reward), view(returns.duration), view(returns.active), self.q.gamma, self.q.alpha)
         if opts is not None and executing:
-            grp = opts.groups[0]
-            eps = grp.q.epsilon if epsilon is None else epsilon
-            u = torch.rand(B * (2 * opts.num_actions + 1), generator=g)
-            Wo = grp.q.weight
-            action = torch.empty(B, dtype=torch.long)
-            kernels.option_act(view((grp.features(obs) if option_phi is None else option_phi).contiguous()),
-                               view(Wo.view(-1, *Wo.shape[2:])), Wo.shape[1], view(run.long().contiguous()),
-                               view(opts.local), view(option), view(choice), view(u), float(eps),
-                               self._work(B, opts.num_actions, Wo.dtype)[0], view(action))
-        return StepOut(action, OptionState(option, steps + 1, choice, start), need, ended, success, state)
+            return opts.act(s, state.option, state.choice, self.generator, greedy), need
+        return state.choice.clone(), need
 
-    def _work(self, B: int, n: int, dtype: torch.dtype) -> tuple:
-        """The kernels' scratch arrays ``q [B, n]``, ``mask [B, n]``, ``new [B]`` (made once per shape)."""
-        key = (B, n, dtype)
-        if key not in self._scratch:
-            self._scratch[key] = (np.empty((B, n), dtype=view(torch.empty(0, dtype=dtype)).dtype),
-                                  np.empty((B, n), dtype=np.bool_), np.empty(B, dtype=np.int64))
-        return self._scratch[key]
+    def _work(self, B: int) -> tuple:
+        """The decision kernel's work arrays ``q, mask [B, A + O]``, ``new, prev [B]``."""
+        work = self.__dict__.setdefault("_work_arrays", {})
+        if B not in work:
+            n, dt = self.num_actions + self.num_options, view(self.q.weight[:0]).dtype
+            work[B] = (np.empty((B, n), dtype=dt), np.empty((B, n), dtype=np.bool_), np.empty(B, dtype=np.int64),
+                       np.empty(B, dtype=np.int64))
+        return work[B]
+
+    @torch.no_grad()
+    def complete(self, s: Observed, start_features: Tensor, choice: Tensor, reward: Tensor, duration: Tensor,
+                 next_choice: Tensor, decision: Tensor, active: Tensor, completes: bool = True) -> None:
+        """Where ``completes``, the SMDP Sarsa update (not terminal) of the choices that completed at
+        ``s``: where a new ``decision [B]`` follows a ``choice [B] >= 0`` in an ``active`` row, with
+        the choice's start features ``start_features [B, m]``, its return ``reward`` (float64) over
+        ``duration`` steps and the choice ``next_choice`` made at ``s``; then the deciding rows'
+        choices start at ``s`` (``start_features`` updated in place). On the CPU in one kernel
+        (:func:`~cst_torchrl._kernels.manager.complete_choices`)."""
+        phi, run, W = self.features(s), s.run, self.q.weight
+        if uses_kernels(self.backend, W):
+            R, O, A, m = W.shape
+            kernels.complete_choices(bool(completes), self.q.np("weight", (R * O, A, m)), self.q.np("step_scales"),
+                                     view(start_features), view(phi), view(choice), view(next_choice), view(reward),
+                                     view(duration), view(decision), view(active), s.run_np, self.q.gamma,
+                                     self.q.alpha)
+            return
+        i = (decision & (choice >= 0) & active).nonzero().squeeze(-1)
+        if completes and i.numel():
+            self.q.sarsa_update(start_features[i], choice[i], reward[i], phi[i], next_choice[i],
+                                torch.zeros_like(i, dtype=torch.bool), run[i], torch.zeros_like(i), duration=duration[i])
+        start_features.copy_(torch.where(decision.unsqueeze(-1), phi, start_features))
+
+    @torch.no_grad()
+    def finish(self, rows: Tensor, s: Observed, start_features: Tensor, choice: Tensor, reward: Tensor,
+               duration: Tensor, terminal: Tensor) -> None:
+        """The SMDP Sarsa update of the choices of the env rows ``rows [n]`` (long) whose episode
+        ended at ``s``: terminal where ``terminal [B]`` (the goal), else bootstrapped from a choice
+        drawn at ``s`` (a truncation); arguments ``[B]`` as :meth:`complete`'s."""
+        run = s.run[rows]
+        next_choice = self.choose(Observed(s.obs[rows], run))
+        self.q.sarsa_update(start_features[rows], choice[rows], reward[rows], self.features(s)[rows], next_choice,
+                            terminal[rows], run, torch.zeros_like(run), duration=duration[rows])
 
     @torch.no_grad()
     def smdp_update(self, start_obs: Tensor, choice: Tensor, reward: Tensor, duration: Tensor, next_obs: Tensor,
-                    next_choice: Tensor, terminal: Tensor, run: Tensor, features: Optional[Tensor] = None,
-                    next_features: Optional[Tensor] = None) -> Tensor:
+                    next_choice: Tensor, terminal: Tensor, run: Tensor) -> Tensor:
         """SMDP Sarsa for ``n`` completed choices: ``Q(s, c) += alpha (G + gamma^k (1 - terminal)
-        Q(s', c') - Q(s, c))``; returns ``delta [n]``. ``features`` / ``next_features`` ``[n, m]``:
-        the features of ``start_obs`` / ``next_obs``, if already computed."""
+        Q(s', c') - Q(s, c))``; returns ``delta [n]``."""
         if start_obs.shape[0] == 0:
             return start_obs.new_zeros(0)
         zero = torch.zeros_like(run)
-        phi = self.features(start_obs) if features is None else features
-        next_phi = self.features(next_obs) if next_features is None else next_features
-        return self.q.sarsa_update(phi, choice, reward, next_phi, next_choice, terminal, run, zero, duration=duration)
-
-    @torch.no_grad()
-    def complete(self, start_features: Tensor, choice: Tensor, reward: Tensor, duration: Tensor, features: Tensor,
-                 next_choice: Tensor, run: Tensor, decision: Tensor, active: Tensor) -> None:
-        """:meth:`smdp_update` (not terminal) of the choices that completed at the current state in
-        a full batch of rows ``[B]``: where a new ``decision`` follows a ``choice >= 0`` in an
-        ``active`` row, with the choice's start features ``start_features [B, m]``, its return
-        ``reward`` over ``duration`` steps, and the choice ``next_choice`` made at the state of
-        features ``features [B, m]``. On the CPU in one kernel
-        (:func:`kernels.smdp_completed <cst_torchrl.learners.kernels.smdp_completed>`)."""
-        W = self.q.weight
-        if kernels.compiled(W):
-            R, O, A, m = W.shape
-            kernels.smdp_completed(view(W.view(R * O, A, m)), view(self.q.step_scales), view(start_features.contiguous()),
-                                   view(features.contiguous()), view(choice.long().contiguous()),
-                                   view(next_choice.long().contiguous()), view(reward.contiguous()),
-                                   view(duration.long().contiguous()), view(decision.contiguous()),
-                                   view(active.contiguous()), view(run.long().contiguous()), float(self.q.gamma),
-                                   float(self.q.alpha))
-            return
-        i = (decision & (choice >= 0) & active).nonzero().squeeze(-1)
-        if i.numel():
-            self.q.sarsa_update(start_features[i], choice[i], reward[i], features[i], next_choice[i],
-                                torch.zeros_like(i, dtype=torch.bool), run[i], torch.zeros_like(i), duration=duration[i])
+        return self.q.sarsa_update(self.features(start_obs), choice, reward, self.features(next_obs), next_choice,
+                                   terminal, run, zero, duration=duration)
 
     @torch.no_grad()
     def replay(self, start_obs: Tensor, choice: Tensor, reward: Tensor, duration: Tensor, next_obs: Tensor,
@@ -309,13 +323,12 @@ class OptionManager(TensorDictModuleBase):
                                  next_choice[sel], terminal[sel], run)
 
     # ------------------------------------------------------------------ TensorDict face
-    def forward(self, tensordict: TensorDictBase, known: Optional[Known] = None) -> TensorDictBase:
-        """Act at the tensordict's observation (module docstring); ``known``: what the caller has
-        already evaluated there (:class:`Known`)."""
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Act at the tensordict's observation (module docstring)."""
         bs = tensordict.batch_size
         obs = tensordict.get(self.observation_key)
         D = obs.shape[-1]
-        flat = obs if obs.dim() == 2 else obs.reshape(-1, D)
+        flat = obs.reshape(-1, D)
         B = flat.shape[0]
         cst = tensordict.get("cst", None)
         stored = [None if cst is None else cst.get(k, None) for k in STATE_KEYS]
@@ -323,22 +336,18 @@ class OptionManager(TensorDictModuleBase):
             stored = [d if v is None else v for v, d in zip(stored, OptionState.empty(B, D, obs.dtype, obs.device))]
         shapes, dtypes = ((B,), (B,), (B,), (B, D)), (torch.long, torch.long, torch.long, obs.dtype)
         state = OptionState(*(_as(v, sh, dt) for v, sh, dt in zip(stored, shapes, dtypes)))
-        kn = Known() if known is None else known
-        termination = None if kn.ended is None else (kn.ended.reshape(B), kn.success.reshape(B))
-        inside, phi, option_phi = (None if v is None else v.reshape(B, -1) for v in kn[2:])
-        out = self.step(flat, state, termination=termination, epsilon=0.0 if greedy_now() else None, inside=inside,
-                        features=(phi, option_phi))
-        act = self.actions.encode(out.action)
+        s = Observed(flat, self.run_index(B, flat.device))
+        if self.options is not None:
+            ended, success = self.options.terminates(s, state.option, state.steps)
+        else:
+            ended = success = torch.zeros(B, dtype=torch.bool, device=flat.device)
+        action, decision = self.decide(s, state, ended, greedy_now())
+        act = self.actions.encode(action)
         batched = bs == (B,)
         tensordict.set("action", act if batched else act.reshape(bs + act.shape[1:]))
-        values = (out.action, *out.state, out.decision, out.ended, out.success)
-        for k, v in zip(("action", *STATE_KEYS, "decision", "option_ended", "option_success"), values):
-            v = v if batched else v.reshape(bs + v.shape[1:])
-            if cst is None:
-                tensordict.set(("cst", k), v)
-                cst = tensordict.get("cst")
-            else:
-                cst.set(k, v)
+        for k, v in zip(("action", *STATE_KEYS, "decision", "option_ended", "option_success"),
+                        (action, *state, decision, ended, success)):
+            tensordict.set(("cst", k), v if batched else v.reshape(bs + v.shape[1:]))
         return tensordict
 
     def make_tensordict_primer(self, obs_dim: Optional[int] = None, dtype: torch.dtype = torch.float32):

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["write_sealed", "read_sealed"]
+__all__ = ["write_sealed", "read_sealed", "write_checkpoint", "read_checkpoint"]
 
 
 def _digest(fmt: str, version: int, meta: str, tensors: dict[str, Tensor]) -> str:
@@ -62,3 +62,43 @@ def read_sealed(path: str | Path, fmt: str, version: int, what: str) -> tuple[di
             fmt, version, meta, tensors):
         raise ValueError(f"{path}: {what} fails its checksum (the file was changed or damaged)")
     return json.loads(meta), tensors
+
+
+def _split(obj, name: str, tensors: dict):
+    """``obj`` (nested dicts and lists of tensors and JSON values) as JSON, its tensors moved to ``tensors``."""
+    if isinstance(obj, Tensor):
+        tensors[name] = obj
+        return {"tensor": name}
+    if isinstance(obj, dict):
+        return {"dict": [[k, _split(v, f"{name}/{k}", tensors)] for k, v in obj.items()]}
+    if isinstance(obj, (list, tuple)):
+        return {"list": [_split(v, f"{name}/{i}", tensors) for i, v in enumerate(obj)]}
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return {"value": obj}
+    raise TypeError(f"{name}: a {type(obj).__name__} cannot go into a checkpoint")
+
+
+def _join(meta, tensors: dict):
+    if "tensor" in meta:
+        return tensors[meta["tensor"]]
+    if "dict" in meta:
+        return {k: _join(v, tensors) for k, v in meta["dict"]}
+    if "list" in meta:
+        return [_join(v, tensors) for v in meta["list"]]
+    return meta["value"]
+
+
+def write_checkpoint(path: str | Path, state: dict, fmt: str, version: int) -> Path:
+    """A nested ``state`` (dicts and lists of tensors, numbers, strings, ``None``) as a sealed file."""
+    tensors: dict[str, Tensor] = {}
+    return write_sealed(path, fmt, version, _split(state, "", tensors), tensors)
+
+
+def read_checkpoint(path: str | Path, fmt: str, version: int, what: str) -> dict:
+    """The ``state`` :func:`write_checkpoint` wrote (lists come back as lists); a damaged,
+    foreign or other-version file is a ``ValueError`` of one line (:func:`read_sealed`)."""
+    meta, tensors = read_sealed(path, fmt, version, what)
+    try:
+        return _join(meta, tensors)
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{path}: not a {what} (its contents do not fit)") from None

@@ -1,22 +1,35 @@
-"""The compiled CPU kernels against the learners' torch path (``kernels.torch_reference``)."""
+"""The learners' compiled CPU kernels (``backend="numba"``) against their torch path (``backend="torch"``)."""
 
+import pytest
 import torch
 
+from cst_torchrl._kernels import set_backend, uses_kernels
 from cst_torchrl.basis import Abstraction
-from cst_torchrl.learners import LinearQ, epsilon_greedy
-from cst_torchrl.learners.kernels import torch_reference
-from cst_torchrl.manager import OptionManager, OptionState
-from cst_torchrl.skills.option import OptionSet
+from cst_torchrl.learners import LinearQ, Observed, TDConfig, epsilon_greedy
+from cst_torchrl.manager import ChoiceReturns, OptionManager, OptionState, SarsaConfig
+from cst_torchrl.skills.growing import GrowingOptionSet
+from cst_torchrl.skills.option import OptionLearning, OptionSet, Transition
 
 FULL = Abstraction("full", (0, 1), (0.0, -1.0), (1.0, 1.0))
 
 
 def _both(fn):
-    """``fn()`` through the kernels, then through the torch path (each on fresh inputs)."""
-    out = fn()
-    with torch_reference():
-        ref = fn()
-    return out, ref
+    """``fn(backend)`` through the kernels, then through the torch path (each on fresh inputs)."""
+    return fn("numba"), fn("torch")
+
+
+def _obs(g, B):
+    return torch.rand(B, 2, generator=g) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
+
+
+def test_a_backend_is_checked_and_set_on_every_learner():
+    opts = _options(2, "auto")
+    man = OptionManager(opts, FULL, 2, SarsaConfig(order=2), actions=3)
+    set_backend(man, "torch")
+    assert {m.backend for m in man.modules() if hasattr(m, "backend")} == {"torch"}
+    assert not uses_kernels("torch", torch.zeros(1)) and uses_kernels("auto", torch.zeros(1))
+    with pytest.raises(ValueError, match="backend must be one of"):
+        set_backend(man, "fast")
 
 
 def test_linear_q_values_and_td_updates_equal_the_torch_rules():
@@ -30,8 +43,9 @@ def test_linear_q_values_and_td_updates_equal_the_torch_rules():
     w0 = torch.randn(R, O, A, m, generator=g)
 
     for dense_limit in (48, 1):
-        def run_rules(dense_limit=dense_limit):
-            q = LinearQ(R, A, m, O, alpha=0.1, gamma=0.9, step_scales=torch.linspace(0.5, 1, m), dense_limit=dense_limit)
+        def run_rules(backend, dense_limit=dense_limit):
+            q = LinearQ(R, A, m, O, TDConfig(alpha=0.1, gamma=0.9), step_scales=torch.linspace(0.5, 1, m),
+                        dense_limit=dense_limit, backend=backend)
             q.weight.copy_(w0)
             vals = q.q_values(phi, run, opt)
             d1 = q.sarsa_update(phi, act, rew, nphi, nact, term, run, opt, duration=dur)
@@ -48,17 +62,17 @@ def test_epsilon_greedy_picks_the_same_actions_from_the_same_draws():
     mask = torch.rand(500, 6, generator=g) < 0.6
     mask[:, 2] = True
 
-    def pick():
+    def pick(backend):
         gen = torch.Generator().manual_seed(7)
-        return epsilon_greedy(q, 0.3, gen, mask), epsilon_greedy(q, 0.0, gen)
+        return epsilon_greedy(q, 0.3, gen, mask, backend), epsilon_greedy(q, 0.0, gen, backend=backend)
 
     for a, b in zip(*_both(pick)):
         assert torch.equal(a, b)
 
 
-def _options(runs):
-    opts = OptionSet(runs, [FULL], groups=[0, 0, 0], parents=[-1, 0, 0], step_caps=[4, 6, 3], num_actions=3,
-                     order=2)
+def _options(runs, backend, **kw):
+    opts = OptionSet(runs, [FULL], [0, 0, 0], [-1, 0, 0], [4, 6, 3], OptionLearning(order=2, **kw), num_actions=3,
+                     backend=backend)
     g = torch.Generator().manual_seed(2)
     grp = opts.groups[0]
     grp.initiation.weight.copy_(torch.randn(grp.initiation.weight.shape, generator=g))
@@ -67,17 +81,17 @@ def _options(runs):
 
 
 def test_initiation_sets_and_termination_equal_the_torch_rules():
-    opts = _options(2)
     g = torch.Generator().manual_seed(3)
-    x = torch.rand(300, 2, generator=g) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
+    x = _obs(g, 300)
     run = torch.randint(0, 2, (300,), generator=g)
     option = torch.randint(-1, 3, (300,), generator=g)
     steps = torch.randint(0, 8, (300,), generator=g)
     goal = torch.rand(300, generator=g) < 0.5
 
-    def rules():
-        inside = opts.contains(x, run)
-        return (inside, *opts.terminates(x, run, option, steps, goal))
+    def rules(backend):
+        opts = _options(2, backend)
+        s = Observed(x, run)
+        return (opts.contains(s), *opts.terminates(s, option, steps, goal))
 
     out, ref = _both(rules)
     assert 0.1 < out[0].float().mean() < 0.9  # the sets cut the sample
@@ -85,27 +99,40 @@ def test_initiation_sets_and_termination_equal_the_torch_rules():
         assert torch.equal(a, b)
 
 
-def test_the_manager_step_equals_the_torch_path():
+def test_the_managers_decision_and_completed_choices_equal_the_torch_path():
     """Decisions, options and primitive actions of a CST manager and a flat one, from the same state
-    and generator seed, with options ending and starting."""
+    and generator seed, with options ending and starting; and the SMDP update of the choices the
+    decisions complete (rows with no choice yet, inactive rows and no decision complete nothing)."""
     g = torch.Generator().manual_seed(4)
     B = 200
-    obs = torch.rand(B, 2, generator=g) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
-    state = OptionState(torch.randint(-1, 3, (B,), generator=g), torch.randint(0, 5, (B,), generator=g),
-                        torch.randint(0, 6, (B,), generator=g), torch.rand(B, 2, generator=g))
+    obs = _obs(g, B)
+    state0 = (torch.randint(-1, 3, (B,), generator=g), torch.randint(0, 5, (B,), generator=g),
+              torch.randint(-1, 6, (B,), generator=g), torch.rand(B, 2, generator=g))
     ended = torch.rand(B, generator=g) < 0.4
+    ret, k = torch.randn(B, generator=g, dtype=torch.float64) * 10, torch.randint(1, 9, (B,), generator=g)
+    active = torch.rand(B, generator=g) < 0.9
+    w0 = torch.randn(2, 1, 6, 9, generator=g)
 
-    for opts in (_options(2), None):
-        man = OptionManager(opts, FULL, 2, actions=3, order=2, epsilon=0.2, envs_per_run=B // 2)
-        man.q.weight.copy_(torch.randn(man.q.weight.shape, generator=g))
-
-        def step(man=man):
+    for with_options in (True, False):
+        def decide(backend, with_options=with_options):
+            opts = _options(2, backend) if with_options else None
+            man = OptionManager(opts, FULL, 2, SarsaConfig(order=2, epsilon=0.2), actions=3, envs_per_run=B // 2,
+                                backend=backend)
+            man.q.weight.copy_(w0[..., :man.num_actions + man.num_options, :])
             man.generator.manual_seed(5)
-            out = man.step(obs, state, termination=(ended, ended & (torch.arange(B) % 2 == 0)))
-            return out.action, *out.state, out.decision
+            state = OptionState(*(t.clone() for t in state0))
+            state.choice.clamp_(max=man.num_actions + man.num_options - 1)
+            s = Observed(obs, man.run_index(B))
+            start = man.features(Observed(state.start, s.run)).clone()
+            action, decision = man.decide(s, state, ended, returns=ChoiceReturns(start, ret, k, active, True))
+            return action, decision, *state, start, man.q.weight.clone()
 
-        for a, b in zip(*_both(step)):
+        out, ref = _both(decide)
+        assert out[1].any() and not out[1].all() and not torch.equal(out[-1], w0[..., :out[-1].shape[2], :])
+        for a, b in zip(out[:6], ref[:6]):
             assert torch.equal(a, b)
+        for a, b in zip(out[6:], ref[6:]):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 
 
 def test_large_margin_update_equals_the_torch_rule():
@@ -116,8 +143,8 @@ def test_large_margin_update_equals_the_torch_rule():
     expert = torch.randint(0, A, (B,), generator=g)
     w0 = torch.randn(R, O, A, m, generator=g)
 
-    def rule():
-        q = LinearQ(R, A, m, O, alpha=0.05, step_scales=torch.linspace(0.5, 1, m))
+    def rule(backend):
+        q = LinearQ(R, A, m, O, TDConfig(alpha=0.05), step_scales=torch.linspace(0.5, 1, m), backend=backend)
         q.weight.copy_(w0)
         v = q.large_margin_update(phi, expert, 1.5, run, opt)
         return v, q.weight.clone()
@@ -128,121 +155,103 @@ def test_large_margin_update_equals_the_torch_rule():
     torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-5)
 
 
+def _transition(g, B, run, option, action, reward, target, executing, goal=None, active=None):
+    s, nxt = Observed(_obs(g, B), run), Observed(_obs(g, B), run)
+    goal = torch.zeros(B, dtype=torch.bool) if goal is None else goal
+    active = torch.ones(B, dtype=torch.bool) if active is None else active
+    return Transition(s, nxt, action, reward, goal, option, executing, target, active, bool(executing.any()))
+
+
 def test_the_options_learning_step_equals_the_torch_path():
     """One step of intra-option Q-learning and the large-margin step on full-batch rows (executing
-    or not, inside their option's initiation set or not, reaching their target or not), with the
-    initiation sets given or evaluated, draws included: the kernels and the torch path agree."""
+    or not, inside their option's initiation set or not, reaching their target or not), draws
+    included: the kernels and the torch path agree; frozen options (alpha 0) neither learn nor draw."""
     g = torch.Generator().manual_seed(6)
     B = 60
-    obs, next_obs = (torch.rand(B, 2, generator=g) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
-                     for _ in range(2))
     run, option = torch.randint(0, 2, (B,), generator=g), torch.randint(-1, 3, (B,), generator=g)
     action = torch.randint(0, 3, (B,), generator=g)
     reward = torch.randn(B, generator=g, dtype=torch.float64)
-    target, rows = torch.rand(B, generator=g) < 0.3, torch.rand(B, generator=g) < 0.8
-    rows &= option >= 0
+    target, executing = torch.rand(B, generator=g) < 0.3, torch.rand(B, generator=g) < 0.8
+    executing &= option >= 0
+    t = _transition(g, B, run, option, action, reward, target, executing)
     demos = [torch.rand(n, 2, generator=g) for n in (4, 1, 7)], [torch.randint(0, 3, (n,), generator=g) for n in (4, 1, 7)]
-    for inside_only, given in ((True, True), (True, False), (False, False)):
-        def learn(inside_only=inside_only, given=given):
-            opts = _options(2)
-            opts.update_inside_only, opts.large_margin = inside_only, 3.0
+    for inside_only, alpha in ((True, 0.0005), (False, 0.0005), (True, 0.0)):
+        def learn(backend, inside_only=inside_only, alpha=alpha):
+            opts = _options(2, backend, update_inside_only=inside_only, large_margin=3.0, alpha=alpha)
             opts.set_demonstrations(*demos)
-            grp = opts.groups[0]
             gen = torch.Generator().manual_seed(7)
-            opts.learn(obs, action, reward, next_obs, target, run, option, rows,
-                       opts.contains(obs, run) if given else None, (grp.features(obs), grp.features(next_obs)), gen)
-            return grp.q.weight.clone(), gen.get_state()
+            opts.learn(Transition(Observed(t.s.obs, run), Observed(t.next.obs, run), *t[2:]), gen)
+            return opts.groups[0].q.weight.clone(), gen.get_state()
 
         (w, gen), (w_ref, gen_ref) = _both(learn)
-        assert not torch.equal(w, _options(2).groups[0].q.weight)  # some options learnt
+        fresh = _options(2, "torch").groups[0].q.weight
+        assert torch.equal(w, fresh) == (alpha == 0)  # some options learnt, or none (frozen)
         torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-4)
         assert torch.equal(gen, gen_ref)  # the same draws
-
-    def frozen():  # CST's default, alpha 0: no update and no draw, on either path
-        opts = _options(2)
-        opts.large_margin = 3.0
-        opts.set_demonstrations(*demos)
-        grp = opts.groups[0]
-        grp.q.alpha = 0.0
-        gen = torch.Generator().manual_seed(7)
-        before = gen.get_state()
-        opts.learn(obs, action, reward, next_obs, target, run, option, rows, None,
-                   (grp.features(obs), grp.features(next_obs)), gen)
-        return torch.equal(grp.q.weight, _options(2).groups[0].q.weight), torch.equal(gen.get_state(), before)
-
-    assert _both(frozen) == ((True, True), (True, True))
-
-
-def test_the_managers_update_of_completed_choices_equals_the_torch_path():
-    g = torch.Generator().manual_seed(8)
-    B = 50
-    man = OptionManager(_options(2), FULL, 2, actions=3, order=2, envs_per_run=B // 2)
-    w0 = torch.randn(man.q.weight.shape, generator=g)
-    phi0, phi = (man.features(torch.rand(B, 2, generator=g)) for _ in range(2))
-    choice, nxt = torch.randint(0, 6, (B,), generator=g), torch.randint(0, 6, (B,), generator=g)
-    ret, k = torch.randn(B, generator=g, dtype=torch.float64) * 10, torch.randint(1, 9, (B,), generator=g)
-    decision, active = torch.rand(B, generator=g) < 0.6, torch.rand(B, generator=g) < 0.9
-    choice[:5] = -1  # no choice yet: nothing completes
-
-    def complete():
-        man.q.weight.copy_(w0)
-        man.complete(phi0, choice, ret, k, phi, nxt, man.run_index(B), decision, active)
-        return man.q.weight.clone()
-
-    w, w_ref = _both(complete)
-    assert not torch.equal(w, w0)
-    torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-5)
+        assert torch.equal(gen, torch.Generator().manual_seed(7).get_state()) == (alpha == 0)
 
 
 def test_the_loops_row_bookkeeping_equals_the_torch_path():
+    from cst_torchrl.agents.episodes import EpisodeLog
     from cst_torchrl.agents.loop import _Rows
 
     g = torch.Generator().manual_seed(9)
     B = 80
     decision, goal, env_done, active, ended, success = (torch.rand(B, generator=g) < p
                                                         for p in (0.4, 0.1, 0.05, 0.9, 0.3, 0.2))
-    option = torch.randint(-1, 3, (B,), generator=g)
+    option, choice = torch.randint(-1, 3, (B,), generator=g), torch.randint(-1, 6, (B,), generator=g)
     reward = torch.randn(B, generator=g, dtype=torch.float64)
     G0, k0 = torch.randn(B, generator=g, dtype=torch.float64), torch.randint(0, 20, (B,), generator=g)
     steps0 = torch.randint(0, 12, (B,), generator=g)
 
-    def advance():
-        rows = _Rows(B, "cpu")
+    def advance(backend):
+        rows, log = _Rows(B, "cpu", backend), EpisodeLog(4, 3, 3, B, B // 4)
         rows.G, rows.k, rows.ep_ret, rows.ep_steps = G0.clone(), k0.clone(), -G0, steps0.clone()
         rows.ended, rows.success = ended, success
-        st = rows.advance(decision, reward, goal, env_done, option, active, 10)
-        return (rows.G, rows.k, rows.ep_ret, rows.ep_steps, *st[:5]), st[5:]
+        state = OptionState(option.clone(), torch.zeros(B, dtype=torch.long), choice.clone(), torch.zeros(B, 2))
+        st = rows.advance(decision, reward, goal, env_done, state, active, 10, log, 3)
+        counts = (log.row_choices.clone(), log.row_primitives.clone(), log.row_starts.clone())
+        return (rows.G, rows.k, rows.ep_ret, rows.ep_steps, *(t.clone() for t in st[:5]), *counts), st[5:]
 
     (out, flags), (ref, ref_flags) = _both(advance)
     assert flags == ref_flags and all(flags)
     for a, b in zip(out, ref):
         assert torch.equal(a, b)
     assert torch.equal(out[4], goal | (steps0 + 1 >= 10) | env_done)  # done: the goal, the env's end, the cap
+    assert int(out[-3].sum()) == int((decision & active).sum())  # every new choice of an active row counted
+
+
+def _growing(backend, R=2, O=3, **kw):
+    cfg = OptionLearning(order=2, **{k: kw.pop(k) for k in ("alpha", "termination_reward") if k in kw})
+    return GrowingOptionSet(R, FULL, 2, cfg, num_actions=3, capacity=O, step_cap=kw.pop("step_cap", 250),
+                            gestation=10, max_children=2, backend=backend, **kw)
 
 
 def test_skill_chainings_own_targets_per_run_in_the_kernels():
     """A growing option set's targets differ per run (``run_parent``): the kernels' termination and
     the manager's available options follow them as the torch path does (an option ends, and may
     not start, where its own run's target holds)."""
-    from cst_torchrl.skills.growing import GrowingOptionSet
-
     g = torch.Generator().manual_seed(10)
     B = 120
-    opts = GrowingOptionSet(2, FULL, 3, 2, num_actions=3, order=2)
-    opts.active[:] = True
-    opts.run_parent.copy_(torch.tensor([[-1, 0, 1], [-1, 0, 0]]))
-    grp = opts.groups[0]
-    grp.initiation.weight.copy_(torch.randn(grp.initiation.weight.shape, generator=g))
-    obs = torch.rand(B, 2, generator=g) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
-    run, option = torch.randint(0, 2, (B,), generator=g), torch.randint(-1, 3, (B,), generator=g)
+    obs = _obs(g, B)
+    option = torch.randint(-1, 3, (B,), generator=g)
     steps, goal = torch.randint(0, 300, (B,), generator=g), torch.rand(B, generator=g) < 0.2
-    man = OptionManager(opts, FULL, 2, actions=3, order=2, epsilon=0.0, envs_per_run=B // 2)
-    man.q.weight.copy_(torch.randn(man.q.weight.shape, generator=g))
-    state = OptionState(torch.full((B,), -1), torch.zeros(B, dtype=torch.long), torch.full((B,), -1), obs)
+    w_init, w_q = torch.randn(2, 3, 6, generator=g), torch.randn(2, 1, 6, 9, generator=g)
 
-    def rules():
+    def rules(backend):
+        opts = _growing(backend)
+        opts.active[:] = True
+        opts.run_parent.copy_(torch.tensor([[-1, 0, 1], [-1, 0, 0]]))
+        opts.groups[0].initiation.weight.copy_(w_init)
+        man = OptionManager(opts, FULL, 2, SarsaConfig(order=2, epsilon=0.0), actions=3, envs_per_run=B // 2,
+                            backend=backend)
+        man.q.weight.copy_(w_q)
+        s = Observed(obs, man.run_index(B))
+        state = OptionState(torch.full((B,), -1), torch.zeros(B, dtype=torch.long), torch.full((B,), -1), obs.clone())
         man.generator.manual_seed(11)
-        return (*opts.terminates(obs, run, option, steps, goal), man.step(obs, state).state.choice)
+        ended, success = opts.terminates(s, option, steps, goal)
+        man.decide(s, state, torch.zeros(B, dtype=torch.bool))
+        return ended, success, state.choice
 
     out, ref = _both(rules)
     assert out[1][(option > 0)].any()  # some non-root options reach their run's target
@@ -253,49 +262,54 @@ def test_skill_chainings_own_targets_per_run_in_the_kernels():
 def test_skill_chainings_off_policy_learning_step_equals_the_torch_path():
     """Every (row, option) whose set holds at ``s`` learns, terminal where its own run's target holds
     at ``s'`` or the episode ends, with the termination reward for non-roots (``GrowingOptionSet.learn``)."""
-    from cst_torchrl.skills.growing import GrowingOptionSet
-
     g = torch.Generator().manual_seed(12)
-    B, R, O, A = 60, 2, 4, 3
-    obs, nxt = torch.rand(B, 2, generator=g, dtype=torch.float64), torch.rand(B, 2, generator=g, dtype=torch.float64)
+    B, R, O = 60, 2, 4
     run = torch.randint(0, R, (B,), generator=g)
-    inside, next_inside = torch.rand(B, O, generator=g) < 0.5, torch.rand(B, O, generator=g) < 0.5
     goal, active = torch.rand(B, generator=g) < 0.2, torch.rand(B, generator=g) < 0.8
-    action, reward = torch.randint(0, A, (B,), generator=g), -torch.rand(B, generator=g, dtype=torch.float64)
-    w0 = torch.randn(R, O, A, 9, generator=g, dtype=torch.float64)
+    action, reward = torch.randint(0, 3, (B,), generator=g), -torch.rand(B, generator=g, dtype=torch.float64)
+    none = torch.full((B,), -1)
+    t = _transition(g, B, run, none, action, reward, goal, none >= 0, goal, active)
+    w_init, w0 = torch.randn(R, O, 6, generator=g), torch.randn(R, O, 3, 9, generator=g)
 
-    def rules():
-        opts = GrowingOptionSet(R, FULL, O, 2, num_actions=A, order=2, alpha=0.1, termination_reward=50.0)
+    def rules(backend):
+        opts = _growing(backend, R, O, alpha=0.1, termination_reward=50.0)
         opts.active[:] = True
         opts.run_parent.copy_(torch.tensor([[-1, 0, 1, 0], [-1, -1, 0, 2]]))
         grp = opts.groups[0]
-        grp.q.weight.copy_(w0.to(grp.q.weight.dtype))
-        feats = (grp.features(obs), grp.features(nxt))
-        opts.learn(obs, action, reward, nxt, goal, run, torch.full((B,), -1), goal, inside, feats, goal=goal,
-                   next_inside=next_inside, active=active)
+        grp.q.weight.copy_(w0)
+        grp.initiation.weight.copy_(w_init)
+        opts.learn(Transition(Observed(t.s.obs, run), Observed(t.next.obs, run), *t[2:]))
         return grp.q.weight.clone()
 
     out, ref = _both(rules)
-    assert not torch.equal(out, w0.to(out.dtype))
+    assert not torch.equal(out, w0)
     torch.testing.assert_close(out, ref)
 
 
-def test_skill_chainings_trajectory_record_equals_the_torch_path():
-    """Rows append their states, restart where ``s`` is not their previous ``s'`` (a reset) and wrap at the cap."""
-    from cst_torchrl.skills.growing import GrowingOptionSet
-
+def test_skill_chainings_growth_equals_the_torch_path():
+    """Rows record their states (restarting where ``s`` is not their previous ``s'``, a reset, and
+    wrapping at the cap) and create options on entering the goal or a mature option's set from
+    outside every set: the same record, options and targets on both paths."""
     g = torch.Generator().manual_seed(13)
-    x = torch.rand(12, 3, 2, generator=g, dtype=torch.float64)  # [steps, rows, D]
+    x = torch.rand(40, 6, 2, generator=g, dtype=torch.float64)  # [steps, rows, D]
+    goal = torch.rand(40, 6, generator=g) < 0.15
 
-    def rules():
-        opts = GrowingOptionSet(3, FULL, 2, 2, num_actions=3, order=2, step_cap=4)
-        for t in range(11):
+    def rules(backend):
+        opts = _growing(backend, R=3, O=3, step_cap=4, rows=6, generator=torch.Generator().manual_seed(1))
+        made = []
+        for t in range(39):
             nxt = x[t + 1].clone()
             nxt[1] += float(t % 5 == 0)  # row 1's next state is not its next s every fifth step: a reset
-            opts.record(x[t], nxt)
-        return opts.recent.clone(), opts.recent_count.clone(), opts.last.clone()
+            run = torch.arange(6) // 2
+            made.append(opts.grow(Observed(x[t], run), Observed(nxt, run), goal[t + 1]))
+            opts.gestating &= torch.rand(3, 3, generator=g) < 0.7  # some options mature: targets of new ones
+        return opts.recent.clone(), opts.recent_count.clone(), opts.last.clone(), opts.active.clone(), \
+            opts.run_parent.clone(), torch.tensor(made)
 
-    out, ref = _both(rules)
-    assert out[1].tolist() != [11, 11, 11]  # row 1 restarted
+    g_state = g.get_state()
+    out = rules("numba")
+    g.set_state(g_state)
+    ref = rules("torch")
+    assert out[1].tolist() != [39] * 6 and out[3].any()  # row 1 restarted; options were made
     for a, b in zip(out, ref):
         assert torch.equal(a, b)

@@ -6,7 +6,8 @@ from .config import CSTConfig, FlatConfig, InitiationConfig, ManagerConfig, Opti
 from .cst_agent import CSTAgent
 from .episodes import EpisodeLog
 from .flat import FlatAgent
-from .loop import CHECKPOINT_FORMAT, EvalResult, TrainingInterrupted, TrainResult, Trainer, evaluate, train
+from .evaluate import EvalResult, evaluate
+from .loop import CHECKPOINT_FORMAT, TrainingInterrupted, TrainResult, Trainer, train
 from .saved import load_agent, save_agent
 from .skill_chaining import SkillChainingAgent
 from .prelearned import PrelearnedAgent, prelearn

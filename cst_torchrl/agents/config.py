@@ -16,13 +16,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from cst_torchrl.manager import SarsaConfig
 from cst_torchrl.skills.option import InitiationConfig, OptionConfig, OptionLearning
 
 __all__ = ["CSTConfig", "ManagerConfig", "FlatConfig", "OptionConfig", "InitiationConfig", "SkillChainingConfig"]
 
 
 @dataclass
-class ManagerConfig:
+class ManagerConfig(SarsaConfig):
     """The CST agent's SMDP Sarsa manager: Fourier ``order`` (paper: 5), ``alpha`` (0.0005,
     scaled per feature), ``epsilon`` (0.01), ``gamma`` (1), ``replay`` passes of experience
     replay of the demonstrations' option chains into its values before learning (a deviation;
@@ -31,12 +32,7 @@ class ManagerConfig:
     untried primitives look better than the replayed options, so its example starts them at the
     return of a failed episode)."""
 
-    order: int = 5
-    alpha: float = 0.0005
-    epsilon: float = 0.01
-    gamma: float = 1.0
     replay: int = 100
-    initial_value: float = 0.0
 
 
 @dataclass
@@ -48,14 +44,9 @@ class CSTConfig:
 
 
 @dataclass
-class FlatConfig:
+class FlatConfig(SarsaConfig):
     """Flat linear Sarsa over primitive actions: Fourier ``order`` (5) over the full state,
-    ``alpha`` (0.0005 scaled per feature), ``epsilon`` (0.01), ``gamma`` (1)."""
-
-    order: int = 5
-    alpha: float = 0.0005
-    epsilon: float = 0.01
-    gamma: float = 1.0
+    ``alpha`` (0.0005 scaled per feature), ``epsilon`` (0.01), ``gamma`` (1), ``initial_value`` (0)."""
 
 
 @dataclass
@@ -74,4 +65,3 @@ class SkillChainingConfig(OptionLearning):
     gestation: int = 10
     max_children: int = 2
     max_options: int = 12
-    initiation: InitiationConfig = field(default_factory=InitiationConfig)

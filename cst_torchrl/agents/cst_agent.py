@@ -27,8 +27,8 @@ class CSTAgent:
         config: the settings (:class:`CSTConfig`; defaults: the measured winners).
         abstraction: the manager's view of the observation (default: the tree's first model's,
             PinBall's full state).
-        manager: the trained learners (set by :func:`~cst_torchrl.agents.train` and
-            :func:`~cst_torchrl.agents.load_agent`; ``None`` before training).
+        manager: the trained learners (in the agent that :func:`~cst_torchrl.agents.train` returns
+            and :func:`~cst_torchrl.agents.load_agent` loads; ``None`` before training).
     """
 
     tree: object
@@ -74,9 +74,8 @@ class CSTAgent:
         m = self.config.manager
         options = OptionSet.from_tree(self.tree, runs, num_actions, self.config.options, generator=generator,
                                       initialise=initialise)
-        manager = OptionManager(options, self.abstraction, runs, actions=actions, order=m.order,
-                                alpha=m.alpha, gamma=m.gamma, epsilon=m.epsilon, envs_per_run=envs_per_run,
-                                generator=generator, initial_value=m.initial_value)
+        manager = OptionManager(options, self.abstraction, runs, m, actions=actions, envs_per_run=envs_per_run,
+                                generator=generator)
         if m.replay and initialise:
             # last segments first: one pass carries the goal's value back to the demonstrations' starts
             manager.replay(*(v.flip(0) for v in self.demonstrated_choices(num_actions)), passes=m.replay)

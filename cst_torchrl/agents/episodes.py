@@ -43,6 +43,14 @@ class EpisodeLog:
         self.row_primitives = torch.zeros(B, dtype=torch.long)
         self.row_choices = torch.zeros(B, dtype=torch.long)
         self.pending: list[tuple[int, int]] = []  # (run, episode) recorded since the last flush
+        self._np = None
+
+    @property
+    def np(self) -> tuple:
+        """Numpy views of ``row_choices, row_primitives, row_starts`` (for the loop's kernel)."""
+        if self._np is None:
+            self._np = (self.row_choices.numpy(), self.row_primitives.numpy(), self.row_starts.numpy())
+        return self._np
 
     @property
     def num_done(self) -> int:
@@ -92,10 +100,12 @@ class EpisodeLog:
         self.pending += list(zip(r.tolist(), e.tolist()))
 
     # ------------------------------------------------------------------ output
-    def sink(self, csv_path=None, logger=None, name: str = "agent") -> "_Sink":
+    def sink(self, csv_path=None, logger=None, name: str = "agent", deferred: bool = False) -> "_Sink":
         """Where :meth:`record`'s episodes go on ``flush()``: a CSV (rewritten now with the episodes
-        already done, e.g. after a resume) and/or a TorchRL logger."""
-        return _Sink(self, None if csv_path is None else Path(csv_path), logger, name)
+        already done, e.g. after a resume) and/or a TorchRL logger; ``deferred``: the logger gets
+        them only on ``commit()`` (at each checkpoint, so that a resume, which repeats the episodes
+        after the last checkpoint, never logs one twice)."""
+        return _Sink(self, None if csv_path is None else Path(csv_path), logger, name, deferred)
 
     def row(self, r: int, e: int) -> list:
         return [r, e, float(self.returns[r, e]), int(self.steps[r, e]), int(self.reached[r, e])]
@@ -116,12 +126,13 @@ class EpisodeLog:
     def load_state_dict(self, d: dict) -> None:
         for k in _RUN_FIELDS:
             setattr(self, k, d[k])
-        self.pending = []
+        self.pending, self._np = [], None
 
 
 class _Sink:
-    def __init__(self, log: EpisodeLog, path: Optional[Path], logger, name: str):
-        self.log, self.path, self.logger, self.name = log, path, logger, name
+    def __init__(self, log: EpisodeLog, path: Optional[Path], logger, name: str, deferred: bool):
+        self.log, self.path, self.logger, self.name, self.deferred = log, path, logger, name, deferred
+        self.uncommitted: list[tuple[int, int]] = []
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             done = [(r, e) for r in range(log.R) for e in range(log.N) if not torch.isnan(log.returns[r, e])]
@@ -136,6 +147,13 @@ class _Sink:
             with open(self.path, "a", newline="") as f:
                 csv.writer(f).writerows(self.log.row(r, e) for r, e in pending)
         if self.logger is not None:
-            for r, e in pending:
-                for key, v in self.log.scalars(r, e).items():
-                    self.logger.log_scalar(f"{self.name}/{key}", v, step=r * self.log.N + e)
+            self.uncommitted += pending
+            if not self.deferred:
+                self.commit()
+
+    def commit(self) -> None:
+        """Send the flushed episodes to the logger."""
+        for r, e in self.uncommitted:
+            for key, v in self.log.scalars(r, e).items():
+                self.logger.log_scalar(f"{self.name}/{key}", v, step=r * self.log.N + e)
+        self.uncommitted = []

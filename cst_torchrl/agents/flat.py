@@ -18,8 +18,8 @@ __all__ = ["FlatAgent"]
 @dataclass
 class FlatAgent:
     """Flat Sarsa agents of ``config`` over ``abstraction``: an :class:`OptionManager` without
-    options, so they run through the same loop as CST. ``manager``: the trained learners (set by
-    :func:`~cst_torchrl.agents.train` and :func:`~cst_torchrl.agents.load_agent`)."""
+    options, so they run through the same loop as CST. ``manager``: the trained learners (in the
+    agent that :func:`~cst_torchrl.agents.train` returns and :func:`~cst_torchrl.agents.load_agent` loads)."""
 
     abstraction: Abstraction
     config: FlatConfig = field(default_factory=FlatConfig)
@@ -31,7 +31,6 @@ class FlatAgent:
         """The learners of ``runs`` runs (``envs_per_run`` env rows each) over the env's primitive
         ``actions`` (:func:`~cst_torchrl.actions.discrete_actions` of its spec, or their number),
         drawing from ``generator``, on ``device`` (zero weights; ``initialise`` has nothing to do)."""
-        c = self.config
-        manager = OptionManager(None, self.abstraction, runs, actions=actions, order=c.order, alpha=c.alpha,
-                                gamma=c.gamma, epsilon=c.epsilon, envs_per_run=envs_per_run, generator=generator)
+        manager = OptionManager(None, self.abstraction, runs, self.config, actions=actions, envs_per_run=envs_per_run,
+                                generator=generator)
         return manager.to(device) if device is not None else manager

@@ -63,8 +63,8 @@ class SkillChainingAgent:
             ``config.manager.replay > 0``), as :func:`demonstrated_transitions` takes them.
         demonstration_runs: per trajectory, the runs that replay it (``None``: every run), e.g.
             the Figure-4 runs of each demonstration pair in one batch.
-        manager: the trained learners (set by :func:`~cst_torchrl.agents.train` and
-            :func:`~cst_torchrl.agents.load_agent`; ``None`` before training).
+        manager: the trained learners (in the agent that :func:`~cst_torchrl.agents.train` returns
+            and :func:`~cst_torchrl.agents.load_agent` loads; ``None`` before training).
     """
 
     abstraction: Abstraction
@@ -93,20 +93,15 @@ class SkillChainingAgent:
         drawing from ``generator``."""
         c = self.config
         ab = self.abstraction
-        return GrowingOptionSet(runs, ab, c.max_options, max(ab.columns) + 1, step_cap=c.step_cap,
-                                gestation=c.gestation, max_children=c.max_children, rows=runs * envs_per_run,
-                                generator=generator, num_actions=num_actions,
-                                order=c.order, alpha=c.alpha, gamma=c.gamma, epsilon=c.epsilon,
-                                termination_reward=c.termination_reward, update_inside_only=c.update_inside_only,
-                                initiation_kw=dataclasses.asdict(c.initiation))
+        return GrowingOptionSet(runs, ab, max(ab.columns) + 1, c, num_actions=num_actions, capacity=c.max_options,
+                                step_cap=c.step_cap, gestation=c.gestation, max_children=c.max_children,
+                                rows=runs * envs_per_run, generator=generator)
 
     def fresh_manager(self, options: GrowingOptionSet, runs: int, actions: DiscreteActions | int, generator: torch.Generator,
                 envs_per_run: int = 1) -> OptionManager:
         """A fresh manager (no replay) over ``options``."""
-        m = self.config.manager
-        return OptionManager(options, self.abstraction, runs, actions=actions, order=m.order, alpha=m.alpha,
-                             gamma=m.gamma, epsilon=m.epsilon, envs_per_run=envs_per_run, generator=generator,
-                             initial_value=m.initial_value)
+        return OptionManager(options, self.abstraction, runs, self.config.manager, actions=actions,
+                             envs_per_run=envs_per_run, generator=generator)
 
     def build(self, runs: int, actions: DiscreteActions | int, generator: torch.Generator, envs_per_run: int = 1,
               device=None, initialise: bool = True) -> OptionManager:

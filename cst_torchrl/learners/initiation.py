@@ -51,8 +51,8 @@ import torch
 from torch import Tensor, nn
 
 from cst_torchrl.basis import Abstraction, PolynomialBasis
-from cst_torchrl.learners import kernels
-from cst_torchrl.learners.kernels import view
+from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
+from cst_torchrl._kernels import initiation as kernels
 
 __all__ = ["InitiationClassifier", "logistic_grad", "KERNEL_MAX_PAIRS"]
 
@@ -75,7 +75,7 @@ def logistic_grad(w: Tensor, feats: Tensor, labels: Tensor, valid: Tensor, l2: f
     return torch.einsum("pc,pcf->pf", resid, feats) + l2 * w
 
 
-class InitiationClassifier(nn.Module):
+class InitiationClassifier(KernelModule):
     """``R`` runs x ``O`` options of initiation-set classifiers over one abstraction.
 
     Args:
@@ -91,6 +91,7 @@ class InitiationClassifier(nn.Module):
         l2: optional ridge on the weights (0: plain logistic regression as in the paper).
         negative_ratio: pseudo-negatives per positive for ``background="uniform"``.
         dtype, device: of the weights and the store (float32 default).
+        backend: ``"auto"``, ``"torch"`` or ``"numba"`` (:mod:`cst_torchrl._kernels`).
 
     Buffers: ``weight [R, O, F]``, ``store_x [R, O, C, d]`` (normalised states),
     ``store_y [R, O, C]`` (bool labels), ``size [R, O]``, ``ptr [R, O]``, ``fitted [R, O]``.
@@ -112,8 +113,10 @@ class InitiationClassifier(nn.Module):
         negative_ratio: float = 1.0,
         dtype: torch.dtype = torch.float32,
         device: Optional[torch.device | str] = None,
+        backend: str = "auto",
     ):
         super().__init__()
+        self.backend = check_backend(backend)
         if abstraction is None and dim is None:
             raise ValueError("InitiationClassifier needs an abstraction or dim")
         d = abstraction.dim if abstraction is not None else int(dim)
@@ -166,7 +169,7 @@ class InitiationClassifier(nn.Module):
         """Layouts: ``x [B, D]`` with ``run_idx, option_idx [B]`` -> ``[B]``; ``x [B, D]`` with
         ``run_idx [B]`` and ``option_idx=None`` -> ``[B, O]`` (every option); ``x [R, E, D]`` with
         ``run_idx=None`` -> ``[R, E, O]`` (one batched matmul)."""
-        if run_idx is not None and option_idx is None and kernels.compiled(self.weight):
+        if run_idx is not None and option_idx is None and uses_kernels(self.backend, self.weight):
             out = torch.empty(x.shape[0], self.num_options, dtype=self.weight.dtype)
             run = view(run_idx.long().contiguous())
             if self.abstraction is not None and x.dim() == 2:
@@ -189,6 +192,18 @@ class InitiationClassifier(nn.Module):
         if option_idx is None:
             return torch.einsum("bf,bof->bo", f, self.weight[run])
         return (f * self.weight[run, option_idx.long()]).sum(-1)
+
+    def logits_at(self, s) -> Tensor:
+        """Every option's logits ``[B, O]`` at an :class:`~cst_torchrl.learners.Observed` ``s``
+        (its runs), from the abstraction's view that ``s`` keeps (the same numbers as :meth:`logits`)."""
+        if self.abstraction is None:
+            return self.logits(s.obs, s.run)
+        u = s.unit(self.abstraction, self.weight.dtype, self.backend)
+        if uses_kernels(self.backend, self.weight):
+            out = torch.empty(u.shape[0], self.num_options, dtype=self.weight.dtype)
+            kernels.polynomial_logits(view(u), self.np("_exponents"), self.np("weight"), s.run_np, view(out))
+            return out
+        return torch.einsum("bf,bof->bo", self.features_of_unit(u), self.weight[s.run])
 
     def prob(self, x: Tensor, run_idx: Optional[Tensor] = None, option_idx: Optional[Tensor] = None) -> Tensor:
         """Probability that ``x`` lies in the initiation set (layouts as :meth:`logits`)."""
@@ -242,7 +257,7 @@ class InitiationClassifier(nn.Module):
         L = torch.linalg.eigvalsh(gram.double())[..., -1].to(u.dtype) / 4.0 + self.l2
         step = torch.clamp(1.0 / L.clamp_min(1e-12), max=self.lr).unsqueeze(-1)  # [P, 1]
         w = self.weight[pairs].clone()
-        if kernels.compiled(w) and w.shape[0] < KERNEL_MAX_PAIRS:
+        if uses_kernels(self.backend, w) and w.shape[0] < KERNEL_MAX_PAIRS:
             kernels.logistic_descent(view(w), view(feats.contiguous()), view(y.contiguous()), view(size.contiguous()),
                                      view(step.squeeze(-1).contiguous()), view(n_sw.contiguous()), self.l2)
         else:

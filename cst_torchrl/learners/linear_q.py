@@ -31,15 +31,27 @@ transitions on the same row add both of their increments (each computed from the
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional
 
 import torch
 from torch import Tensor, nn
 
-from cst_torchrl.learners import kernels
-from cst_torchrl.learners.kernels import view
+from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
+from cst_torchrl._kernels import linear_q as kernels
 
-__all__ = ["LinearQ", "epsilon_greedy", "discounted_sum"]
+__all__ = ["LinearQ", "TDConfig", "epsilon_greedy", "discounted_sum"]
+
+
+@dataclass
+class TDConfig:
+    """A linear TD learner's settings: step size ``alpha`` (scaled per feature by the basis's
+    step scales; the paper: 0.0005), discount ``gamma`` (1) and the exploration rate ``epsilon``
+    (0.01) of the policies acting on its values."""
+
+    alpha: float = 0.0005
+    gamma: float = 1.0
+    epsilon: float = 0.01
 
 
 def _argmax_random_ties(q: Tensor, generator: Optional[torch.Generator], mask: Optional[Tensor] = None) -> Tensor:
@@ -59,16 +71,17 @@ def epsilon_greedy(
     epsilon: float,
     generator: Optional[torch.Generator] = None,
     mask: Optional[Tensor] = None,
+    backend: str = "auto",
 ) -> Tensor:
     """Epsilon-greedy choice from action values ``q [B, A]``: ``[B]`` long.
 
     With probability ``epsilon`` an action uniform over the allowed ones, otherwise a greedy one
     (ties uniform at random). ``mask [B, A]`` bool marks the allowed actions (e.g. the options whose
     initiation set holds); every row must allow at least one. All draws use ``generator`` (which
-    must live on ``q``'s device).
+    must live on ``q``'s device); ``backend``: the kernels' choice (:mod:`cst_torchrl._kernels`).
     """
     B, A = q.shape
-    if kernels.compiled(q):  # the same draws, in the same order, as the torch path below
+    if uses_kernels(backend, q):  # the same draws, in the same order, as the torch path below
         u_tie, u_exp = (torch.rand((B, A), generator=generator, dtype=torch.float32) for _ in range(2))
         u_flag = torch.rand((B,), generator=generator, dtype=torch.float32)
         out = torch.empty(B, dtype=torch.long)
@@ -96,7 +109,7 @@ def discounted_sum(rewards: Tensor, gamma: float, lengths: Optional[Tensor] = No
     return (rewards * disc).sum(-1)
 
 
-class LinearQ(nn.Module):
+class LinearQ(KernelModule):
     """``R`` runs x ``O`` options of linear Q-functions over ``m`` features and ``A`` actions.
 
     Args:
@@ -104,16 +117,15 @@ class LinearQ(nn.Module):
         num_options: ``O``; per-option learners of all options of all runs live in one tensor.
         num_actions: ``A``.
         num_features: ``m``.
-        alpha: base step size (paper: 0.0005).
+        config: ``alpha``, ``gamma``, ``epsilon`` (:class:`TDConfig`).
         step_scales: ``[m]`` per-feature scale of ``alpha`` (Fourier: ``1/||c||``, 1 for ``c = 0``;
             see ``FourierBasis.step_scales``); ``None``: all ones.
-        gamma: discount (paper: 1).
-        epsilon: exploration rate of the policies acting on these values (paper: 0.01).
         dense_limit: flat evaluation (arbitrary ``(run, option)`` per row) multiplies by all
             ``R * O`` weight blocks and gathers when ``R * O <= dense_limit``; above it, it
             gathers the ``[B, A, m]`` weights instead (measured on one CPU core at B = 1024, m = 256:
             dense 0.19 ms vs gather 1.8 ms at R*O = 4, equal near R*O = 64).
         dtype, device: of the weights (float32 default).
+        backend: ``"auto"``, ``"torch"`` or ``"numba"`` (:mod:`cst_torchrl._kernels`).
 
     Buffers: ``weight [R, O, A, m]``, ``step_scales [m]`` (move with ``.to(device)``, saved in
     ``state_dict``).
@@ -128,21 +140,23 @@ class LinearQ(nn.Module):
         num_actions: int,
         num_features: int,
         num_options: int = 1,
+        config: Optional[TDConfig] = None,
         *,
-        alpha: float = 0.0005,
         step_scales: Optional[Tensor] = None,
-        gamma: float = 1.0,
-        epsilon: float = 0.01,
         dense_limit: int = 48,
         dtype: torch.dtype = torch.float32,
         device: Optional[torch.device | str] = None,
+        backend: str = "auto",
     ):
         super().__init__()
         if min(num_runs, num_actions, num_features, num_options) < 1:
             raise ValueError("LinearQ: num_runs, num_actions, num_features, num_options must be >= 1")
         self.num_runs, self.num_options = int(num_runs), int(num_options)
         self.num_actions, self.num_features = int(num_actions), int(num_features)
-        self.alpha, self.gamma, self.epsilon = float(alpha), float(gamma), float(epsilon)
+        self.config = TDConfig() if config is None else config
+        self.alpha, self.gamma, self.epsilon = (float(v) for v in (self.config.alpha, self.config.gamma,
+                                                                    self.config.epsilon))
+        self.backend = check_backend(backend)
         self.dense_limit = int(dense_limit)
         self.register_buffer(
             "weight", torch.zeros(num_runs, num_options, num_actions, num_features, dtype=dtype, device=device)
@@ -156,9 +170,10 @@ class LinearQ(nn.Module):
         self.register_buffer("step_scales", scales)
 
     @classmethod
-    def from_basis(cls, basis, num_runs: int, num_actions: int, num_options: int = 1, **kw) -> "LinearQ":
+    def from_basis(cls, basis, num_runs: int, num_actions: int, num_options: int = 1,
+                   config: Optional[TDConfig] = None, **kw) -> "LinearQ":
         """A learner over ``basis`` features with its per-feature step scales."""
-        return cls(num_runs, num_actions, basis.num_features, num_options, step_scales=basis.step_scales(), **kw)
+        return cls(num_runs, num_actions, basis.num_features, num_options, config, step_scales=basis.step_scales(), **kw)
 
     # ------------------------------------------------------------------ evaluation
     def _index(self, run_idx: Tensor, option_idx: Optional[Tensor]) -> tuple[Tensor, Tensor]:
@@ -176,9 +191,9 @@ class LinearQ(nn.Module):
         phi = phi.to(W.dtype)
         run_idx, option_idx = self._index(run_idx, option_idx)
         block = run_idx * O + option_idx  # [B]
-        if kernels.compiled(W):
+        if uses_kernels(self.backend, W):
             out = torch.empty(phi.shape[0], A, dtype=W.dtype)
-            kernels.linear_q_values(view(W.view(R * O, A, m)), view(phi.contiguous()), view(block), view(out))
+            kernels.linear_q_values(self.np("weight", (R * O, A, m)), view(phi.contiguous()), view(block), view(out))
             return out
         if R * O <= self.dense_limit:
             allq = (phi @ W.reshape(R * O * A, m).T).view(-1, R * O, A)
@@ -199,7 +214,6 @@ class LinearQ(nn.Module):
         target: Tensor,
         run_idx: Tensor,
         option_idx: Optional[Tensor] = None,
-        alpha: Optional[float] = None,
     ) -> Tensor:
         """Move ``Q(s, a)`` toward ``target`` for a batch: ``weight[r, o, a] += alpha * scales *
         (target - Q) * phi``. Increments of one batch are summed (see module docstring).
@@ -213,7 +227,7 @@ class LinearQ(nn.Module):
         run_f, opt_f = self._index(run_idx, option_idx)
         R, O, A, m = self.weight.shape
         rows = (run_f * O + opt_f) * A + action.reshape(-1).long()
-        step = (self.alpha if alpha is None else float(alpha)) * delta
+        step = self.alpha * delta
         inc = step.unsqueeze(1) * phi.to(self.weight.dtype) * self.step_scales
         self.weight.view(R * O * A, m).index_add_(0, rows, inc)
         return delta
@@ -240,7 +254,6 @@ class LinearQ(nn.Module):
         option_idx: Optional[Tensor] = None,
         *,
         duration: Optional[Tensor] = None,
-        alpha: Optional[float] = None,
     ) -> Tensor:
         """(SMDP) Sarsa: ``target = reward + gamma^k (1 - terminal) Q(s', a')``, same run and option.
 
@@ -248,14 +261,14 @@ class LinearQ(nn.Module):
         steps; ``terminal`` (bool, ``None``: all False) drops the bootstrap. Shapes as in
         :meth:`td_update`; returns ``delta``.
         """
-        if kernels.compiled(self.weight):
+        if uses_kernels(self.backend, self.weight):
             return self._compiled_td(phi, action, reward, next_phi, next_action, terminal, run_idx, option_idx,
-                                     duration, alpha)
+                                     duration)
         reward = reward.to(self.weight.dtype)
         q_next = self.q_values(next_phi, run_idx, option_idx)
         boot = q_next.gather(-1, next_action.long().unsqueeze(-1)).squeeze(-1)
         target = reward + self._discount(reward, duration, terminal) * boot
-        return self.td_update(phi, action, target, run_idx, option_idx, alpha)
+        return self.td_update(phi, action, target, run_idx, option_idx)
 
     @torch.no_grad()
     def q_learning_update(
@@ -269,22 +282,20 @@ class LinearQ(nn.Module):
         option_idx: Optional[Tensor] = None,
         *,
         duration: Optional[Tensor] = None,
-        alpha: Optional[float] = None,
     ) -> Tensor:
         """(SMDP) Q-learning: ``target = reward + gamma^k (1 - terminal) max_a' Q(s', a')``, same
         run and option. Arguments as in :meth:`sarsa_update`; returns ``delta``."""
-        if kernels.compiled(self.weight):
-            return self._compiled_td(phi, action, reward, next_phi, None, terminal, run_idx, option_idx, duration,
-                                     alpha)
+        if uses_kernels(self.backend, self.weight):
+            return self._compiled_td(phi, action, reward, next_phi, None, terminal, run_idx, option_idx, duration)
         reward = reward.to(self.weight.dtype)
         boot = self.q_values(next_phi, run_idx, option_idx).max(dim=-1).values
         target = reward + self._discount(reward, duration, terminal) * boot
-        return self.td_update(phi, action, target, run_idx, option_idx, alpha)
+        return self.td_update(phi, action, target, run_idx, option_idx)
 
-    def _compiled_td(self, phi, action, reward, next_phi, next_action, terminal, run_idx, option_idx, duration,
-                     alpha) -> Tensor:
+    def _compiled_td(self, phi, action, reward, next_phi, next_action, terminal, run_idx, option_idx,
+                     duration) -> Tensor:
         """:meth:`sarsa_update` (``next_action`` given) or :meth:`q_learning_update` (``None``) on the
-        CPU: one call of :func:`kernels.linear_td_update <cst_torchrl.learners.kernels.linear_td_update>`."""
+        CPU: one call of :func:`~cst_torchrl._kernels.linear_q.linear_td_update`."""
         R, O, A, m = self.weight.shape
         dt = self.weight.dtype
         run_f, opt_f = self._index(run_idx, option_idx)
@@ -294,10 +305,10 @@ class LinearQ(nn.Module):
         dur = torch.zeros(0, dtype=torch.long) if duration is None else duration.reshape(-1).long()
         delta = torch.empty(B, dtype=dt)
         kernels.linear_td_update(
-            view(self.weight.view(R * O, A, m)), view(self.step_scales), view(phi.to(dt).contiguous()),
+            self.np("weight", (R * O, A, m)), self.np("step_scales"), view(phi.to(dt).contiguous()),
             view(run_f * O + opt_f), view(action.reshape(-1).long()), view(reward.reshape(-1).to(dt)),
             view(next_phi.to(dt).contiguous()), view(nxt), view(dur), view(term), float(self.gamma),
-            float(self.alpha if alpha is None else alpha), view(delta))
+            self.alpha, view(delta))
         return delta
 
     @torch.no_grad()
@@ -308,7 +319,6 @@ class LinearQ(nn.Module):
         margin: float,
         run_idx: Tensor,
         option_idx: Optional[Tensor] = None,
-        alpha: Optional[float] = None,
     ) -> Tensor:
         """DQfD's large-margin term (Hester et al. 2018) on demonstrated pairs, as a squared hinge:
         ``v = max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)`` (``l = margin`` for ``a != a_E``, 0 for
@@ -319,14 +329,14 @@ class LinearQ(nn.Module):
         Shapes: ``phi [B, m]``, ``expert_action, run_idx, option_idx [B]``. Returns ``v [B]``,
         computed from the weights before the update (increments of a batch summed, as in
         :meth:`td_update`)."""
-        if kernels.compiled(self.weight):
+        if uses_kernels(self.backend, self.weight):
             R, O, A, m = self.weight.shape
             run_f, opt_f = self._index(run_idx, option_idx)
             v = torch.empty(run_f.shape[0], dtype=self.weight.dtype)
             kernels.large_margin_update(
-                view(self.weight.view(R * O, A, m)), view(self.step_scales), view(phi.to(self.weight.dtype).contiguous()),
+                self.np("weight", (R * O, A, m)), self.np("step_scales"), view(phi.to(self.weight.dtype).contiguous()),
                 view(run_f * O + opt_f), view(expert_action.reshape(-1).long()), float(margin),
-                float(self.alpha if alpha is None else alpha), view(v))
+                self.alpha, view(v))
             return v
         q = self.q_values(phi, run_idx, option_idx)
         a_e = expert_action.reshape(-1, 1).long()
@@ -336,7 +346,7 @@ class LinearQ(nn.Module):
         run_f, opt_f = self._index(run_idx, option_idx)
         R, O, A, m = self.weight.shape
         block = (run_f * O + opt_f) * A
-        inc = ((self.alpha if alpha is None else float(alpha)) * v).unsqueeze(1) * phi.to(self.weight.dtype) * self.step_scales
+        inc = (self.alpha * v).unsqueeze(1) * phi.to(self.weight.dtype) * self.step_scales
         W = self.weight.view(R * O * A, m)
         W.index_add_(0, block + a_e.squeeze(1), inc)
         W.index_add_(0, block + best, -inc)

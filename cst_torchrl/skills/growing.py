@@ -33,13 +33,15 @@ from __future__ import annotations
 
 from typing import Optional
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from cst_torchrl._kernels import options as kernels
+from cst_torchrl._kernels import uses_kernels, view
 from cst_torchrl.basis import Abstraction
-from cst_torchrl.learners import kernels
-from cst_torchrl.learners.kernels import view
-from cst_torchrl.skills.option import OptionSet
+from cst_torchrl.learners import Observed
+from cst_torchrl.skills.option import OptionLearning, OptionSet, Transition, observed
 
 __all__ = ["GrowingOptionSet"]
 
@@ -50,15 +52,16 @@ class GrowingOptionSet(OptionSet):
     Args:
         num_runs: ``R``.
         abstraction: the options' view of the observation (policies and initiation sets).
-        capacity: option slots per run ``O``.
         obs_dim: ``D`` of the observations (for ``trigger``).
+        config: the learners' settings (:class:`~cst_torchrl.skills.option.OptionLearning`).
+        num_actions: ``A``.
+        capacity: option slots per run ``O``.
         step_cap: steps of one execution before it fails (and states of a creation trajectory).
         gestation: successful executions that end an option's gestation.
         max_children: options that may target one event (the branching factor).
         rows: env rows :meth:`grow` sees (``runs x envs per run``; default ``num_runs``).
         generator: draws the first fits' pseudo-negatives (may be set later, as ``generator``).
-        **kw: :class:`OptionSet`'s learner settings (``num_actions``, ``order``, ``alpha``,
-            ``gamma``, ``epsilon``, ``termination_reward``, ``initiation_kw``, ``update_inside_only``).
+        dtype, backend: as :class:`~cst_torchrl.skills.option.OptionSet`'s.
     """
 
     active: Tensor
@@ -70,14 +73,16 @@ class GrowingOptionSet(OptionSet):
     recent_count: Tensor
     last: Tensor
 
-    def __init__(self, num_runs: int, abstraction: Abstraction, capacity: int, obs_dim: int, *, step_cap: int = 250,
-                 gestation: int = 10, max_children: int = 2, rows: Optional[int] = None,
-                 generator: Optional[torch.Generator] = None, **kw):
+    def __init__(self, num_runs: int, abstraction: Abstraction, obs_dim: int, config: OptionLearning, *,
+                 num_actions: int, capacity: int, step_cap: int, gestation: int, max_children: int,
+                 rows: Optional[int] = None, generator: Optional[torch.Generator] = None,
+                 dtype: torch.dtype = torch.float32, backend: str = "auto"):
         rows = num_runs if rows is None else rows
         if min(capacity, step_cap, gestation, max_children, rows) < 1:
             raise ValueError("GrowingOptionSet: capacity, step_cap, gestation, max_children and rows must be >= 1")
         O = int(capacity)
-        super().__init__(num_runs, [abstraction], [0] * O, [-1] * O, [int(step_cap)] * O, **kw)
+        super().__init__(num_runs, [abstraction], [0] * O, [-1] * O, [int(step_cap)] * O, config,
+                         num_actions=num_actions, dtype=dtype, backend=backend)
         self.gestation, self.max_children, self.generator = int(gestation), int(max_children), generator
         R, dt = self.num_runs, self.groups[0].q.weight.dtype
         self.register_buffer("active", torch.zeros(R, O, dtype=torch.bool))
@@ -95,85 +100,41 @@ class GrowingOptionSet(OptionSet):
         return self.active & ~self.gestating
 
     # ------------------------------------------------------------------ per-step queries
-    def contains(self, obs: Tensor, run: Tensor) -> Tensor:
+    def _contains(self, s: Observed) -> Tensor:
         """Initiation sets ``[B, O]``: an option's classifier, nowhere for an unused slot."""
-        return super().contains(obs, run) & self.active[run]
+        return super()._contains(s) & self.active[s.run]
 
     def targets(self, run: Tensor) -> Tensor:
         """Each row's options' targets ``[B, O]``: its run's own (``run_parent``)."""
         return self.run_parent[run]
 
-    def target_holds(self, obs: Tensor, run: Tensor, goal: Optional[Tensor] = None,
-                     inside: Optional[Tensor] = None) -> Tensor:
-        """``beta_o(obs)`` ``[B, O]`` with each run's own targets (``run_parent``)."""
-        inside = self.contains(obs, run) if inside is None else inside
-        par = self.run_parent[run]
-        hold = inside.gather(1, par.clamp(min=0))
-        g = torch.zeros(obs.shape[0], 1, dtype=torch.bool, device=obs.device) if goal is None else goal.reshape(-1, 1).bool()
-        return torch.where(par < 0, g.expand_as(hold), hold)
+    def _bonus(self, run: Tensor, option: Tensor) -> Tensor:
+        return self.run_parent[run, option] >= 0
 
     # ------------------------------------------------------------------ learning
     @torch.no_grad()
-    def q_update(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor,
-                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True,
-                 features: Optional[tuple[Tensor, Tensor]] = None) -> None:
-        """:meth:`OptionSet.q_update` with the termination reward for the options that have an
-        option as their target in their own run."""
-        if obs.shape[0] == 0:
-            return
-        reward = reward.to(torch.float64)
-        if add_termination_reward and self.termination_reward:
-            bonus = success.bool() & (self.run_parent[run, option] >= 0)
-            reward = reward + bonus.double() * self.termination_reward
-        super().q_update(obs, action, reward, next_obs, success, run, option, add_termination_reward=False,
-                         features=features)
-
-    @torch.no_grad()
-    def learn(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor, run: Tensor,
-              option: Tensor, rows: Tensor, inside: Optional[Tensor] = None,
-              features: Optional[tuple[Tensor, Tensor]] = None, generator: Optional[torch.Generator] = None, *,
-              goal: Optional[Tensor] = None, next_inside: Optional[Tensor] = None,
-              active: Optional[Tensor] = None) -> None:
-        """Skill chaining's off-policy learning (Konidaris & Barto 2009): the step ``(s, a, r, s')``
-        of every ``active [B]`` env row (default all) updates, by Q-learning (:meth:`q_update`),
-        *every* option of the row's run whose initiation set holds at ``s`` (``inside [B, O]``, if
-        evaluated), the executing one or not; updates from outside a set are ignored. The step is
-        terminal for an option whose target holds at ``s'`` (``next_inside``: the sets at ``s'``, if
-        evaluated) or where ``goal [B]`` (the episode terminated; ``None``: nowhere, and no root's
-        target holds). ``success``, ``rows``, ``option`` and ``generator`` are unused: the executing
-        option learns as the others do."""
+    def learn(self, t: Transition, generator: Optional[torch.Generator] = None) -> None:
+        """Skill chaining's off-policy learning (Konidaris & Barto 2009): the step of every
+        ``active`` env row updates, by Q-learning, *every* option of the row's run whose initiation
+        set holds at ``s``, the executing one or not; the step is terminal for an option whose
+        target holds at ``s'`` or where the episode terminated (``goal``). On the CPU in one kernel
+        (:func:`~cst_torchrl._kernels.options.option_off_policy_q_learning`)."""
         if not self.learning:
             return
-        inside = self.contains(obs, run) if inside is None else inside
-        if kernels.compiled(reward) and features is not None and goal is not None and next_inside is not None:
-            self._compiled_learn_off_policy(action, reward, run, inside, features, goal, next_inside, active)
+        inside, next_inside = self.contains(t.s), self.contains(t.next)
+        if uses_kernels(self.backend, inside):
+            q = self.groups[0].q
+            R, O, A, m = q.weight.shape
+            kernels.option_off_policy_q_learning(
+                q.np("weight", (R * O, A, m)), q.np("step_scales"), view(self.features(t.s)),
+                view(self.features(t.next)), O, t.s.run_np, self.np("local"), self.np("run_parent"),
+                view(inside), view(next_inside), view(t.active), view(t.goal), view(t.action), view(t.reward),
+                self.termination_reward, q.gamma, q.alpha)
             return
-        if active is not None:
-            inside = inside & active.reshape(-1, 1)
-        b, o = inside.nonzero(as_tuple=True)
-        if b.numel() == 0:
-            return
-        hold = self.target_holds(next_obs, run, goal, inside=next_inside)[b, o]
-        if goal is not None:
-            hold |= goal.reshape(-1).bool()[b]
-        grp = self.groups[0]
-        phi, next_phi = (grp.features(obs), grp.features(next_obs)) if features is None else features
-        self.q_update(obs[b], action[b], reward[b], next_obs[b], hold, run[b], o, features=(phi[b], next_phi[b]))
-
-    def _compiled_learn_off_policy(self, action, reward, run, inside, features, goal, next_inside, active) -> None:
-        """:meth:`learn` on the CPU with the features, ``goal`` and ``next_inside`` given, in one kernel
-        (:func:`kernels.option_off_policy_q_learning <cst_torchrl.learners.kernels.option_off_policy_q_learning>`)."""
-        q = self.groups[0].q
-        R, O, A, m = q.weight.shape
-        B = run.shape[0]
-        active = torch.ones(B, dtype=torch.bool) if active is None else active.reshape(-1)
-        phi, next_phi = (f.to(q.weight.dtype).contiguous() for f in features)
-        kernels.option_off_policy_q_learning(
-            view(q.weight.view(R * O, A, m)), view(q.step_scales), view(phi), view(next_phi), O,
-            view(run.long().contiguous()), view(self.local), view(self.run_parent), view(inside.contiguous()),
-            view(next_inside.contiguous()), view(active.contiguous()), view(goal.reshape(-1).bool().contiguous()),
-            view(action.long().contiguous()), view(reward.to(torch.float64).contiguous()), float(self.termination_reward),
-            float(q.gamma), float(q.alpha))
+        b, o = (inside & t.active.reshape(-1, 1)).nonzero(as_tuple=True)
+        if b.numel():
+            hold = self.target_holds(t.next, goal=t.goal)[b, o] | t.goal[b]
+            self._q_update(t.s, t.next, b, t.action, t.reward, hold, o)
 
     @torch.no_grad()
     def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:
@@ -194,10 +155,10 @@ class GrowingOptionSet(OptionSet):
         row's previous ``next_obs``: a reset) and keep ``next_obs``."""
         if obs.shape[0] != self.recent.shape[0]:
             raise ValueError(f"GrowingOptionSet: transitions of {obs.shape[0]} rows, built for {self.recent.shape[0]}")
-        obs = obs.to(self.recent.dtype)
-        if kernels.compiled(self.recent):
-            kernels.record_transitions(view(obs.contiguous()), view(next_obs.to(self.recent.dtype).contiguous()),
-                                       view(self.recent), view(self.recent_count), view(self.last))
+        obs, next_obs = obs.to(self.recent.dtype), next_obs.to(self.recent.dtype)
+        if uses_kernels(self.backend, self.recent):
+            kernels.record_transitions(view(obs.contiguous()), view(next_obs.contiguous()), self.np("recent"),
+                                       self.np("recent_count"), self.np("last"))
             return
         self.recent_count.masked_fill_((obs != self.last).any(1), 0)
         at = torch.arange(obs.shape[0], device=obs.device)
@@ -212,29 +173,49 @@ class GrowingOptionSet(OptionSet):
         return self.recent[row, idx]
 
     @torch.no_grad()
-    def grow(self, obs: Tensor, next_obs: Tensor, goal: Tensor, run: Tensor, rows: Optional[Tensor] = None,
-             next_inside: Optional[Tensor] = None) -> bool:
-        """Record the transitions ``obs -> next_obs [B, D]`` of every env row (runs ``run [B]``)
-        and create the options they call for (module docstring); ``goal [B]``: ``next_obs`` is the
-        task's goal; ``rows [B]`` (bool): the rows that may create (default all); ``next_inside
-        [B, O]``: :meth:`contains` at ``next_obs``, if evaluated. Returns whether any option was created."""
-        self.record(obs, next_obs)
-        goal, mature = goal.reshape(-1, 1).bool(), self.mature[run]
-        # the events first (most steps enter none), the initiation sets at obs only then
-        if bool(mature.any()):
-            mature = mature & (self.contains(next_obs, run) if next_inside is None else next_inside)
-        events = torch.cat([goal, mature], 1)
-        if rows is not None:
-            events &= rows.reshape(-1, 1)
-        if not bool(events.any()):
-            return False
-        events &= ~self.contains(obs, run).any(1, keepdim=True)  # [B, 1 + O], from outside every set
+    def grow(self, s, nxt, goal: Tensor, rows: Optional[Tensor] = None, run: Optional[Tensor] = None) -> bool:
+        """Record the transitions ``s -> nxt`` of every env row (:class:`~cst_torchrl.learners.Observed`,
+        or observations ``[B, D]`` of runs ``run [B]``) and create the options they call for
+        (module docstring); ``goal [B]``: ``nxt`` is the task's goal; ``rows [B]`` (bool): the rows
+        that may create (default all). Returns whether any option was created (then the sets that
+        ``s`` and ``nxt`` keep are dropped)."""
+        s, nxt = observed(s, run), observed(nxt, run)
+        B, O = s.obs.shape[0], self.num_options
+        goal = goal.reshape(-1).bool().contiguous()
+        rows = torch.ones(B, dtype=torch.bool) if rows is None else rows.reshape(-1).bool().contiguous()
+        if uses_kernels(self.backend, self.active) and s.obs.shape[0] == self.recent.shape[0]:
+            events = torch.empty(B, 1 + O, dtype=torch.bool)
+            hit = kernels.growth_step(view(s.obs), view(nxt.obs), *self._cast_work(), self.np("recent"),
+                                      self.np("recent_count"), self.np("last"), view(goal), view(self.contains(nxt)),
+                                      view(self.contains(s)), view(rows), s.run_np, self.np("active"),
+                                      self.np("gestating"), self.np("run_parent"), self.max_children, view(events))
+        else:
+            self.record(s.obs, nxt.obs)
+            events = self._events(s, nxt, goal, rows)
+            hit = bool(events.any())
+        made = hit and self.create(events, s.obs, s.run)
+        if made:
+            self.forget(s)
+            self.forget(nxt)
+        return made
+
+    def _cast_work(self) -> tuple:
+        """Two work arrays ``[rows, D]`` of the record's dtype (:func:`~cst_torchrl._kernels.options.growth_step`)."""
+        work = self.__dict__.get("_cast_arrays")
+        if work is None:
+            work = self.__dict__["_cast_arrays"] = (np.empty_like(self.np("last")), np.empty_like(self.np("last")))
+        return work
+
+    def _events(self, s: Observed, nxt: Observed, goal: Tensor, rows: Tensor) -> Tensor:
+        """:meth:`grow`'s target events with room ``[B, 1 + O]`` (the torch path of
+        :func:`~cst_torchrl._kernels.options.growth_events`)."""
+        events = torch.cat([goal.reshape(-1, 1), self.mature[s.run] & self.contains(nxt)], 1) & rows.reshape(-1, 1)
+        events &= ~self.contains(s).any(1, keepdim=True)  # from outside every set
         R, O = self.active.shape
-        children = torch.zeros(R, O + 1, dtype=torch.long, device=run.device)
+        children = torch.zeros(R, O + 1, dtype=torch.long, device=s.run.device)
         children.scatter_add_(1, self.run_parent + 1, self.active.long())
         room = (children < self.max_children) & (self.active.sum(1, keepdim=True) < O)
-        events &= room[run]
-        return self.create(events, obs, run)
+        return events & room[s.run]
 
     @torch.no_grad()
     def create(self, events: Tensor, obs: Tensor, run: Tensor) -> bool:

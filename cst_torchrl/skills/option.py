@@ -54,16 +54,20 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, List, Optional, Sequence
+from typing import Any, List, NamedTuple, Optional, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
+from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
+from cst_torchrl._kernels import options as kernels
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
-from cst_torchrl.learners import InitiationClassifier, LinearQ, kernels
-from cst_torchrl.learners.kernels import view
+from cst_torchrl.learners import InitiationClassifier, LinearQ, Observed, TDConfig, epsilon_greedy
+from cst_torchrl.skills.demonstrations import demonstrated_pairs
 
-__all__ = ["Option", "OptionSet", "OptionConfig", "OptionLearning", "InitiationConfig", "demonstrated_pairs"]
+__all__ = ["Option", "OptionSet", "OptionConfig", "OptionLearning", "InitiationConfig", "Transition",
+           "demonstrated_pairs", "observed"]
 
 
 @dataclass
@@ -82,6 +86,35 @@ class InitiationConfig:
     capacity: int = 2000
 
 
+class Transition(NamedTuple):
+    """One loop step of every env row ``[B]``, as the options learn from it: the states ``s`` and
+    ``next`` (:class:`~cst_torchrl.learners.Observed`), the primitive ``action`` (long), ``reward``
+    (float64), ``goal`` (the episode terminated), the executing ``option`` (-1: none), the rows
+    where it ran in an ``active`` row (``executing``) and whose step is terminal for it (``target``:
+    its target reached or the goal), ``active`` (the row's run is short of its episodes), and
+    whether any row is ``executing``."""
+
+    s: Observed
+    next: Observed
+    action: Tensor
+    reward: Tensor
+    goal: Tensor
+    option: Tensor
+    executing: Tensor
+    target: Tensor
+    active: Tensor
+    any_executing: bool
+
+
+def observed(s, run: Optional[Tensor] = None) -> Observed:
+    """``s`` itself if an :class:`~cst_torchrl.learners.Observed`, else observations ``[B, D]`` of runs ``run [B]``."""
+    if isinstance(s, Observed):
+        return s
+    if run is None:
+        raise ValueError("observations need their runs (run [B])")
+    return Observed(s, run.long().contiguous())
+
+
 def _default_init() -> list:
     from cst_torchrl.skills.option_init import Imitation, LeastSquares
 
@@ -89,19 +122,20 @@ def _default_init() -> list:
 
 
 @dataclass
-class OptionLearning:
+class OptionLearning(TDConfig):
     """The options' learners, as CST's options and skill chaining's share them: Q-learning over
     an order-``order`` Fourier basis (paper: 3) with ``alpha`` (0.0005, scaled per feature),
     ``epsilon`` (0.01), ``gamma`` (1); ``termination_reward`` on reaching the target, for non-root
     options (10,000: PinBall's goal reward); ``update_inside_only``: learn only from steps inside the
-    option's own initiation set (a deviation)."""
+    option's own initiation set (a deviation); ``large_margin``: the large-margin step on
+    demonstrated pairs after every TD update (0: none); the initiation classifiers' ``initiation``
+    settings."""
 
     order: int = 3
-    alpha: float = 0.0005
-    epsilon: float = 0.01
-    gamma: float = 1.0
     termination_reward: float = 10000.0
     update_inside_only: bool = True
+    large_margin: float = 0.0
+    initiation: InitiationConfig = field(default_factory=InitiationConfig)
 
 
 @dataclass
@@ -180,41 +214,24 @@ class Option:
     segments: tuple[tuple[int, int, int], ...] = ()
 
 
-def demonstrated_pairs(tree, options: Sequence[Option], scope: str = "children") -> tuple[list, list]:
-    """The demonstrated ``(state, action)`` pairs of every option: the states ``[n_o, D]`` (float64)
-    and actions ``[n_o]`` (long) of its own segments (``scope="own"``) or of those and its
-    children's (``"children"``: where a child hands over). Needs the tree's demonstrated actions."""
-    if scope not in ("own", "children"):
-        raise ValueError(f"scope must be 'own' or 'children', got {scope!r}")
-    if not tree.actions:
-        raise ValueError("the options' demonstrated pairs need the demonstrations' actions in the tree "
-                         "(SkillTree.from_chains(..., actions=) or CSTTransform)")
-    states, actions = [], []
-    for o in options:
-        segs = o.segments
-        if scope == "children":
-            segs = segs + sum((c.segments for c in options if c.parent == o.id), ())
-        states.append(torch.cat([tree.observations[k][st:en + 1] for k, st, en in segs]).double())
-        actions.append(torch.cat([torch.as_tensor(tree.actions[k]).reshape(-1)[st:en + 1] for k, st, en in segs]).long())
-    return states, actions
-
-
-class _Group(nn.Module):
+class _Group(KernelModule):
     """The options of one abstraction: one Q-learner and one initiation classifier."""
 
-    def __init__(self, abstraction: Abstraction, num_runs: int, num_options: int, num_actions: int, order: int,
-                 q_kw: dict, init_kw: dict):
+    def __init__(self, abstraction: Abstraction, num_runs: int, num_options: int, num_actions: int,
+                 config: OptionLearning, dtype: torch.dtype, backend: str):
         super().__init__()
         self.abstraction = abstraction
-        self.basis = FourierBasis(abstraction.dim, order)
-        self.q = LinearQ.from_basis(self.basis, num_runs, num_actions, num_options, **q_kw)
-        self.initiation = InitiationClassifier(num_runs, num_options, abstraction, **init_kw)
+        self.basis = FourierBasis(abstraction.dim, config.order)
+        self.q = LinearQ.from_basis(self.basis, num_runs, num_actions, num_options, config, dtype=dtype,
+                                    backend=backend)
+        self.initiation = InitiationClassifier(num_runs, num_options, abstraction, dtype=dtype, backend=backend,
+                                               **dataclasses.asdict(config.initiation))
 
     def features(self, obs: Tensor) -> Tensor:
         return abstract_features(self.abstraction, self.basis, obs, self.q.weight.dtype)
 
 
-class OptionSet(nn.Module):
+class OptionSet(KernelModule):
     """``O`` options (of ``R`` runs) as one batched structure.
 
     Args:
@@ -223,15 +240,13 @@ class OptionSet(nn.Module):
         groups: ``[O]`` group of each option.
         parents: ``[O]`` target of each option (-1: the goal).
         step_caps: ``[O]`` step cap of one execution.
-        num_actions: primitive actions ``A`` (PinBall: 5).
-        order: Fourier order of the option policies (paper: 3).
-        alpha, gamma, epsilon: Q-learning parameters (paper: 0.0005, 1, 0.01).
-        termination_reward: added on reaching the target for non-root options (module docstring).
-        initiation_kw: extra arguments of :class:`InitiationClassifier` (defaults: order 2, lr 0.1,
-            100 sweeps per point).
-        update_inside_only: the training loop's intra-option Q-learning skips the steps that start
-            outside the executing option's own initiation set (:meth:`learns_at`; module docstring).
+        config: the learners' settings (:class:`OptionLearning`, e.g. :class:`OptionConfig`):
+            Fourier ``order``, Q-learning's ``alpha``, ``gamma``, ``epsilon``, the
+            ``termination_reward``, ``update_inside_only`` (:meth:`learns_at`), ``large_margin``
+            and the initiation classifiers' ``initiation``.
+        num_actions: primitive actions ``A``.
         options: optional :class:`Option` descriptions (kept for reference).
+        dtype: of the learners; backend: ``"auto"``, ``"torch"`` or ``"numba"`` (:mod:`cst_torchrl._kernels`).
 
     Buffers: ``parent [O]``, ``step_cap [O]``, ``group [O]``, ``local [O]`` (long); each group's
     ``q.weight [R, O_g, A, m_g]`` and classifier buffers (all in ``state_dict``).
@@ -243,23 +258,22 @@ class OptionSet(nn.Module):
     local: Tensor
 
     def __init__(self, num_runs: int, abstractions: Sequence[Abstraction], groups: Sequence[int],
-                 parents: Sequence[int], step_caps: Sequence[int], *, num_actions: int = 5, order: int = 3,
-                 alpha: float = 0.0005, gamma: float = 1.0, epsilon: float = 0.01,
-                 termination_reward: float = 10000.0, initiation_kw: Optional[dict] = None,
-                 update_inside_only: bool = False, large_margin: float = 0.0,
-                 options: Optional[Sequence[Option]] = None, dtype: torch.dtype = torch.float32):
+                 parents: Sequence[int], step_caps: Sequence[int], config: OptionLearning, *, num_actions: int,
+                 options: Optional[Sequence[Option]] = None, dtype: torch.dtype = torch.float32,
+                 backend: str = "auto"):
         super().__init__()
         O = len(groups)
         if not (len(parents) == len(step_caps) == O) or O == 0:
             raise ValueError("OptionSet: groups, parents and step_caps need one entry per option (at least one)")
         if any(p >= O or p < -1 for p in parents):
             raise ValueError("OptionSet: a parent must be -1 or an option index")
+        if config.large_margin < 0:
+            raise ValueError(f"OptionSet: large_margin must be >= 0, got {config.large_margin}")
+        self.config, self.backend = config, check_backend(backend)
         self.num_runs, self.num_options, self.num_actions = int(num_runs), O, int(num_actions)
-        self.order, self.gamma, self.termination_reward = int(order), float(gamma), float(termination_reward)
-        self.update_inside_only = bool(update_inside_only)
-        if large_margin < 0:
-            raise ValueError(f"OptionSet: large_margin must be >= 0, got {large_margin}")
-        self.large_margin = float(large_margin)
+        self.order, self.gamma, self.termination_reward = int(config.order), float(config.gamma), \
+            float(config.termination_reward)
+        self.update_inside_only, self.large_margin = bool(config.update_inside_only), float(config.large_margin)
         self.options = list(options) if options is not None else []
         g = torch.as_tensor(list(groups), dtype=torch.long)
         local = torch.zeros(O, dtype=torch.long)
@@ -270,14 +284,10 @@ class OptionSet(nn.Module):
         self.register_buffer("local", local)
         self.register_buffer("parent", torch.as_tensor(list(parents), dtype=torch.long))
         self.register_buffer("step_cap", torch.as_tensor(list(step_caps), dtype=torch.long))
-        q_kw = dict(alpha=alpha, gamma=gamma, epsilon=epsilon, dtype=dtype)
-        init_kw = dict(order=2, lr=0.1, sweeps_per_point=100, dtype=dtype) | dict(initiation_kw or {})
-        self.groups = nn.ModuleList(
-            _Group(ab, num_runs, int((g == k).sum()), num_actions, order, q_kw, init_kw)
-            for k, ab in enumerate(abstractions)
-        )
         if any(int((g == k).sum()) == 0 for k in range(len(abstractions))):
             raise ValueError("OptionSet: every abstraction group needs an option")
+        self.groups = nn.ModuleList(_Group(ab, num_runs, int((g == k).sum()), num_actions, config, dtype, backend)
+                                    for k, ab in enumerate(abstractions))
         self._members = [(g == k).nonzero().squeeze(-1) for k in range(len(abstractions))]
 
     # ------------------------------------------------------------------ building from a tree
@@ -300,10 +310,8 @@ class OptionSet(nn.Module):
             cap = int(min(c.max_step_cap, max(c.min_step_cap, round(c.step_cap_factor * longest))))
             opts.append(Option(n.id, -1 if n.parent is None else int(n.parent), group_of_model[n.model], 0, cap, segs))
         self = cls(num_runs, [tree.models[m].abstraction for m in used], [o.group for o in opts],
-                   [o.parent for o in opts], [o.step_cap for o in opts], num_actions=num_actions,
-                   order=c.order, alpha=c.alpha, gamma=c.gamma, epsilon=c.epsilon,
-                   termination_reward=c.termination_reward, initiation_kw=dataclasses.asdict(c.initiation),
-                   update_inside_only=c.update_inside_only, large_margin=c.large_margin, options=opts, dtype=dtype)
+                   [o.parent for o in opts], [o.step_cap for o in opts], c, num_actions=num_actions, options=opts,
+                   dtype=dtype)
         self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
         if c.large_margin:
             self.set_demonstrations(*demonstrated_pairs(tree, self.options))
@@ -340,6 +348,7 @@ class OptionSet(nn.Module):
             grp.register_buffer("demo_action", torch.cat([actions[o] for o in mem]), persistent=False)
             grp.register_buffer("demo_first", torch.cumsum(count, 0) - count, persistent=False)
             grp.register_buffer("demo_count", count, persistent=False)
+            grp.drop_views()
 
     # ------------------------------------------------------------------ per-step queries
     def _split(self, option: Tensor):
@@ -353,106 +362,145 @@ class OptionSet(nn.Module):
             if rows.numel():
                 yield grp, rows, self.local[option[rows]]
 
-    def contains(self, obs: Tensor, run: Tensor) -> Tensor:
-        """Initiation sets at ``obs [B, D]`` for runs ``run [B]``: ``[B, O]`` bool."""
+    def _kernels(self, t: Tensor) -> bool:
+        """Whether the per-step rules run as kernels: one abstraction group, CPU tensors, the backend's say."""
+        return len(self.groups) == 1 and uses_kernels(self.backend, t)
+
+    def contains(self, s, run: Optional[Tensor] = None) -> Tensor:
+        """Initiation sets ``[B, O]`` bool at ``s`` (an :class:`Observed`, which keeps them, or
+        observations ``[B, D]`` of runs ``run [B]``)."""
+        s = observed(s, run)
+        return s.memo((id(self), "inside"), lambda: self._contains(s))
+
+    def _contains(self, s: Observed) -> Tensor:
         if len(self.groups) == 1:
-            return self.groups[0].initiation.contains(obs, run)
-        out = torch.zeros(obs.shape[0], self.num_options, dtype=torch.bool, device=obs.device)
+            return torch.sigmoid(self.groups[0].initiation.logits_at(s)) >= 0.5
+        out = torch.zeros(s.obs.shape[0], self.num_options, dtype=torch.bool, device=s.obs.device)
         for k, grp in enumerate(self.groups):
-            out[:, self._members[k]] = grp.initiation.contains(obs, run)
+            out[:, self._members[k]] = torch.sigmoid(grp.initiation.logits_at(s)) >= 0.5
         return out
+
+    def forget(self, s: Observed) -> None:
+        """Drop the initiation sets and targets ``s`` keeps (they changed: a refinement, a new option)."""
+        s.forget((id(self), "inside"))
+        s.forget((id(self), "targets"))
+
+    def targets_at(self, s: Observed) -> Tensor:
+        """:meth:`targets` of the rows of ``s`` (which keeps them), contiguous."""
+        return s.memo((id(self), "targets"), lambda: self.targets(s.run).contiguous())
 
     def targets(self, run: Tensor) -> Tensor:
         """Each row's options' targets ``[B, O]`` (long; -1: the goal) for runs ``run [B]``: ``parent``
         (the same in every run; a subclass may give each run its own)."""
         return self.parent.expand(run.shape[0], -1)
 
-    def target_holds(self, obs: Tensor, run: Tensor, goal: Optional[Tensor] = None, inside: Optional[Tensor] = None) -> Tensor:
-        """``beta_o(obs)`` for every option: the parent's initiation set holds (root: ``goal [B]``,
-        default False): ``[B, O]`` bool. ``inside`` reuses a :meth:`contains` result."""
-        inside = self.contains(obs, run) if inside is None else inside
-        par = self.parent.clamp(min=0).expand(obs.shape[0], -1)
-        hold = inside.gather(1, par)
-        root = (self.parent < 0).expand_as(hold)
-        g = torch.zeros(obs.shape[0], 1, dtype=torch.bool, device=obs.device) if goal is None else goal.reshape(-1, 1).bool()
-        return torch.where(root, g.expand_as(hold), hold)
+    def target_holds(self, s, run: Optional[Tensor] = None, goal: Optional[Tensor] = None) -> Tensor:
+        """``beta_o`` at ``s`` for every option: the target's initiation set holds (a root's target:
+        ``goal [B]``, default False): ``[B, O]`` bool."""
+        s = observed(s, run)
+        inside = self.contains(s)
+        par = self.targets_at(s)
+        hold = inside.gather(1, par.clamp(min=0))
+        g = torch.zeros(inside.shape[0], 1, dtype=torch.bool, device=inside.device) if goal is None \
+            else goal.reshape(-1, 1).bool()
+        return torch.where(par < 0, g.expand_as(hold), hold)
 
-    def available(self, obs: Tensor, run: Tensor, inside: Optional[Tensor] = None) -> Tensor:
-        """Options that may start at ``obs``: own initiation set holds and the target does not
-        (an option whose target already holds would end at once): ``[B, O]`` bool. ``inside``
-        reuses a :meth:`contains` result at ``obs``."""
-        inside = self.contains(obs, run) if inside is None else inside
-        return inside & ~self.target_holds(obs, run, inside=inside)
+    def available(self, s: Observed) -> Tensor:
+        """Options that may start at ``s``: own initiation set holds and the target does not
+        (an option whose target already holds would end at once): ``[B, O]`` bool."""
+        return self.contains(s) & ~self.target_holds(s)
 
-    def terminates(self, obs: Tensor, run: Tensor, option: Tensor, steps: Tensor,
-                   goal: Optional[Tensor] = None, inside: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
-        """For rows executing ``option [B]`` (>= 0) after ``steps [B]`` steps, now at ``obs``:
-        ``(ended, success)`` with ``success`` = target reached, ``ended`` = success or time-out.
-        ``inside`` reuses a :meth:`contains` result at ``obs``."""
-        inside = self.contains(obs, run) if inside is None else inside
-        if kernels.compiled(inside):
-            B = option.shape[0]
+    def terminates(self, s: Observed, option: Tensor, steps: Tensor,
+                   goal: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+        """For rows executing ``option [B]`` (>= 0) after ``steps [B]`` steps, now at ``s``:
+        ``(ended, success)`` with ``success`` = target reached, ``ended`` = success or time-out."""
+        inside = self.contains(s)
+        B = option.shape[0]
+        g = torch.zeros(B, dtype=torch.bool, device=option.device) if goal is None else goal.reshape(-1).bool()
+        if uses_kernels(self.backend, inside):
             ended, success = torch.empty(B, dtype=torch.bool), torch.empty(B, dtype=torch.bool)
-            g = torch.zeros(B, dtype=torch.bool) if goal is None else goal.reshape(-1).bool()
-            kernels.option_termination(view(inside.contiguous()), view(self.targets(run)), view(g),
-                                       view(option.long().contiguous()), view(steps.long().contiguous()),
-                                       view(self.step_cap), view(ended), view(success))
+            kernels.option_termination(view(inside), view(self.targets_at(s)), view(g.contiguous()), view(option),
+                                       view(steps), self.np("step_cap"), view(ended), view(success))
             return ended, success
         opt = option.clamp(min=0)
-        hold = self.target_holds(obs, run, goal, inside=inside).gather(1, opt.unsqueeze(1)).squeeze(1)
+        hold = self.target_holds(s, goal=g).gather(1, opt.unsqueeze(1)).squeeze(1)
         success = hold & (option >= 0)
-        ended = success | ((option >= 0) & (steps >= self.step_cap[opt]))
-        return ended, success
+        return success | ((option >= 0) & (steps >= self.step_cap[opt])), success
 
-    def learns_at(self, obs: Tensor, run: Tensor, option: Tensor, inside: Optional[Tensor] = None) -> Tensor:
-        """Rows ``[B]`` whose step from ``obs`` updates the executing ``option [B]`` (>= 0): all of
-        them, or with ``update_inside_only`` those inside the option's own initiation set
-        (``inside`` reuses a :meth:`contains` result at ``obs``)."""
+    def learns_at(self, s: Observed, option: Tensor) -> Tensor:
+        """Rows ``[B]`` whose step from ``s`` updates the executing ``option [B]`` (>= 0): all of
+        them, or with ``update_inside_only`` those inside the option's own initiation set."""
         if not self.update_inside_only:
             return torch.ones_like(option, dtype=torch.bool)
-        inside = self.contains(obs, run) if inside is None else inside
-        return inside.gather(1, option.clamp(min=0).unsqueeze(1)).squeeze(1)
+        return self.contains(s).gather(1, option.clamp(min=0).unsqueeze(1)).squeeze(1)
 
-    def q_values(self, obs: Tensor, run: Tensor, option: Tensor) -> Tensor:
-        """``Q_o(obs, .)`` of each row's option: ``[B, A]``."""
+    def features(self, s: Observed, group: int = 0) -> Tensor:
+        """Group ``group``'s policy features at ``s``: ``[B, m_g]``."""
+        grp = self.groups[group]
+        return s.features(grp.abstraction, grp.basis, grp.q.weight.dtype, self.backend)
+
+    def q_values(self, s: Observed, option: Tensor) -> Tensor:
+        """``Q_o(s, .)`` of each row's option: ``[B, A]``."""
         opt = option.clamp(min=0)
-        out = torch.zeros(obs.shape[0], self.num_actions, dtype=self.groups[0].q.weight.dtype, device=obs.device)
+        if len(self.groups) == 1:
+            return self.groups[0].q.q_values(self.features(s), s.run, self.local[opt])
+        out = torch.zeros(s.obs.shape[0], self.num_actions, dtype=self.groups[0].q.weight.dtype, device=s.obs.device)
         for grp, rows, loc in self._split(opt):
-            if rows is None:
-                return grp.q.q_values(grp.features(obs), run, loc)
-            out[rows] = grp.q.q_values(grp.features(obs[rows]), run[rows], loc)
+            out[rows] = grp.q.q_values(grp.features(s.obs[rows]), s.run[rows], loc)
         return out
 
-    def act(self, obs: Tensor, run: Tensor, option: Tensor, generator: Optional[torch.Generator] = None,
-            epsilon: Optional[float] = None) -> Tensor:
-        """Epsilon-greedy primitive actions of each row's option: ``[B]`` long."""
-        from cst_torchrl.learners import epsilon_greedy
-
-        eps = self.groups[0].q.epsilon if epsilon is None else epsilon
-        return epsilon_greedy(self.q_values(obs, run, option), eps, generator)
+    def act(self, s: Observed, option: Tensor, choice: Tensor, generator: Optional[torch.Generator] = None,
+            greedy: bool = False) -> Tensor:
+        """The rows' primitive actions ``[B]`` long: the executing ``option``'s epsilon-greedy
+        action (``greedy``: epsilon 0) where ``option >= 0``, else the primitive ``choice``."""
+        eps = 0.0 if greedy else self.groups[0].q.epsilon
+        if self._kernels(option):
+            grp = self.groups[0]
+            W = grp.q.weight
+            u = torch.rand(option.shape[0] * (2 * self.num_actions + 1), generator=generator)
+            action = torch.empty(option.shape[0], dtype=torch.long)
+            kernels.option_act(view(self.features(s)), grp.q.np("weight", (-1, *W.shape[2:])), W.shape[1],
+                               s.run_np, self.np("local"), view(option), view(choice), view(u), float(eps),
+                               np.empty((option.shape[0], self.num_actions), dtype=view(W[:0, 0, 0]).dtype),
+                               view(action))
+            return action
+        a = epsilon_greedy(self.q_values(s, option), eps, generator, backend=self.backend)
+        return torch.where(option >= 0, a, choice)
 
     # ------------------------------------------------------------------ learning
     @torch.no_grad()
     def q_update(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor,
-                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True,
-                 features: Optional[tuple[Tensor, Tensor]] = None) -> None:
-        """Intra-option Q-learning of the executing options on ``(s, a, r, s')`` (``[B]`` rows):
+                 run: Tensor, option: Tensor, *, add_termination_reward: bool = True) -> None:
+        """Intra-option Q-learning of the executing options on ``(s, a, r, s')`` (``[n]`` rows):
         ``success`` marks steps that reached the option's target (terminal, plus the termination
-        reward for non-roots when ``add_termination_reward``). ``features = (phi, next_phi)``:
-        the features of ``obs`` and ``next_obs`` when already computed (one abstraction group)."""
-        if obs.shape[0] == 0:
+        reward for non-roots when ``add_termination_reward``)."""
+        self._q_update(Observed(obs, run), Observed(next_obs, run), None, action, reward, success.bool(), option,
+                       add_termination_reward)
+
+    def _bonus(self, run: Tensor, option: Tensor) -> Tensor:
+        """Whether ``option`` in ``run`` has an option as its target (a termination reward): ``[n]`` bool."""
+        return self.parent[option] >= 0
+
+    def _q_update(self, s: Observed, nxt: Observed, rows: Optional[Tensor], action, reward, success, option,
+                  add_termination_reward: bool = True) -> None:
+        """:meth:`q_update` of the rows ``rows [n]`` (long; ``None``: all) of ``s -> nxt`` (``action``,
+        ``reward [B]``), updating ``option [n]``, terminal where ``success [n]``."""
+        pick = (lambda v: v) if rows is None else (lambda v: v[rows])
+        run, action = pick(s.run), pick(action)
+        if run.shape[0] == 0:
             return
-        reward = reward.to(torch.float64)
+        reward = pick(reward).to(torch.float64)
         if add_termination_reward and self.termination_reward:
-            bonus = success.bool() & (self.parent[option] >= 0)
-            reward = reward + bonus.double() * self.termination_reward
-        for grp, rows, loc in self._split(option):
-            if rows is None:
-                phi, next_phi = (grp.features(obs), grp.features(next_obs)) if features is None else features
-                grp.q.q_learning_update(phi, action, reward, next_phi, success.bool(), run, loc)
-            else:
-                grp.q.q_learning_update(grp.features(obs[rows]), action[rows], reward[rows], grp.features(next_obs[rows]),
-                                        success[rows].bool(), run[rows], loc)
+            reward = reward + (success & self._bonus(run, option)).double() * self.termination_reward
+        if len(self.groups) == 1:
+            grp = self.groups[0]
+            phi, next_phi = pick(self.features(s)), pick(self.features(nxt))
+            grp.q.q_learning_update(phi, action, reward, next_phi, success, run, self.local[option])
+            return
+        obs, next_obs = pick(s.obs), pick(nxt.obs)
+        for grp, g, loc in self._split(option):
+            grp.q.q_learning_update(grp.features(obs[g]), action[g], reward[g], grp.features(next_obs[g]),
+                                    success[g], run[g], loc)
 
     @property
     def learning(self) -> bool:
@@ -477,53 +525,38 @@ class OptionSet(nn.Module):
             grp.q.large_margin_update(grp.demo_phi[i], grp.demo_action[i], self.large_margin, r, loc)
 
     @torch.no_grad()
-    def learn(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, success: Tensor, run: Tensor,
-              option: Tensor, rows: Tensor, inside: Optional[Tensor] = None,
-              features: Optional[tuple[Tensor, Tensor]] = None, generator: Optional[torch.Generator] = None, *,
-              goal: Optional[Tensor] = None, next_inside: Optional[Tensor] = None,
-              active: Optional[Tensor] = None) -> None:
-        """The executing options' learning from one step ``(s, a, r, s')`` of every env row ``[B]``:
-        the rows ``rows [B]`` (bool, executing: ``option >= 0``) that :meth:`learns_at` get
-        :meth:`q_update` (``success [B]``: the target reached or the episode terminated), then
-        :meth:`margin_update`. ``inside [B, O]``: the initiation sets at ``obs``, if evaluated;
-        ``features = (phi, next_phi)`` ``[B, m]``: the (one-group) features of ``obs`` and
-        ``next_obs``, if computed. On the CPU with those features, and the rules of this class
-        (not a subclass's own ``q_update``), in two kernels (:func:`kernels.option_q_learning
-        <cst_torchrl.learners.kernels.option_q_learning>`, :func:`kernels.option_margin
-        <cst_torchrl.learners.kernels.option_margin>`), with the same draws. ``goal``,
-        ``next_inside`` and ``active`` are for off-policy learners
-        (:meth:`GrowingOptionSet.learn <cst_torchrl.skills.growing.GrowingOptionSet.learn>`)."""
-        if not self.learning or not bool(rows.any()):
+    def learn(self, t: Transition, generator: Optional[torch.Generator] = None) -> None:
+        """The executing options' learning from one step of every env row (:class:`Transition`):
+        the ``executing`` rows that :meth:`learns_at` get :meth:`q_update` (``target``: the target
+        reached or the episode terminated), then :meth:`margin_update`; on one group's CPU tensors
+        in two kernels (:func:`~cst_torchrl._kernels.options.option_q_learning`,
+        :func:`~cst_torchrl._kernels.options.option_margin`), with the same draws."""
+        if not self.learning or not t.any_executing:
             return
-        if features is not None and kernels.compiled(reward) and type(self).q_update is OptionSet.q_update:
-            self._compiled_learn(action, reward, success, run, option, rows, inside, features, generator, obs)
+        if self._kernels(t.reward):
+            self._learn_kernels(t, generator)
             return
-        i = rows.nonzero().squeeze(-1)
-        u = i[self.learns_at(obs[i], run[i], option[i], None if inside is None else inside[i])]
-        self.q_update(obs[u], action[u], reward[u], next_obs[u], success[u], run[u], option[u],
-                      features=None if features is None else (features[0][u], features[1][u]))
-        self.margin_update(run[u], option[u], generator)
+        u = (t.executing & self.learns_at(t.s, t.option)).nonzero().squeeze(-1)
+        self._q_update(t.s, t.next, u, t.action, t.reward, t.target[u], t.option[u])
+        self.margin_update(t.s.run[u], t.option[u], generator)
 
-    def _compiled_learn(self, action, reward, success, run, option, rows, inside, features, generator, obs) -> None:
+    def _learn_kernels(self, t: Transition, generator: Optional[torch.Generator]) -> None:
         """:meth:`learn` on the CPU, one abstraction group."""
-        grp = self.groups[0]
-        q = grp.q
+        q = self.groups[0].q
         R, O, A, m = q.weight.shape
-        W = view(q.weight.view(R * O, A, m))
-        if self.update_inside_only and inside is None:
-            inside = self.contains(obs, run)
-        inside = torch.zeros(0, 0, dtype=torch.bool) if inside is None else inside.contiguous()
-        block = torch.empty(rows.shape[0], dtype=torch.long)
-        phi, next_phi = (f.to(q.weight.dtype).contiguous() for f in features)
+        W, grp = q.np("weight", (R * O, A, m)), self.groups[0]
+        inside = self.contains(t.s) if self.update_inside_only else torch.zeros(0, 0, dtype=torch.bool)
+        block = torch.empty(t.option.shape[0], dtype=torch.long)
         n = kernels.option_q_learning(
-            W, view(q.step_scales), view(phi), view(next_phi), O, view(run.long().contiguous()), view(self.local),
-            view(self.parent), view(option.long().contiguous()), view(rows.contiguous()), view(inside),
-            self.update_inside_only, view(action.long().contiguous()), view(reward.to(torch.float64).contiguous()),
-            view(success.contiguous()), self.termination_reward, float(q.gamma), float(q.alpha), view(block))
+            W, q.np("step_scales"), view(self.features(t.s)), view(self.features(t.next)), O, t.s.run_np,
+            self.np("local"), self.np("parent"), view(t.option), view(t.executing), view(inside),
+            self.update_inside_only, view(t.action), view(t.reward), view(t.target), self.termination_reward,
+            q.gamma, q.alpha, view(block))
         if self.large_margin and n:
             u = torch.rand(n, generator=generator, dtype=torch.float64)
-            kernels.option_margin(W, view(q.step_scales), view(grp.demo_phi), view(grp.demo_action), view(grp.demo_first),
-                                  view(grp.demo_count), view(block[:n]), O, view(u), self.large_margin, float(q.alpha))
+            kernels.option_margin(W, q.np("step_scales"), grp.np("demo_phi"), grp.np("demo_action"),
+                                  grp.np("demo_first"), grp.np("demo_count"), view(block[:n]), O, view(u),
+                                  self.large_margin, q.alpha)
 
     @torch.no_grad()
     def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 
 from cst_torchrl.basis import abstract_features
+from cst_torchrl.skills.demonstrations import demonstrated_pairs
 
 __all__ = ["InitStep", "LeastSquares", "Imitation", "Replay", "INIT_STEPS"]
 
@@ -90,7 +91,6 @@ class Imitation(InitStep):
 
     @torch.no_grad()
     def apply(self, options, tree) -> None:
-        from cst_torchrl.skills.option import demonstrated_pairs
 
         _demonstrations(tree, "Imitation")
         for o, x, a in zip(options.options, *demonstrated_pairs(tree, options.options, self.scope)):

@@ -1,0 +1,66 @@
+"""``Observed``: a batch of observations and what the learners computed at them, each once.
+
+The training loop makes one per state ``s`` of its env rows; the manager, the options and their
+initiation sets read it and fill it. An abstraction's ``[0, 1]^d`` view and a basis's features over
+it are computed once per state however many learners share them (PinBall's manager, options and
+initiation sets share one abstraction); an owner keeps its own results under its own key
+(:meth:`memo`, e.g. the option set's initiation sets) and drops them when they change
+(:meth:`forget`, e.g. after a refinement).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from cst_torchrl._kernels import uses_kernels, view
+from cst_torchrl._kernels.initiation import abstract
+
+__all__ = ["Observed"]
+
+
+class Observed:
+    """Observations ``obs [B, D]`` of env rows of runs ``run [B]`` (long) and a memo of what was
+    computed at them."""
+
+    __slots__ = ("obs", "run", "_memo", "_run_np")
+
+    def __init__(self, obs: Tensor, run: Tensor):
+        self.obs, self.run, self._memo, self._run_np = obs, run, {}, None
+
+    @property
+    def run_np(self):
+        """``run`` as a numpy view (for the kernels)."""
+        if self._run_np is None:
+            self._run_np = view(self.run)
+        return self._run_np
+
+    def memo(self, key, make: Callable[[], Tensor]) -> Tensor:
+        """The value kept under ``key``, made by ``make()`` the first time."""
+        v = self._memo.get(key)
+        if v is None:
+            v = self._memo[key] = make()
+        return v
+
+    def forget(self, key) -> None:
+        self._memo.pop(key, None)
+
+    def unit(self, abstraction, dtype: torch.dtype, backend: str = "auto") -> Tensor:
+        """``abstraction(obs)`` in ``dtype`` (the observations cast first): ``[B, d]`` in ``[0, 1]``."""
+        def make():
+            if not uses_kernels(backend, self.obs):
+                return abstraction(self.obs.to(dtype))
+            columns, low, span = abstraction.bounds(dtype, columns_of=self.obs.shape[-1])
+            u = torch.empty(self.obs.shape[0], abstraction.dim, dtype=dtype)
+            abstract(view(self.obs.contiguous()), view(columns), view(low), view(span), view(u))
+            return u
+
+        return self.memo(("unit", abstraction, dtype), make)
+
+    def features(self, abstraction, basis, dtype: torch.dtype, backend: str = "auto") -> Tensor:
+        """``basis(abstraction(obs))`` in ``dtype``: ``[B, m]``
+        (:func:`~cst_torchrl.basis.abstract_features`, the same numbers)."""
+        return self.memo(("features", abstraction, basis, dtype),
+                         lambda: basis(self.unit(abstraction, dtype, backend)))
