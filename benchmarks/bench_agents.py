@@ -42,7 +42,7 @@ def main():
     torch.set_num_threads(1)
     from cst_torchrl.agents import CSTAgent, FlatAgent, Trainer
     from cst_torchrl.basis import Abstraction
-    from cst_torchrl.cli import load_config
+    from cst_torchrl.experiments.compose import load_config
     from cst_torchrl.experiments.pinball import build_tree, demonstrations
     from cst_torchrl.learners.kernels import torch_reference
     from cst_torchrl.skills.tree import SkillTree

@@ -24,7 +24,7 @@ from results import write_section
 
 
 def main() -> None:
-    from cst_torchrl.cli import load_config
+    from cst_torchrl.experiments.compose import load_config
     from cst_torchrl.experiments.figure4 import run
 
     overrides = ["figure4=true", "out=outputs/bench_figure4", *sys.argv[1:]]

@@ -24,7 +24,7 @@ import statistics
 import torch
 from tqdm.auto import tqdm
 
-from cst_torchrl.cli import load_config
+from cst_torchrl.experiments.compose import load_config
 from results import write_section
 from cst_torchrl.experiments.ubot import data, metrics, run
 from cst_torchrl.regression import EvidencePrior

@@ -8,7 +8,7 @@ import sys
 
 import torch
 
-from cst_torchrl.cli import load_config
+from cst_torchrl.experiments.compose import load_config
 from cst_torchrl.experiments.ubot import run
 
 if __name__ == "__main__":

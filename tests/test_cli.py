@@ -123,7 +123,7 @@ T5 = dict(observation=np.zeros((5, 2)), reward=np.zeros(5))
     dict(episode_start=np.array([0, 3]), done=np.array([0, 0, 1, 0, 0])),  # several: their union
 ])
 def test_trajectory_boundaries_in_their_common_forms(tmp_path, boundaries):
-    from cst_torchrl.cli import load_trajectories
+    from cst_torchrl.trajectories import load_trajectories
 
     np.savez(tmp_path / "set.npz", **T5, **boundaries)
     assert [len(t["observation"]) for t in load_trajectories(tmp_path / "set.npz")] == [3, 2]
@@ -177,7 +177,7 @@ def test_configs_ship_with_the_package(data, capsys):
 
     from setuptools import find_packages
 
-    from cst_torchrl.cli import default_config_dir
+    from cst_torchrl.experiments.compose import default_config_dir
 
     root = Path(__file__).resolve().parents[1]
     listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])

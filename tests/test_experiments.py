@@ -6,7 +6,8 @@ import sys
 
 import pytest
 
-from cst_torchrl.cli import load_config, main
+from cst_torchrl.cli import main
+from cst_torchrl.experiments.compose import load_config
 
 
 def test_config_overrides_and_bad_keys(capsys):

@@ -69,7 +69,7 @@ def test_outputs_and_one_csv_row_per_agent_run_episode(local_run):
 
 
 def test_shards_longest_first_cst_per_pair():
-    from cst_torchrl.cli import load_config
+    from cst_torchrl.experiments.compose import load_config
     from cst_torchrl.experiments.figure4 import shards
 
     work = shards(load_config("pinball", tiny("unused")))
@@ -98,7 +98,7 @@ def test_ray_engine_without_ray_is_one_line_before_any_work(tmp_path, capsys, mo
 def test_ray_gives_the_same_numbers(local_run):
     """The same shards on a 2-worker local Ray instance: exactly the in-process numbers."""
     pytest.importorskip("ray", reason="engine=ray needs the [ray] extra (pip install -e '.[ray]')")
-    from cst_torchrl.cli import load_config
+    from cst_torchrl.experiments.compose import load_config
     from cst_torchrl.experiments.figure4 import map_shards, shards
     from cst_torchrl.skills.tree import SkillTree
 

@@ -8,7 +8,8 @@ import math
 import pytest
 import torch
 
-from cst_torchrl.cli import load_config, main
+from cst_torchrl.cli import main
+from cst_torchrl.experiments.compose import load_config
 from cst_torchrl.experiments.ubot import data, run
 from cst_torchrl.experiments.ubot.data import expand, idle_steps, regression_rows
 from cst_torchrl.experiments.ubot.metrics import changepoint_errors, true_changepoints

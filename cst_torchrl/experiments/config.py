@@ -2,9 +2,10 @@
 
 ``configs/pinball.yaml`` names ``pinball_schema`` (:class:`PinballConfig`) in its defaults list, so
 composing it checks every key and value against these dataclasses: ``train.runs=abc`` or
-``+train.foo=1`` is refused before any work, and :func:`cst_torchrl.cli.load_config` returns the
-typed objects (``OmegaConf.to_object``), the agents' settings as :class:`CSTConfig` and
-:class:`FlatConfig` themselves.
+``+train.foo=1`` is refused before any work, and
+:func:`cst_torchrl.experiments.compose.load_config` returns the typed objects
+(``OmegaConf.to_object``), the agents' settings as :class:`CSTConfig` and :class:`FlatConfig`
+themselves.
 """
 
 from __future__ import annotations

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from cst_torchrl.experiments.config import TrainCommandConfig
+from cst_torchrl.trajectories import load_trajectories
 
 __all__ = ["run", "demonstrations", "build_tree", "make_env", "learn", "train_agent"]
 
@@ -49,8 +50,6 @@ def demonstrations(cfg: TrainCommandConfig) -> list[dict]:
     if (d.path is None) == (d.demonstrator is None):
         raise ValueError("demos: give exactly one of path (a saved TensorDict directory or .npz) and demonstrator")
     if d.path is not None:
-        from cst_torchrl.cli import load_trajectories
-
         trajs = load_trajectories(d.path)
         if any("action" not in t for t in trajs):
             raise ValueError(f"{d.path}: the demonstrations need their actions ('action')")

@@ -1,0 +1,90 @@
+"""``cst-torchrl segment``: trajectories from disk (:mod:`cst_torchrl.trajectories`) segmented
+with a preset's models and detector (:mod:`cst_torchrl.presets`); their chains as JSON, and
+optionally a figure of the first one's segmentation. Imports no domain."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from cst_torchrl.presets import load_preset
+from cst_torchrl.trajectories import InputError, load_trajectories
+
+__all__ = ["run", "check_output"]
+
+
+def check_output(option: str, path: str | None) -> None:
+    """Refuse an output path that cannot be written, before any work is done."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{option} {path}: is a directory")
+    if not p.parent.is_dir():
+        raise InputError(f"{option} {path}: no such directory {p.parent}")
+
+
+def _check_plot(plot: str | None) -> None:
+    check_output("--plot", plot)
+    if plot:
+        from matplotlib.backend_bases import FigureCanvasBase
+
+        ext = Path(plot).suffix.lower().lstrip(".")
+        if ext and ext not in FigureCanvasBase.get_supported_filetypes():
+            raise InputError(f"--plot {plot}: unknown figure format '.{ext}' (png, pdf, svg, ...)")
+
+
+def run(data: str, models: str, *, out: str | None = None, plot: str | None = None, expected_length=None,
+        num_kept=None, max_particles=None, gamma=None, weight_var=None, u=None, v=None, seed: int = 0) -> list:
+    """Segment the trajectories in ``data`` with the preset ``models`` (its settings overridden by
+    the keyword arguments given); write the chains as JSON to ``out`` (default: standard output)
+    and the first one's figure to ``plot``; return the chains."""
+    check_output("--out", out)
+    _check_plot(plot)
+    preset = load_preset(models).with_prior(weight_var=weight_var, u=u, v=v)
+    trajs = load_trajectories(data)
+    d = trajs[0]["observation"].shape[1]
+    for m in preset.models:
+        bad = [c for c in m.abstraction.columns if c >= d]
+        if bad:
+            raise InputError(f"model '{m.name}': unknown column {bad[0]} (the observation has {d} columns)")
+    detector = preset.detector(expected_length=expected_length, num_kept=num_kept, max_particles=max_particles,
+                               gamma=gamma)
+    gen = torch.Generator().manual_seed(seed)
+    if detector.prior is None:  # one data-set prior for the whole set (EvidencePrior.from_rewards)
+        direct = all("target" in t and "reward" not in t for t in trajs)
+        detector = dataclasses.replace(detector, prior=detector.prior_for(
+            [t["target"] if direct else t["reward"] for t in trajs], direct=direct))
+        print(f"prior: {detector.prior} (from the data)", file=sys.stderr)
+    chains = []
+    for traj in trajs:
+        direct = "target" in traj and "reward" not in traj
+        kw = dict(target=traj["target"]) if direct else dict(reward=traj["reward"])
+        chains.append(detector.segment(traj["observation"], motor=traj.get("motor"), generator=gen, **kw))
+    doc = chains[0].to_dict() if len(chains) == 1 else {"trajectories": [c.to_dict() for c in chains]}
+    text = json.dumps(doc, indent=1)
+    if out:
+        Path(out).write_text(text + "\n")
+    else:
+        print(text)
+    if plot:
+        _plot(plot, Path(data).name, trajs[0], chains[0], detector.gamma)
+    for k, c in enumerate(chains):
+        summary = " | ".join(f"{s.start}-{s.end} {s.model_name}" for s in c)
+        print(f"trajectory {k}: {len(c)} segments: {summary}", file=sys.stderr)
+    return chains
+
+
+def _plot(path: str, name: str, traj: dict, chain, gamma: float) -> None:
+    """The figure of one trajectory's segmentation: its target, or its returns to each segment's end."""
+    from cst_torchrl.plotting import plot_segmentation
+    from cst_torchrl.regression import discounted_returns
+
+    y = traj.get("target") if "reward" not in traj else torch.cat(
+        [discounted_returns(traj["reward"][s.start : s.end + 1], gamma) for s in chain])
+    plot_segmentation(y, chain, path=path, ylabel="target" if "reward" not in traj else "return to segment end",
+                      title=f"{name}: {len(chain)} segments")
