@@ -87,3 +87,21 @@ def test_transform_takes_a_preset(planner_demo):
     assert transform.detector.prior == load_preset("pinball").prior and len(transform.tree) >= 1
     assert np.array_equal(out["changepoint"].nonzero().flatten().numpy() + 1,
                           np.array([s.start for s in transform.chains[0]][1:]))
+
+
+@pytest.mark.parametrize("preset, published", [("ubot", "envs.ubot:ABSTRACTIONS"),
+                                               ("pinball", "envs.pinball:PINBALL_ABSTRACTIONS")])
+def test_shipped_models_are_the_abstractions_the_domain_publishes(preset, published):
+    """configs/models/<domain>.yaml copies the domain's abstractions: the same ones, in the same
+    order, with the same columns, bounds and motor abstraction."""
+    import importlib
+
+    import yaml
+
+    module, _, name = published.partition(":")
+    domain = getattr(importlib.import_module(module), name)
+    fields = ("name", "columns", "low", "high", "motor")
+    models = yaml.safe_load(shipped_presets()[preset].read_text())["models"]
+    assert [{k: m.get(k) for k in fields} for m in models] == [{k: a.get(k) for k in fields} for a in domain]
+    loaded = [m.abstraction for m in load_preset(preset).models]
+    assert loaded == [type(loaded[0]).from_dict(a) for a in domain]
