@@ -1,6 +1,11 @@
 # uBot door-and-panel (the paper's section 5, appendix B): `cst-torchrl ubot [key=value ...]`
 # (cst_torchrl.experiments.ubot): segment, flag, merge, regress and replay. Lengths in metres,
-# angles in radians, times in control steps of 0.1 s.
+# angles in radians, times in control steps of 0.1 s. Every key is typed by
+# cst_torchrl.experiments.config.UBotConfig (an unknown key or a wrong type is refused).
+defaults:
+  - ubot_schema
+  - _self_
+
 seed: 0
 out: outputs/ubot   # JSON and figures; null: write nothing
 threads: 1          # torch intra-op threads (the tensors are small; more threads than free cores slow it down)

@@ -34,6 +34,29 @@ def test_config_is_the_papers_and_takes_overrides():
     assert main(["ubot", "no_such_key=1"]) == 2
 
 
+def test_the_config_is_typed_by_its_schema():
+    from cst_torchrl.experiments.config import PriorConfig, UBotConfig
+
+    cfg = load_config("ubot", ["replay.extra_perturbations=null", "out=null", "quality.expected_segments=6"])
+    assert isinstance(cfg, UBotConfig) and isinstance(cfg.merge.prior, PriorConfig)
+    assert cfg.replay.extra_perturbations is None and cfg.out is None and cfg.quality.expected_segments == 6
+    assert cfg.replay.start_pose == [0.7, 0.0, 0.0] and isinstance(cfg.replay.time_factor, float)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("+demos.colour=red", "unknown key demos.colour (UBotDemosConfig has degraded, n)"),
+    ("+merge.prior.w=1", "unknown key merge.prior.w (PriorConfig has u, v, weight_var)"),
+    ("replay.trials=ten", "replay.trials=ten: Value 'ten' of type 'str' could not be converted to Integer"),
+    ("replay.start_pose=3", "replay.start_pose=3: Invalid value assigned: int is not a ListConfig"),
+    ("target.drop_idle=maybe", "target.drop_idle=maybe: Value 'maybe' is not a valid bool"),
+])
+def test_a_bad_key_or_value_is_one_line_before_any_work(tmp_path, capsys, override, message):
+    assert main(["ubot", f"out={tmp_path / 'out'}", override]) == 2
+    out, err = capsys.readouterr()
+    assert message in err and len(err.strip().splitlines()) == 1 and err.startswith("cst-torchrl ubot: error:"), err
+    assert out == "" and not (tmp_path / "out").exists()
+
+
 def test_clean_demos_segment_into_a_to_f_and_the_degraded_one_is_flagged(result):
     res, _ = result
     demos = res["segmentation"]["demonstrations"]

@@ -1,7 +1,8 @@
 """Typed schemas of the experiment configs (``configs/*.yaml``), registered in Hydra's ConfigStore.
 
-``configs/pinball.yaml`` names ``pinball_schema`` (:class:`PinballConfig`) in its defaults list, so
-composing it checks every key and value against these dataclasses: ``train.runs=abc`` or
+``configs/pinball.yaml`` names ``pinball_schema`` (:class:`PinballConfig`) in its defaults list
+(``configs/ubot.yaml``: ``ubot_schema``, :class:`UBotConfig`; ``cst-torchrl train``'s configs:
+``train_schema``, :class:`TrainCommandConfig`), so composing it checks every key and value against these dataclasses: ``train.runs=abc`` or
 ``+train.foo=1`` is refused before any work, and
 :func:`cst_torchrl.experiments.compose.load_config` returns the typed objects
 (``OmegaConf.to_object``), the agents' settings as :class:`CSTConfig` and :class:`FlatConfig`
@@ -19,7 +20,7 @@ from hydra.core.config_store import ConfigStore
 from cst_torchrl.agents.config import CSTConfig, FlatConfig, SkillChainingConfig
 
 __all__ = ["Logger", "Engine", "Figure4Config", "PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig",
-           "TrainCommandConfig", "EnvConfig", "DemoSourceConfig"]
+           "TrainCommandConfig", "EnvConfig", "DemoSourceConfig", "UBotConfig", "PriorConfig"]
 
 
 @dataclass
@@ -164,5 +165,98 @@ class TrainCommandConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
+@dataclass
+class PriorConfig:
+    """An evidence prior (:class:`~cst_torchrl.regression.EvidencePrior`): ``weight_var``, ``u``, ``v``."""
+
+    weight_var: float
+    u: float
+    v: float
+
+
+@dataclass
+class UBotDemosConfig:
+    n: int          # demonstrations generated ...
+    degraded: int   # ... of which this many have degraded perception
+
+
+@dataclass
+class UBotTargetConfig:
+    drop_idle: bool  # idle steps are not regression points (cst_torchrl.experiments.ubot.data)
+
+
+@dataclass
+class UBotDetectorConfig:
+    preset: str  # a shipped preset's name or a YAML path (cst_torchrl.presets)
+
+
+@dataclass
+class UBotQualityConfig:
+    """:func:`cst_torchrl.skills.quality.assess_chains`'s settings."""
+
+    z_threshold: float
+    min_scale: float
+    expected_segments: Optional[int]
+    min_segment_length: Optional[int]
+
+
+@dataclass
+class UBotMergeConfig:
+    """:meth:`cst_torchrl.skills.tree.SkillTree.from_chains`'s settings."""
+
+    order: int
+    overlap: float
+    overlap_share: float
+    prior: PriorConfig
+
+
+@dataclass
+class UBotPolicyConfig:
+    order: int       # Fourier order of the regressed policies
+    folds: int       # cross-validation folds of the ridge penalty
+    drop_idle: bool  # leave out rows with a zero motor action
+
+
+@dataclass
+class UBotReplayConfig:
+    """Replays from perturbed starts (:mod:`cst_torchrl.experiments.ubot.replay`)."""
+
+    trials: int
+    success: int
+    max_demos: int
+    time_factor: float
+    start_pose: List[float]
+    perturbation: List[float]
+    extra_perturbations: Optional[List[List[float]]]
+    noise_scale: float
+    seed: int
+
+
+@dataclass
+class UBotStopConfig:
+    a_door_distance: float
+    c_orange_distance: float
+    e_panel_distance: float
+
+
+@dataclass
+class UBotConfig:
+    """The paper's uBot experiment (``cst-torchrl ubot``). No defaults: every value lives in
+    ``configs/ubot.yaml`` (with its meaning), this only types them; ``out`` ``None``: write nothing."""
+
+    seed: int
+    out: Optional[str]
+    threads: int
+    demos: UBotDemosConfig
+    target: UBotTargetConfig
+    detector: UBotDetectorConfig
+    quality: UBotQualityConfig
+    merge: UBotMergeConfig
+    policy: UBotPolicyConfig
+    replay: UBotReplayConfig
+    stop: UBotStopConfig
+
+
 ConfigStore.instance().store(name="pinball_schema", node=PinballConfig)
+ConfigStore.instance().store(name="ubot_schema", node=UBotConfig)
 ConfigStore.instance().store(name="train_schema", node=TrainCommandConfig)

@@ -15,11 +15,11 @@ from __future__ import annotations
 from dataclasses import replace
 
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDict
 from torch import Tensor
 
 from cst_torchrl.changepoint import ChangepointDetector
+from cst_torchrl.experiments.config import PriorConfig, UBotConfig
 from cst_torchrl.presets import load_preset
 from cst_torchrl.regression import EvidencePrior
 from cst_torchrl.skills.chain import SkillChain
@@ -28,7 +28,7 @@ from envs.ubot import demonstration_set
 __all__ = ["demonstrations", "detector", "idle_steps", "regression_rows", "expand", "prior", "segment"]
 
 
-def demonstrations(cfg: DictConfig) -> tuple[list[TensorDict], Tensor]:
+def demonstrations(cfg: UBotConfig) -> tuple[list[TensorDict], Tensor]:
     """``demos.n`` demonstrations, ``demos.degraded`` of them degraded; (list of ``[T_i]``, mask ``[n]``)."""
     return demonstration_set(int(cfg.demos.n), int(cfg.demos.degraded), seed=int(cfg.seed))
 
@@ -62,18 +62,18 @@ def expand(chain: SkillChain, rows: Tensor, length: int) -> SkillChain:
     return SkillChain(segs, length, chain.log_prob)
 
 
-def detector(cfg: DictConfig) -> ChangepointDetector:
+def detector(cfg: UBotConfig) -> ChangepointDetector:
     """The detector of ``detector.preset`` (the uBot preset: the six sensorimotor abstractions,
     order-1 Fourier, k = 50, M = 60, N = 120, the exact MAP below 1,000 steps, its prior)."""
     return load_preset(cfg.detector.preset).detector()
 
 
-def prior(d: DictConfig) -> EvidencePrior:
+def prior(d: PriorConfig) -> EvidencePrior:
     """An :class:`EvidencePrior` from a ``{weight_var, u, v}`` block."""
     return EvidencePrior(weight_var=float(d.weight_var), u=float(d.u), v=float(d.v))
 
 
-def segment(demos: list[TensorDict], det: ChangepointDetector, cfg: DictConfig,
+def segment(demos: list[TensorDict], det: ChangepointDetector, cfg: UBotConfig,
             generator: torch.Generator) -> tuple[list[SkillChain], list[tuple[Tensor, Tensor]]]:
     """All demonstrations in one batched call (their regression rows, padded to the longest, with
     ``lengths`` and the motor constraint). Returns the chains over each demonstration's regression

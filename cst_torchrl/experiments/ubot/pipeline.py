@@ -12,16 +12,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections import Counter
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 
 from cst_torchrl.skills.quality import assess_chains
 from cst_torchrl.skills.tree import SkillTree
+from cst_torchrl.experiments.config import UBotConfig
 from cst_torchrl.experiments.ubot import data, figures, metrics
 from cst_torchrl.experiments.ubot.policies import skill_data
 from cst_torchrl.experiments.ubot.replay import replay_experiment
@@ -32,7 +33,7 @@ __all__ = ["run", "merge", "score", "merged_doc"]
 DT = 0.1  # s per control step
 
 
-def merge(row_chains, demos, picked, keep: list[int], models, cfg: DictConfig) -> tuple[SkillTree, list[int], list[int]]:
+def merge(row_chains, demos, picked, keep: list[int], models, cfg: UBotConfig) -> tuple[SkillTree, list[int], list[int]]:
     """The tree of the kept chains over their regression rows (``picked``: rows and rewards per
     demonstration, so the merge statistics are the segmentation's data), its main path (node ids,
     first segment first) and the kept demonstrations on that path (the largest group sharing one
@@ -86,11 +87,11 @@ def _log(verbose: bool, *msg) -> None:
         print(*msg, flush=True)
 
 
-def run(cfg: DictConfig, *, with_replay: bool = True, figures_out: bool = True, verbose: bool = True) -> dict:
+def run(cfg: UBotConfig, *, with_replay: bool = True, figures_out: bool = True, verbose: bool = True) -> dict:
     """The whole pipeline; returns {segmentation, merged_chain, replay, figure6, summary}, also
     written under ``cfg.out`` (unless it is null). ``with_replay=False`` stops after merging."""
     t_start = time.perf_counter()
-    out = None if cfg.get("out") is None else Path(cfg.out)
+    out = None if cfg.out is None else Path(cfg.out)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     demos, degraded = data.demonstrations(cfg)
@@ -124,7 +125,7 @@ def run(cfg: DictConfig, *, with_replay: bool = True, figures_out: bool = True, 
          f"{len(on_path)}/{len(keep)} share one chain {chain_names}")
     node_letter = {(i, j): path.index(nid) for k, i in enumerate(keep)
                    for j, nid in enumerate(tree.assignment[k]) if nid in path}
-    merged = merged_doc(tree, path, keep, on_path) | {"merge": OmegaConf.to_container(cfg.merge)}
+    merged = merged_doc(tree, path, keep, on_path) | {"merge": dataclasses.asdict(cfg.merge)}
 
     replay, rows = {"error": "merged chain is not a-f", "chain": chain_names}, []
     if not with_replay:
@@ -180,6 +181,7 @@ def run(cfg: DictConfig, *, with_replay: bool = True, figures_out: bool = True, 
     return result
 
 
-def _sub(cfg: DictConfig, *keys: str) -> dict:
-    """The config's blocks ``keys`` as plain containers."""
-    return {k: OmegaConf.to_container(cfg[k]) if isinstance(cfg[k], DictConfig) else cfg[k] for k in keys}
+def _sub(cfg: UBotConfig, *keys: str) -> dict:
+    """The config's entries ``keys``, its blocks as plain dicts."""
+    return {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v for k, v in
+            ((k, getattr(cfg, k)) for k in keys)}

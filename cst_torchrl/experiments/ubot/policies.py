@@ -6,11 +6,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDict
 from torch import Tensor
 
 from cst_torchrl.basis import Abstraction, Model
+from cst_torchrl.experiments.config import UBotConfig
 from cst_torchrl.skills.chain import SkillChain
 from cst_torchrl.skills.policy import RegressedPolicy, fit_policy
 from cst_torchrl.skills.tree import SkillTree
@@ -64,7 +64,7 @@ def skill_data(tree: SkillTree, node_id: int, keep: list[int], demos: list[Tenso
     return SkillData(node_id, ab, obs, act, idle, who)
 
 
-def fit_skill(data: SkillData, n: int | None, cfg: DictConfig, generator: torch.Generator) -> RegressedPolicy:
+def fit_skill(data: SkillData, n: int | None, cfg: UBotConfig, generator: torch.Generator) -> RegressedPolicy:
     """The policy regressed from the first ``n`` segments (all with ``None``); ``generator`` draws
     the cross-validation folds. With ``policy.drop_idle`` idle rows are left out: kept, they teach
     the policy to rest where the skill starts, a fixed point it never leaves."""

@@ -15,20 +15,20 @@ from __future__ import annotations
 import math
 
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDict
 from torch import Tensor
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from cst_torchrl.basis import FourierBasis
+from cst_torchrl.experiments.config import UBotConfig
 from cst_torchrl.experiments.ubot.policies import SkillData, fit_skill
 from envs.ubot import MOTOR_ACTION_COLUMNS, UBotEnv, skill_stopped
 
 __all__ = ["start_poses", "run_replay", "replay_experiment"]
 
 
-def start_poses(cfg: DictConfig, perturbation: list[float], generator: torch.Generator) -> Tensor:
+def start_poses(cfg: UBotConfig, perturbation: list[float], generator: torch.Generator) -> Tensor:
     """``[replay.trials, 3]`` start poses: ``replay.start_pose`` plus uniform +-``perturbation``
     (x m, y m, heading rad)."""
     u = torch.rand(int(cfg.replay.trials), 3, generator=generator) * 2 - 1
@@ -47,7 +47,7 @@ def _act(skills: list[SkillData], bases: list[FourierBasis], weights: list[Tenso
     return action
 
 
-def run_replay(skills: list[SkillData], weights: list[Tensor], poses: Tensor, limits: list[int], cfg: DictConfig,
+def run_replay(skills: list[SkillData], weights: list[Tensor], poses: Tensor, limits: list[int], cfg: UBotConfig,
                record: int = 0, progress: bool = False) -> dict:
     """Roll out ``R`` robots, each running skills 0..K-1 in sequence with its own weights.
 
@@ -104,7 +104,7 @@ def run_replay(skills: list[SkillData], weights: list[Tensor], poses: Tensor, li
     return out
 
 
-def replay_experiment(skills: list[SkillData], cfg: DictConfig, perturbation: list[float],
+def replay_experiment(skills: list[SkillData], cfg: UBotConfig, perturbation: list[float],
                       progress: bool = False) -> dict:
     """Replay with every skill fit from all its segments, and the "demonstrations needed" curves,
     all in one batch of ``(1 + sum_k n_k) x trials`` robots (start poses perturbed by
