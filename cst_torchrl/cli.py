@@ -33,9 +33,10 @@ def _segment(args: argparse.Namespace) -> int:
 
 def _pinball(args: argparse.Namespace) -> int:
     from cst_torchrl.experiments.compose import load_config
+    from cst_torchrl.experiments.config import PinballConfig
     from cst_torchrl.experiments.pinball import run
 
-    cfg = load_config("pinball", args.overrides, args.config_dir)
+    cfg = load_config("pinball", args.overrides, args.config_dir, PinballConfig)
     run(cfg)
     return 0
 
@@ -44,9 +45,10 @@ def _ubot(args: argparse.Namespace) -> int:
     import torch
 
     from cst_torchrl.experiments.compose import load_config
+    from cst_torchrl.experiments.config import UBotConfig
     from cst_torchrl.experiments.ubot import run
 
-    cfg = load_config("ubot", args.overrides, args.config_dir)
+    cfg = load_config("ubot", args.overrides, args.config_dir, UBotConfig)
     torch.set_num_threads(int(cfg.threads))
     run(cfg)
     return 0
@@ -54,15 +56,18 @@ def _ubot(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from cst_torchrl.experiments.compose import load_config
+    from cst_torchrl.experiments.config import TrainCommandConfig
     from cst_torchrl.experiments.train import run
 
     path = Path(args.config)
-    if path.suffix in (".yaml", ".yml"):  # a config file
+    if path.suffix == ".yml":
+        raise InputError(f"{path}: name the config file .yaml (Hydra reads no .yml)")
+    if path.suffix == ".yaml":  # a config file
         if not path.exists():
             raise InputError(f"{path}: no such config file")
-        cfg = load_config(path.stem, args.overrides, str(path.parent))
+        cfg = load_config(path.stem, args.overrides, str(path.parent), TrainCommandConfig)
     else:  # a shipped config, by name
-        cfg = load_config(args.config, args.overrides, args.config_dir)
+        cfg = load_config(args.config, args.overrides, args.config_dir, TrainCommandConfig)
     run(cfg)
     return 0
 

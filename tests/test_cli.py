@@ -186,3 +186,87 @@ def test_configs_ship_with_the_package(data, capsys):
     d, _, _ = data
     assert main(["segment", str(d / "d.npz"), "--models", "pinball"]) == 2  # the shipped model set, by name
     assert "unknown column 2" in capsys.readouterr().err
+
+
+def one_error_line(capsys, command: str) -> str:
+    """The one line a refused command wrote (standard error; nothing on standard output)."""
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert out == "" and len(lines) == 1 and lines[0].startswith(f"cst-torchrl {command}: error: "), err
+    return lines[0]
+
+
+SCHEMA_OF = {"pinball": "pinball_schema", "ubot": "ubot_schema", "train": "train_schema"}
+
+
+def config_args(command: str, folder) -> list[str]:
+    """``command``'s arguments that read the config in ``folder`` (``train`` takes a file, ``cfg.yaml``)."""
+    return ["train", str(folder / "cfg.yaml")] if command == "train" else [command, "--config-dir", str(folder)]
+
+
+@pytest.mark.parametrize("command", ["pinball", "ubot", "train"])
+def test_a_config_file_that_is_not_yaml_is_one_line(tmp_path, capsys, command):
+    name = "cfg" if command == "train" else command
+    (tmp_path / f"{name}.yaml").write_text(f"defaults:\n  - {SCHEMA_OF[command]}\n  - _self_\ntrain: [unclosed\n")
+    assert main([*config_args(command, tmp_path), f"out={tmp_path / 'out'}"]) == 2
+    line = one_error_line(capsys, command)
+    assert f"{tmp_path / name}.yaml: not valid YAML: expected ',' or ']'" in line and "(line 5, column 1)" in line
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("command", ["pinball", "ubot", "train"])
+def test_a_config_without_its_schema_is_one_line(tmp_path, capsys, command):
+    name = "cfg" if command == "train" else command
+    (tmp_path / f"{name}.yaml").write_text("seed: 0\ntrain:\n  runs: 2\n")  # no defaults list: untyped
+    assert main([*config_args(command, tmp_path), f"out={tmp_path / 'out'}"]) == 2
+    line = one_error_line(capsys, command)
+    assert f"{name}.yaml: names no schema in its defaults list (it should begin with defaults: " \
+           f"[{SCHEMA_OF[command]}, _self_])" in line
+    other = "ubot_schema" if command != "ubot" else "pinball_schema"
+    (tmp_path / f"{name}.yaml").write_text(f"defaults:\n  - {other}\n  - _self_\n")  # another command's config
+    assert main([*config_args(command, tmp_path), f"out={tmp_path / 'out'}"]) == 2
+    assert "this command reads a " in one_error_line(capsys, command)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "mountaincar", "env.idd=3"], "unknown key env.idd (EnvConfig has batched, factory, id, imports, kwargs)"),
+    (["train", "mountaincar", "train.cst.options.ordr=3"], "unknown key train.cst.options.ordr (OptionConfig has "),
+    (["pinball", "train.rnus=2"], "unknown key train.rnus (TrainConfig has cst, episodes, flat, "),
+    (["pinball", "+train.rnus=2"], "unknown key train.rnus (TrainConfig has cst, episodes, flat, "),
+    (["pinball", "fig4.skill_chaining.ordr=2"], "unknown key fig4.skill_chaining.ordr (SkillChainingConfig has "),
+    (["ubot", "merge.prior.w=1"], "unknown key merge.prior.w (PriorConfig has u, v, weight_var)"),
+    (["pinball", "engine=spark"], "engine=spark: Invalid value 'spark', expected one of [local, ray]"),
+    (["pinball", "train"], "Error parsing override 'train': missing EQUAL"),
+])
+def test_an_unknown_key_is_named_in_full(tmp_path, capsys, args, message):
+    assert main([*args, f"out={tmp_path / 'out'}"]) == 2
+    line = one_error_line(capsys, args[0])
+    assert message in line, line
+    assert not (tmp_path / "out").exists()
+
+
+def missing_logger() -> str:
+    import importlib.util
+
+    missing = [k for k in ("tensorboard", "wandb", "mlflow") if importlib.util.find_spec(k) is None]
+    if not missing:
+        pytest.skip("every logger backend is installed")
+    return missing[0]
+
+
+@pytest.mark.parametrize("args", [["train", "mountaincar"], ["pinball"], ["pinball", "figure4=true"]])
+def test_a_logger_that_cannot_be_made_is_refused_before_any_work(tmp_path, capsys, monkeypatch, args):
+    import cst_torchrl.experiments.pinball as pinball
+    import cst_torchrl.experiments.train as train
+
+    def no_work(*a, **k):
+        raise AssertionError("work began")
+
+    monkeypatch.setattr(pinball, "demonstrations", no_work)
+    monkeypatch.setattr(train, "demonstrations", no_work)
+    kind = missing_logger()
+    assert main([*args, f"out={tmp_path / 'out'}", f"train.logger={kind}"]) == 2
+    line = one_error_line(capsys, args[0])
+    assert f"train.logger={kind} needs the {kind} package (pip install {kind})" in line
+    assert not (tmp_path / "out").exists()

@@ -14,7 +14,7 @@ def test_config_overrides_and_bad_keys(capsys):
     cfg = load_config("pinball", ["train.runs=3", "segment.num_kept=20"])
     assert cfg.train.runs == 3 and cfg.segment.num_kept == 20 and cfg.layout == "pinball_hard_multi"
     assert main(["pinball", "no_such_key=1"]) == 2
-    assert "Could not override" in capsys.readouterr().err
+    assert "unknown key no_such_key (PinballConfig has demos," in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("override, message", [

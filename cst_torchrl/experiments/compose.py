@@ -1,6 +1,8 @@
 """The experiment configs composed: :func:`load_config` reads ``configs/<name>.yaml`` (or a
 ``--config-dir``'s) with Hydra overrides into its typed schema (:mod:`cst_torchrl.experiments.config`).
-Every problem with a config is one :class:`~cst_torchrl.trajectories.InputError` line, before any work.
+Every problem with a config (a file that is not YAML, no schema, an unknown key, a value of the
+wrong type, a bad init step, a logger that cannot be made) is one
+:class:`~cst_torchrl.trajectories.InputError` line, before any work.
 """
 
 from __future__ import annotations
@@ -9,12 +11,13 @@ import dataclasses
 from importlib import resources
 from pathlib import Path
 
+import yaml
 from hydra import compose, initialize_config_dir
 from hydra.errors import HydraException
 from omegaconf import DictConfig, ListConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
-import cst_torchrl.experiments.config  # noqa: F401 - registers the schemas
+from cst_torchrl.experiments.config import SCHEMAS
 from cst_torchrl.trajectories import InputError
 
 __all__ = ["default_config_dir", "load_config"]
@@ -25,22 +28,79 @@ def default_config_dir() -> Path:
     return Path(str(resources.files("cst_torchrl.configs")))
 
 
-def load_config(name: str, overrides: list[str], config_dir: str | None = None):
-    """The typed config (``cst_torchrl.experiments.config``; e.g. a :class:`PinballConfig`) of
-    ``config_dir/name.yaml`` (default ``configs/``) with ``key=value`` overrides. An unknown key, a
-    value of the wrong type or a bad init step is one :class:`InputError` line, before any work."""
+def load_config(name: str, overrides: list[str] = (), config_dir: str | None = None, schema: type | None = None):
+    """The typed config of ``config_dir/name.yaml`` (default ``configs/``) with ``key=value``
+    overrides: an instance of the schema its defaults list names (:data:`~cst_torchrl.experiments.config.SCHEMAS`),
+    which must be ``schema`` where given (e.g. :class:`~cst_torchrl.experiments.config.PinballConfig`)."""
     cdir = Path(config_dir) if config_dir else default_config_dir()
-    if not (cdir / f"{name}.yaml").exists():
+    path = cdir / f"{name}.yaml"
+    if not path.exists():
         raise InputError(f"no config {name}.yaml in {cdir} (give --config-dir)")
+    _check_file(path, schema)
     try:
         with initialize_config_dir(config_dir=str(cdir.resolve()), version_base=None):
-            cfg = compose(config_name=name, overrides=overrides)
+            cfg = compose(config_name=name, overrides=list(overrides))
         _refuse_unknown_keys(cfg)
-        typed = dataclasses.is_dataclass(OmegaConf.get_type(cfg))  # a config with a schema (pinball)
-        return OmegaConf.to_object(cfg) if typed else cfg
+        return OmegaConf.to_object(cfg)
+    except yaml.YAMLError as e:
+        raise InputError(_yaml_message(e, path)) from None
     except (HydraException, OmegaConfBaseException, TypeError, ValueError) as e:
-        lines = [str(e).splitlines()[0]] + ([str(e.__cause__).splitlines()[0]] if e.__cause__ else [])
-        raise InputError(f"config {name}: " + ": ".join(ln.split(", set env var HYDRA_FULL_ERROR")[0] for ln in lines)) from None
+        raise InputError(f"config {name}: {_message(e)}") from None
+
+
+def _check_file(path: Path, schema: type | None) -> None:
+    """Refuse a file that is not YAML, or whose defaults list names no schema (or another one than
+    ``schema``), before Hydra reads it."""
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise InputError(_yaml_message(e, path)) from None
+    names = {t: n for n, t in SCHEMAS.items()}
+    want = f"defaults: [{names.get(schema, ' | '.join(SCHEMAS))}, _self_]"
+    defaults = doc.get("defaults") if isinstance(doc, dict) else None
+    named = [d for d in defaults if isinstance(d, str) and d in SCHEMAS] if isinstance(defaults, list) else []
+    if not named:
+        raise InputError(f"{path}: names no schema in its defaults list (it should begin with {want})")
+    if schema is not None and SCHEMAS[named[0]] is not schema:
+        raise InputError(f"{path}: is a {SCHEMAS[named[0]].__name__} ({named[0]}), this command reads a "
+                         f"{schema.__name__} ({want})")
+
+
+def _yaml_message(e: yaml.YAMLError, path: Path) -> str:
+    """``file: not valid YAML: problem (line, column)`` of a YAML error (its own file, where it names one)."""
+    mark = getattr(e, "problem_mark", None)
+    where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+    source = mark.name if mark is not None and mark.name and not mark.name.startswith("<") else path
+    return f"{source}: not valid YAML: {getattr(e, 'problem', None) or str(e).splitlines()[0]}{where}"
+
+
+def _first_line(e: BaseException) -> str:
+    return str(e).splitlines()[0].split(", set env var HYDRA_FULL_ERROR")[0] if str(e) else type(e).__name__
+
+
+def _message(e: BaseException) -> str:
+    """One line for a Hydra or OmegaConf error: the full dotted key (or the override) and the problem."""
+    chain, x = [], e
+    while x is not None:
+        chain.append(x)
+        x = x.__cause__
+    keyed = next((x for x in chain if getattr(x, "full_key", None)), None)
+    if keyed is None:  # e.g. an override that does not parse: its message's next line says why
+        lines = [ln for ln in str(e).splitlines()[1:2] if not ln.startswith("See ")]
+        return ": ".join([_first_line(e), *lines, *(_first_line(x) for x in chain[1:])])
+    if isinstance(keyed, (ConfigAttributeError, ConfigKeyError)) and " not in " in str(keyed):
+        return _unknown(keyed.full_key, keyed.object_type)
+    top = _first_line(e)
+    override = top.removeprefix("Error merging override ") if top.startswith("Error merging override ") else None
+    return f"{override or keyed.full_key}: {_first_line(keyed)}"
+
+
+def _unknown(key: str, typ) -> str:
+    """``unknown key a.b.c (Node has x, y)``."""
+    if not dataclasses.is_dataclass(typ):
+        return f"unknown key {key}"
+    known = ", ".join(sorted(f.name for f in dataclasses.fields(typ))) or "no keys"
+    return f"unknown key {key} ({typ.__name__} has {known})"
 
 
 def _refuse_unknown_keys(cfg, where: str = "") -> None:
@@ -52,7 +112,7 @@ def _refuse_unknown_keys(cfg, where: str = "") -> None:
             known = {f.name for f in dataclasses.fields(typ)}
             extra = sorted(str(k) for k in cfg.keys() if k not in known)
             if extra:
-                raise ValueError(f"unknown key {where}{extra[0]} ({typ.__name__} has {', '.join(sorted(known))})")
+                raise InputError(_unknown(f"{where}{extra[0]}", typ))
         for k in cfg.keys():
             _refuse_unknown_keys(cfg._get_node(k), f"{where}{k}.")
     elif isinstance(cfg, ListConfig):

@@ -11,6 +11,7 @@ themselves.
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Dict, List, Optional
@@ -20,7 +21,8 @@ from hydra.core.config_store import ConfigStore
 from cst_torchrl.agents.config import CSTConfig, FlatConfig, SkillChainingConfig
 
 __all__ = ["Logger", "Engine", "Figure4Config", "PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig",
-           "TrainCommandConfig", "EnvConfig", "DemoSourceConfig", "UBotConfig", "PriorConfig"]
+           "TrainCommandConfig", "EnvConfig", "DemoSourceConfig", "UBotConfig", "PriorConfig", "SCHEMAS",
+           "logger_kind"]
 
 
 @dataclass
@@ -63,6 +65,19 @@ class Logger(str, Enum):
     none = "none"
 
 
+_LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def logger_kind(kind) -> str:
+    """``kind`` (a :class:`Logger`) as TorchRL's name; a backend whose package is missing is one
+    clear ``ValueError``."""
+    kind = getattr(kind, "value", kind)
+    package = _LOGGER_PACKAGES.get(kind)
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise ValueError(f"train.logger={kind} needs the {package} package (pip install {package})")
+    return kind
+
+
 @dataclass
 class TrainConfig:
     """Learning: ``runs`` agents per method for ``episodes`` episodes each, capped at
@@ -77,6 +92,9 @@ class TrainConfig:
     logger: Logger = Logger.csv
     cst: CSTConfig = field(default_factory=CSTConfig)
     flat: FlatConfig = field(default_factory=FlatConfig)
+
+    def __post_init__(self) -> None:
+        logger_kind(self.logger)  # a logger that cannot be made is refused with the config, before any work
 
 
 class Engine(str, Enum):
@@ -257,6 +275,7 @@ class UBotConfig:
     stop: UBotStopConfig
 
 
-ConfigStore.instance().store(name="pinball_schema", node=PinballConfig)
-ConfigStore.instance().store(name="ubot_schema", node=UBotConfig)
-ConfigStore.instance().store(name="train_schema", node=TrainCommandConfig)
+#: Each schema under the name a config's defaults list gives it.
+SCHEMAS = {"pinball_schema": PinballConfig, "ubot_schema": UBotConfig, "train_schema": TrainCommandConfig}
+for _name, _node in SCHEMAS.items():
+    ConfigStore.instance().store(name=_name, node=_node)

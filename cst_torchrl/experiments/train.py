@@ -16,9 +16,7 @@ This module imports no domain: the env, the demonstrator and the preset are name
 from __future__ import annotations
 
 import dataclasses
-
 import importlib
-import importlib.util
 import json
 import time
 from pathlib import Path
@@ -26,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cst_torchrl.experiments.config import TrainCommandConfig
+from cst_torchrl.experiments.config import TrainCommandConfig, logger_kind
 from cst_torchrl.trajectories import load_trajectories
 
 __all__ = ["run", "demonstrations", "build_tree", "make_env", "learn", "train_agent"]
@@ -124,19 +122,6 @@ def make_env(cfg: TrainCommandConfig, runs: int):
     return env
 
 
-_LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
-
-
-def logger_kind(kind) -> str:
-    """``kind`` (a :class:`~cst_torchrl.experiments.config.Logger`) as TorchRL's name; a backend
-    whose package is missing is one clear error."""
-    kind = getattr(kind, "value", kind)
-    package = _LOGGER_PACKAGES.get(kind)
-    if package is not None and importlib.util.find_spec(package) is None:
-        raise ValueError(f"train.logger={kind} needs the {package} package (pip install {package})")
-    return kind
-
-
 def make_logger(kind, log_dir: Path, name: str):
     """The TorchRL logger ``kind`` writing under ``log_dir`` as experiment ``name`` (``None`` for ``none``)."""
     from torchrl.record.loggers import get_logger
@@ -211,7 +196,7 @@ def run(cfg: TrainCommandConfig) -> dict:
     from cst_torchrl.presets import load_preset
 
     load_preset(cfg.segment.preset)  # a malformed preset is refused before any work
-    logger_kind(cfg.train.logger)  # likewise a logger whose backend is not installed
+    logger_kind(cfg.train.logger)  # likewise a logger whose backend is not installed (a config built in Python)
     make_env(cfg, cfg.train.runs).close()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
