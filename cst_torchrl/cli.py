@@ -8,7 +8,8 @@
   (:mod:`cst_torchrl.experiments.pinball`, :mod:`cst_torchrl.experiments.ubot`).
 
 The configs are composed by :func:`cst_torchrl.experiments.compose.load_config`. Malformed input
-gets one error line naming the problem and exit status 2.
+gets one error line naming the problem and exit status 2; Ctrl-C one line naming the checkpoints
+written and the override that resumes from them (:data:`RESUME`), and exit status 130.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 
 from cst_torchrl.trajectories import InputError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "interrupted"]
 
 
 def _segment(args: argparse.Namespace) -> int:
@@ -110,16 +111,31 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+#: The override that continues an interrupted run, per subcommand that writes checkpoints.
+RESUME = {"train": "train.resume=true", "pinball": "train.resume=true"}
+
+
+def interrupted(command: str, e: KeyboardInterrupt) -> str:
+    """The line for Ctrl-C: the checkpoints written (``TrainingInterrupted.checkpoint``, or
+    ``RunInterrupted.checkpoints``) and how to resume from them."""
+    written = getattr(e, "checkpoints", None) or [c for c in [getattr(e, "checkpoint", None)] if c is not None]
+    if not written:
+        return f"cst-torchrl {command}: interrupted; no checkpoint was written"
+    line = f"cst-torchrl {command}: interrupted; checkpoint{'s' * (len(written) > 1)} written to " + ", ".join(
+        map(str, written))
+    return line + (f"; resume with the same command and {RESUME[command]}" if command in RESUME else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except InputError as e:
+    except ValueError as e:  # InputError, and the library's own checks (shapes, NaN, ...): they name the problem
         print(f"cst-torchrl {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except ValueError as e:  # the library's own checks (shapes, NaN, ...) name the problem too
-        print(f"cst-torchrl {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt as e:  # Ctrl-C; training wrote its checkpoints first
+        print(interrupted(args.command, e), file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -270,3 +270,129 @@ def test_a_logger_that_cannot_be_made_is_refused_before_any_work(tmp_path, capsy
     line = one_error_line(capsys, args[0])
     assert f"train.logger={kind} needs the {kind} package (pip install {kind})" in line
     assert not (tmp_path / "out").exists()
+
+
+WALK_ENV = '''
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+
+class Walk(EnvBase):
+    """x in [0, 1] from 0: action 1 steps +0.1, action 0 -0.05; x >= 1 ends the episode; -1 a step.
+    Its ``interrupt_at``-th step raises KeyboardInterrupt, as Ctrl-C would arrive there."""
+
+    def __init__(self, batch_size=(2,), interrupt_at=None):
+        super().__init__(batch_size=torch.Size(batch_size))
+        bs = tuple(self.batch_size)
+        self.observation_spec = Composite(observation=Bounded(0.0, 1.0, (*bs, 1), dtype=torch.float64), shape=bs)
+        self.action_spec = Categorical(2, shape=bs)
+        self.reward_spec = Unbounded((*bs, 1), dtype=torch.float64)
+        self.interrupt_at, self.steps = interrupt_at, 0
+
+    def _reset(self, td):
+        return TensorDict(observation=torch.zeros(*self.batch_size, 1, dtype=torch.float64), batch_size=self.batch_size)
+
+    def _step(self, td):
+        self.steps += 1
+        if self.steps == self.interrupt_at:
+            raise KeyboardInterrupt
+        x = (td.get("observation") + torch.where(td.get("action") == 1, 0.1, -0.05).unsqueeze(-1)).clamp(0.0, 1.0)
+        goal = x >= 1.0 - 1e-9
+        return TensorDict(observation=x, reward=-torch.ones_like(x), terminated=goal, done=goal.clone(),
+                          batch_size=self.batch_size)
+
+    def _set_seed(self, seed):
+        pass
+
+
+def demonstrate(n=2):
+    x = torch.arange(10, dtype=torch.float64)[:, None] / 10
+    return [TensorDict({"observation": x, "action": torch.ones(10, dtype=torch.long),
+                        ("next", "reward"): -torch.ones(10, 1, dtype=torch.float64)}, batch_size=[10])
+            for _ in range(n)]
+'''
+
+WALK_CONFIG = """defaults:
+  - train_schema
+  - _self_
+env: {factory: "walk_env:Walk", kwargs: {interrupt_at: null}, batched: true}
+demos: {demonstrator: "walk_env:demonstrate"}
+segment: {preset: MODELS, merge_order: 3, alignment_variance: 0}
+train: {runs: 2, episodes: 6, max_actions: 15, flat_baseline: false}
+"""
+
+
+@pytest.fixture()
+def walk(tmp_path, monkeypatch):
+    """A config for `cst-torchrl train` on :class:`Walk` (its module importable here and in the
+    spawned workers, which take this process's ``sys.path``)."""
+    (tmp_path / "walk_env.py").write_text(WALK_ENV)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    (tmp_path / "models.yaml").write_text("models:\n  - {name: x, columns: [0], low: [0], high: [1], order: 1}\n")
+    (tmp_path / "walk.yaml").write_text(WALK_CONFIG.replace("MODELS", str(tmp_path / "models.yaml")))
+    return ["train", str(tmp_path / "walk.yaml"), f"out={tmp_path / 'out'}"]
+
+
+def test_ctrl_c_while_training_names_the_checkpoint_and_the_run_resumes_from_it(walk, tmp_path, capfd):
+    out = tmp_path / "out"
+    assert main([*walk, "env.kwargs.interrupt_at=40"]) == 130  # in the worker's 40th step: 2 or more episodes done
+    lines = capfd.readouterr().err.strip().splitlines()
+    assert lines[-1] == (f"cst-torchrl train: interrupted; checkpoint written to {out / 'cst.ckpt'}; resume with the "
+                         f"same command and train.resume=true")
+    done = (out / "cst.csv").read_text().splitlines()
+    assert (out / "cst.ckpt").exists() and 2 < len(done) < 1 + 2 * 6 and not (out / "summary.json").exists()
+    assert main([*walk, "train.resume=true"]) == 0
+    rows = (out / "cst.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 6 and set(done) <= set(rows)  # the episodes before Ctrl-C are kept ...
+    bar = next(b for b in capfd.readouterr().err.split("\r") if "episodes" in b)  # the worker's bar as it starts
+    assert f"| {len(done) - 1}/12 " in bar, bar  # ... not rerun
+    assert (out / "summary.json").exists() and (out / "cst_agent.pt").exists()
+
+
+@pytest.mark.slow
+def test_a_real_ctrl_c_stops_every_process_after_its_checkpoint(walk, tmp_path):
+    """SIGINT to the command's process group, as the terminal sends it, while both agents train."""
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-m", "cst_torchrl.cli", *walk, "train.episodes=100000", "train.flat_baseline=true"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, start_new_session=True)
+    err = []
+    reader = threading.Thread(target=lambda: err.extend(iter(lambda: proc.stderr.read1(4096), b"")), daemon=True)
+    reader.start()
+    t0 = time.time()
+    while not all(re.search(rb"%s episodes: +\d+%%\|[^|]*\| *[1-9]" % a, b"".join(err)) for a in (b"cst", b"flat")):
+        assert proc.poll() is None and time.time() - t0 < 300, b"".join(err).decode()  # both agents ...
+        time.sleep(0.2)  # ... have finished an episode: both are in the training loop
+    os.killpg(proc.pid, signal.SIGINT)
+    assert proc.wait(timeout=120) == 130
+    reader.join(timeout=10)
+    last = b"".join(err).decode().strip().splitlines()[-1]
+    out = tmp_path / "out"
+    assert last == (f"cst-torchrl train: interrupted; checkpoints written to {out / 'cst.ckpt'}, {out / 'flat.ckpt'}; "
+                    f"resume with the same command and train.resume=true")
+    assert (out / "cst.ckpt").exists() and (out / "flat.ckpt").exists()
+
+
+@pytest.mark.parametrize("command, target", [
+    (["segment", "d.npz", "--models", "pinball"], "cst_torchrl.experiments.segment.run"),
+    (["ubot"], "cst_torchrl.experiments.ubot.run"),
+    (["pinball", "figure4=true"], "cst_torchrl.experiments.pinball.run"),
+])
+def test_ctrl_c_outside_training_is_one_line_too(monkeypatch, capsys, command, target):
+    def ctrl_c(*a, **k):
+        raise KeyboardInterrupt
+
+    module, _, name = target.rpartition(".")
+    monkeypatch.setattr(module + "." + name, ctrl_c)
+    assert main(command) == 130
+    out, err = capsys.readouterr()
+    assert err == f"cst-torchrl {command[0]}: interrupted; no checkpoint was written\n"

@@ -8,6 +8,8 @@ wrong type, a bad init step, a logger that cannot be made) is one
 from __future__ import annotations
 
 import dataclasses
+import shutil
+import tempfile
 from importlib import resources
 from pathlib import Path
 
@@ -38,14 +40,22 @@ def load_config(name: str, overrides: list[str] = (), config_dir: str | None = N
         raise InputError(f"no config {name}.yaml in {cdir} (give --config-dir)")
     _check_file(path, schema)
     try:
-        with initialize_config_dir(config_dir=str(cdir.resolve()), version_base=None):
-            cfg = compose(config_name=name, overrides=list(overrides))
+        cfg = _compose(path, overrides)
         _refuse_unknown_keys(cfg)
         return OmegaConf.to_object(cfg)
     except yaml.YAMLError as e:
         raise InputError(_yaml_message(e, path)) from None
     except (HydraException, OmegaConfBaseException, TypeError, ValueError) as e:
         raise InputError(f"config {name}: {_message(e)}") from None
+
+
+def _compose(path: Path, overrides) -> DictConfig:
+    """Hydra's composition of the file ``path`` alone: from a folder of its own, since Hydra takes
+    any folder beside the file as a config group (an ``out=...`` beside an existing ``out/`` fails)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copyfile(path, Path(tmp) / path.name)
+        with initialize_config_dir(config_dir=tmp, version_base=None):
+            return compose(config_name=path.stem, overrides=list(overrides))
 
 
 def _check_file(path: Path, schema: type | None) -> None:

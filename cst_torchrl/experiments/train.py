@@ -18,16 +18,28 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import os
+import signal
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from cst_torchrl.agents import TrainingInterrupted
 from cst_torchrl.experiments.config import TrainCommandConfig, logger_kind
 from cst_torchrl.trajectories import load_trajectories
 
-__all__ = ["run", "demonstrations", "build_tree", "make_env", "learn", "train_agent"]
+__all__ = ["run", "demonstrations", "build_tree", "make_env", "learn", "train_agent", "train_agents", "RunInterrupted"]
+
+
+class RunInterrupted(TrainingInterrupted):
+    """Ctrl-C during :func:`train_agents`: raised once every agent's worker has stopped, each after
+    writing its checkpoint; ``checkpoints`` lists those written (``checkpoint``: the first, or ``None``)."""
+
+    def __init__(self, checkpoints: list[Path]):
+        super().__init__(checkpoints[0] if checkpoints else None)
+        self.checkpoints = list(checkpoints)
 
 
 def _import(name: str):
@@ -153,20 +165,74 @@ def train_agent(cfg: TrainCommandConfig, name: str, out: str) -> dict:
             "primitive_share": float(log.primitive_choices.sum()) / max(int(log.choices.sum()), 1)}
 
 
+_interrupted = False  # this worker process had its Ctrl-C: it starts no further training
+
+
+def _interrupt_once(signum, frame) -> None:
+    """A worker's SIGINT: the first raises ``KeyboardInterrupt`` (``train`` then writes its
+    checkpoint); later ones, the parent's forwarded copy among them, are ignored."""
+    global _interrupted
+    if not _interrupted:
+        _interrupted = True
+        raise KeyboardInterrupt
+
+
+def _init_worker() -> None:
+    signal.signal(signal.SIGINT, _interrupt_once)
+
+
+def _train_in_worker(cfg: TrainCommandConfig, name: str, out: str) -> dict:
+    """:func:`train_agent` in a worker: an interruption is a record ``{"interrupted": checkpoint}``."""
+    if _interrupted:
+        return {"interrupted": None}
+    try:
+        return train_agent(cfg, name, out)
+    except TrainingInterrupted as e:
+        return {"interrupted": None if e.checkpoint is None else str(e.checkpoint)}
+
+
+def _outcome(future) -> dict:
+    """A worker's record after a Ctrl-C: a worker that stopped outside ``train`` wrote nothing."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        return future.result()
+    except (KeyboardInterrupt, BrokenProcessPool):
+        return {"interrupted": None}
+
+
+def train_agents(cfg: TrainCommandConfig, names: list[str], out: Path) -> list[dict]:
+    """The records of :func:`train_agent` for each agent of ``names``, each trained in a spawned
+    process of its own. Ctrl-C (the terminal's, which reaches every process, or one sent to this
+    process alone, which it passes on) stops each worker after it wrote its checkpoint; then
+    :class:`RunInterrupted` names them (``train.resume=true`` continues)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(len(names), mp_context=ctx, initializer=_init_worker) as pool:
+        futures = [pool.submit(_train_in_worker, cfg, n, str(out)) for n in names]
+        try:
+            records = [f.result() for f in futures]
+        except KeyboardInterrupt:
+            for p in mp.active_children():
+                os.kill(p.pid, signal.SIGINT)
+            records = [_outcome(f) for f in futures]
+    stopped = [r for r in records if "interrupted" in r]
+    if stopped:
+        raise RunInterrupted([Path(r["interrupted"]) for r in stopped if r["interrupted"] is not None])
+    return records
+
+
 def learn(cfg: TrainCommandConfig, out: Path, title: str) -> dict:
     """Train the CST agent on the tree saved in ``out`` (and the flat one), each in its own
     process; write ``learning_curves.png``, ``goal_rate.png`` and ``<agent>.json``; return the
     summary (goal rates and returns, overall and from episode 10 on, per episode, per run)."""
-    import multiprocessing as mp
-
     from cst_torchrl.plotting import plot_learning_curves
 
     t = cfg.train
     names = ["cst", "flat"] if t.flat_baseline else ["cst"]
-    with mp.get_context("spawn").Pool(len(names)) as pool:
-        records = pool.starmap(train_agent, [(cfg, n, str(out)) for n in names])
-        pool.close()  # workers exit on their own and release their semaphores (tqdm's lock): the
-        pool.join()   # `with` alone terminates them, and the resource tracker reports a leak at exit
+    records = train_agents(cfg, names, out)
     curves, goals, summary = {}, {}, {}
     late = slice(min(9, t.episodes - 1), None)  # episode 10 (1-based) on, or the last one of a short run
     for n, rec in zip(names, records):
