@@ -33,12 +33,12 @@ def _segment(args: argparse.Namespace) -> int:
 
 
 def _pinball(args: argparse.Namespace) -> int:
+    from cst_torchrl.experiments import figure4, pinball
     from cst_torchrl.experiments.compose import load_config
     from cst_torchrl.experiments.config import PinballConfig
-    from cst_torchrl.experiments.pinball import run
 
     cfg = load_config("pinball", args.overrides, args.config_dir, PinballConfig)
-    run(cfg)
+    (figure4.run if cfg.figure4 else pinball.run)(cfg)
     return 0
 
 

@@ -385,7 +385,7 @@ def test_a_real_ctrl_c_stops_every_process_after_its_checkpoint(walk, tmp_path):
 @pytest.mark.parametrize("command, target", [
     (["segment", "d.npz", "--models", "pinball"], "cst_torchrl.experiments.segment.run"),
     (["ubot"], "cst_torchrl.experiments.ubot.run"),
-    (["pinball", "figure4=true"], "cst_torchrl.experiments.pinball.run"),
+    (["pinball", "figure4=true"], "cst_torchrl.experiments.figure4.run"),
 ])
 def test_ctrl_c_outside_training_is_one_line_too(monkeypatch, capsys, command, target):
     def ctrl_c(*a, **k):

@@ -3,11 +3,13 @@
 demonstrations (automatic planner, or a recorded set) -> segmentation (the second demonstration
 of each pair biased toward the first's changepoints) -> skill tree -> Figure 3 -> CST agents and
 flat Sarsa agents trained from it -> learning curves (Figure 4 without its skill-chaining curves;
-``figure4=true``: the whole Figure 4, :mod:`cst_torchrl.experiments.figure4`).
+``figure4=true``: the whole Figure 4, :mod:`cst_torchrl.experiments.figure4`, which imports this
+module and not the other way round).
 Segmentation, merging and learning are ``cst-torchrl train``'s (:mod:`cst_torchrl.experiments.train`)
 with PinBall's preset (:func:`preset`).
 
-This is the integration layer: it is the one part of ``cst_torchrl`` that imports a domain.
+With :mod:`cst_torchrl.experiments.ubot`, the part of ``cst_torchrl`` that imports a domain
+(``envs.pinball``, inside functions).
 """
 
 from __future__ import annotations
@@ -84,12 +86,11 @@ def preset(cfg: PinballConfig) -> TrainCommandConfig:
 
 
 def run(cfg: PinballConfig) -> dict:
-    """The whole pipeline (with ``cfg.figure4``: the Figure-4 experiment,
-    :mod:`cst_torchrl.experiments.figure4`); returns a summary (also ``summary.json`` under ``cfg.out``)."""
+    """The whole pipeline; returns a summary (also ``summary.json`` under ``cfg.out``). The
+    Figure-4 experiment (``cfg.figure4``) is :func:`cst_torchrl.experiments.figure4.run`, which
+    builds on this module (``cst-torchrl pinball figure4=true`` calls it)."""
     if cfg.figure4:
-        from cst_torchrl.experiments.figure4 import run as figure4
-
-        return figure4(cfg)
+        raise ValueError("figure4=true: that is cst_torchrl.experiments.figure4.run(cfg)")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
