@@ -97,28 +97,8 @@ def run(cfg: UBotConfig, *, with_replay: bool = True, figures_out: bool = True, 
     demos, degraded = data.demonstrations(cfg)
     _log(verbose, f"[1/6] {len(demos)} demonstrations ({int(degraded.sum())} degraded: "
          f"{degraded.nonzero().squeeze(-1).tolist()}), {min(map(len, demos))}-{max(map(len, demos))} steps")
-    det = data.detector(cfg)
-    models = det.models
-    t0 = time.perf_counter()
-    row_chains, picked = data.segment(demos, det, cfg, torch.Generator().manual_seed(int(cfg.seed)))
-    chains = [data.expand(c, rows, len(td)) for c, td, (rows, _) in zip(row_chains, demos, picked)]
-    q = cfg.quality
-    quality = assess_chains(chains, z_threshold=float(q.z_threshold), min_scale=float(q.min_scale),
-                            expected_segments=q.expected_segments, min_segment_length=q.min_segment_length)
-    per_demo = [score(i, td, c, bool(degraded[i]), qi) for i, (td, c, qi) in enumerate(zip(demos, chains, quality))]
-    _log(verbose, f"[2/6] segmented in one batched call ({time.perf_counter() - t0:.1f} s)")
-    for d in per_demo:
-        tag = ("degraded" if d["degraded"] else "clean   ") + (" FLAGGED" if d["flagged"] else "        ")
-        _log(verbose, f"   demo {d['index']:2d} {tag} z={d['quality']['z']:6.1f} {len(d['segments']):2d} segs  "
-             + " ".join(f"{s['abstraction']}[{s['start']}-{s['end']}]" for s in d["segments"]))
-    flagged = [d["flagged"] for d in per_demo]
-    keep = [i for i, f in enumerate(flagged) if not f]
-    clean = [d for d in per_demo if not d["degraded"]]
-    a_to_f = [d for d in clean if d["chain_is_a_to_f"]]
-    _log(verbose, f"[3/6] flagged {[i for i, f in enumerate(flagged) if f]}; flag = truth on "
-         f"{sum(f == bool(g) for f, g in zip(flagged, degraded))}/{len(demos)}; clean demos giving a-f: "
-         f"{len(a_to_f)}/{len(clean)}")
-
+    models, row_chains, picked, chains, per_demo = _segment(cfg, demos, degraded, verbose)
+    flagged, keep, clean, a_to_f = _flags(per_demo, degraded, verbose)
     tree, path, on_path = merge(row_chains, demos, picked, keep, models, cfg)
     chain_names = [tree.nodes[n].model_name for n in path]
     _log(verbose, f"[4/6] merged {len(keep)} kept chains into {len(tree)} nodes ({len(tree.roots)} roots); "
@@ -131,23 +111,8 @@ def run(cfg: UBotConfig, *, with_replay: bool = True, figures_out: bool = True, 
     if not with_replay:
         replay = {"error": "replay not run"}
     elif chain_names == list(SKILL_ABSTRACTIONS):
-        skills = [skill_data(tree, n, keep, demos, chains, models) for n in path]
-        t0 = time.perf_counter()
-        replay = replay_experiment(skills, cfg, list(cfg.replay.perturbation), progress=verbose)
-        replay["extra_perturbations"] = [
-            {k: v for k, v in replay_experiment(skills, cfg, list(p), progress=verbose).items() if not k.startswith("_")}
-            for p in cfg.replay.extra_perturbations or []]
-        rows = [{"skill": SKILLS[k], "abstraction": chain_names[k], "description": SKILL_DESCRIPTIONS[k],
-                 "demos_needed": replay["demos_needed"][k], "paper": PAPER_DEMOS_NEEDED[k]} for k in range(len(SKILLS))]
-        _log(verbose, f"[5/6] replayed the regressed skills ({time.perf_counter() - t0:.1f} s); "
-             f"demonstrations per skill {[len(s.observations) for s in skills]}")
-        for k, r in enumerate(rows):
-            _log(verbose, f"   {r['skill']}  {r['abstraction']:16s} {r['description']:18s} "
-                 f"{replay['full']['success'][k]:2d}/{replay['trials']}  by n: {replay['success_by_demos'][k]}  "
-                 f"needed {r['demos_needed']} (paper {r['paper']})")
-        for e in replay["extra_perturbations"]:
-            _log(verbose, f"   perturbation +-{e['perturbation']}: success {e['full']['success']}, "
-                 f"whole task {e['full']['task_success']}/{e['trials']}, needed {e['demos_needed']}")
+        replay, rows = _replay([skill_data(tree, n, keep, demos, chains, models) for n in path], chain_names, cfg,
+                               verbose)
     else:
         _log(verbose, f"[5/6] the merged chain is {chain_names}, not a-f: no replay")
 
@@ -179,6 +144,58 @@ def run(cfg: UBotConfig, *, with_replay: bool = True, figures_out: bool = True, 
         _log(verbose, f"[6/6] wrote {', '.join(sorted(p.name for p in out.iterdir()))} to {out}")
     _log(verbose, f"done in {summary['seconds']:.0f} s")
     return result
+
+
+def _segment(cfg: UBotConfig, demos, degraded, verbose: bool):
+    """Stage 2: the detector's models, the chains over the regression rows and those rows, the
+    chains over every step, and each demonstration's score (flag included)."""
+    det = data.detector(cfg)
+    t0 = time.perf_counter()
+    row_chains, picked = data.segment(demos, det, cfg, torch.Generator().manual_seed(int(cfg.seed)))
+    chains = [data.expand(c, rows, len(td)) for c, td, (rows, _) in zip(row_chains, demos, picked)]
+    q = cfg.quality
+    quality = assess_chains(chains, z_threshold=float(q.z_threshold), min_scale=float(q.min_scale),
+                            expected_segments=q.expected_segments, min_segment_length=q.min_segment_length)
+    per_demo = [score(i, td, c, bool(degraded[i]), qi) for i, (td, c, qi) in enumerate(zip(demos, chains, quality))]
+    _log(verbose, f"[2/6] segmented in one batched call ({time.perf_counter() - t0:.1f} s)")
+    for d in per_demo:
+        tag = ("degraded" if d["degraded"] else "clean   ") + (" FLAGGED" if d["flagged"] else "        ")
+        _log(verbose, f"   demo {d['index']:2d} {tag} z={d['quality']['z']:6.1f} {len(d['segments']):2d} segs  "
+             + " ".join(f"{s['abstraction']}[{s['start']}-{s['end']}]" for s in d["segments"]))
+    return det.models, row_chains, picked, chains, per_demo
+
+
+def _flags(per_demo: list[dict], degraded, verbose: bool):
+    """Stage 3: each demonstration's flag, the kept ones, the clean ones and those giving a-f."""
+    flagged = [d["flagged"] for d in per_demo]
+    keep = [i for i, f in enumerate(flagged) if not f]
+    clean = [d for d in per_demo if not d["degraded"]]
+    a_to_f = [d for d in clean if d["chain_is_a_to_f"]]
+    _log(verbose, f"[3/6] flagged {[i for i, f in enumerate(flagged) if f]}; flag = truth on "
+         f"{sum(f == bool(g) for f, g in zip(flagged, degraded))}/{len(per_demo)}; clean demos giving a-f: "
+         f"{len(a_to_f)}/{len(clean)}")
+    return flagged, keep, clean, a_to_f
+
+
+def _replay(skills, chain_names: list[str], cfg: UBotConfig, verbose: bool) -> tuple[dict, list[dict]]:
+    """Stage 5: the regressed skills replayed (and at the extra perturbations); Figure 6's rows."""
+    t0 = time.perf_counter()
+    replay = replay_experiment(skills, cfg, list(cfg.replay.perturbation), progress=verbose)
+    replay["extra_perturbations"] = [
+        {k: v for k, v in replay_experiment(skills, cfg, list(p), progress=verbose).items() if not k.startswith("_")}
+        for p in cfg.replay.extra_perturbations or []]
+    rows = [{"skill": SKILLS[k], "abstraction": chain_names[k], "description": SKILL_DESCRIPTIONS[k],
+             "demos_needed": replay["demos_needed"][k], "paper": PAPER_DEMOS_NEEDED[k]} for k in range(len(SKILLS))]
+    _log(verbose, f"[5/6] replayed the regressed skills ({time.perf_counter() - t0:.1f} s); "
+         f"demonstrations per skill {[len(s.observations) for s in skills]}")
+    for k, r in enumerate(rows):
+        _log(verbose, f"   {r['skill']}  {r['abstraction']:16s} {r['description']:18s} "
+             f"{replay['full']['success'][k]:2d}/{replay['trials']}  by n: {replay['success_by_demos'][k]}  "
+             f"needed {r['demos_needed']} (paper {r['paper']})")
+    for e in replay["extra_perturbations"]:
+        _log(verbose, f"   perturbation +-{e['perturbation']}: success {e['full']['success']}, "
+             f"whole task {e['full']['task_success']}/{e['trials']}, needed {e['demos_needed']}")
+    return replay, rows
 
 
 def _sub(cfg: UBotConfig, *keys: str) -> dict:
