@@ -166,14 +166,16 @@ def train_agent(cfg: TrainCommandConfig, name: str, out: str) -> dict:
 
 
 _interrupted = False  # this worker process had its Ctrl-C: it starts no further training
+_training = False  # ... and is inside _train_in_worker, where a Ctrl-C stops it (idle, it ignores one)
 
 
 def _interrupt_once(signum, frame) -> None:
-    """A worker's SIGINT: the first raises ``KeyboardInterrupt`` (``train`` then writes its
-    checkpoint); later ones, the parent's forwarded copy among them, are ignored."""
+    """A worker's SIGINT: the first one while it trains raises ``KeyboardInterrupt`` (``train``
+    then writes its checkpoint); later ones, the parent's forwarded copy among them, and one while
+    it waits for work (whose death would break the pool and kill the others) are only noted."""
     global _interrupted
-    if not _interrupted:
-        _interrupted = True
+    first, _interrupted = not _interrupted, True
+    if first and _training:
         raise KeyboardInterrupt
 
 
@@ -183,12 +185,16 @@ def _init_worker() -> None:
 
 def _train_in_worker(cfg: TrainCommandConfig, name: str, out: str) -> dict:
     """:func:`train_agent` in a worker: an interruption is a record ``{"interrupted": checkpoint}``."""
-    if _interrupted:
-        return {"interrupted": None}
+    global _training
+    _training = True
     try:
+        if _interrupted:
+            return {"interrupted": None}
         return train_agent(cfg, name, out)
     except TrainingInterrupted as e:
         return {"interrupted": None if e.checkpoint is None else str(e.checkpoint)}
+    finally:
+        _training = False
 
 
 def _outcome(future) -> dict:
