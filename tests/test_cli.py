@@ -123,7 +123,7 @@ T5 = dict(observation=np.zeros((5, 2)), reward=np.zeros(5))
     dict(episode_start=np.array([0, 3]), done=np.array([0, 0, 1, 0, 0])),  # several: their union
 ])
 def test_trajectory_boundaries_in_their_common_forms(tmp_path, boundaries):
-    from cst_torchrl.cli import load_trajectories
+    from cst_torchrl.trajectories import load_trajectories
 
     np.savez(tmp_path / "set.npz", **T5, **boundaries)
     assert [len(t["observation"]) for t in load_trajectories(tmp_path / "set.npz")] == [3, 2]
@@ -177,7 +177,7 @@ def test_configs_ship_with_the_package(data, capsys):
 
     from setuptools import find_packages
 
-    from cst_torchrl.cli import default_config_dir
+    from cst_torchrl.experiments.compose import default_config_dir
 
     root = Path(__file__).resolve().parents[1]
     listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
@@ -186,3 +186,213 @@ def test_configs_ship_with_the_package(data, capsys):
     d, _, _ = data
     assert main(["segment", str(d / "d.npz"), "--models", "pinball"]) == 2  # the shipped model set, by name
     assert "unknown column 2" in capsys.readouterr().err
+
+
+def one_error_line(capsys, command: str) -> str:
+    """The one line a refused command wrote (standard error; nothing on standard output)."""
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert out == "" and len(lines) == 1 and lines[0].startswith(f"cst-torchrl {command}: error: "), err
+    return lines[0]
+
+
+SCHEMA_OF = {"pinball": "pinball_schema", "ubot": "ubot_schema", "train": "train_schema"}
+
+
+def config_args(command: str, folder) -> list[str]:
+    """``command``'s arguments that read the config in ``folder`` (``train`` takes a file, ``cfg.yaml``)."""
+    return ["train", str(folder / "cfg.yaml")] if command == "train" else [command, "--config-dir", str(folder)]
+
+
+@pytest.mark.parametrize("command", ["pinball", "ubot", "train"])
+def test_a_config_file_that_is_not_yaml_is_one_line(tmp_path, capsys, command):
+    name = "cfg" if command == "train" else command
+    (tmp_path / f"{name}.yaml").write_text(f"defaults:\n  - {SCHEMA_OF[command]}\n  - _self_\ntrain: [unclosed\n")
+    assert main([*config_args(command, tmp_path), f"out={tmp_path / 'out'}"]) == 2
+    line = one_error_line(capsys, command)
+    assert f"{tmp_path / name}.yaml: not valid YAML: expected ',' or ']'" in line and "(line 5, column 1)" in line
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("command", ["pinball", "ubot", "train"])
+def test_a_config_without_its_schema_is_one_line(tmp_path, capsys, command):
+    name = "cfg" if command == "train" else command
+    (tmp_path / f"{name}.yaml").write_text("seed: 0\ntrain:\n  runs: 2\n")  # no defaults list: untyped
+    assert main([*config_args(command, tmp_path), f"out={tmp_path / 'out'}"]) == 2
+    line = one_error_line(capsys, command)
+    assert f"{name}.yaml: names no schema in its defaults list (it should begin with defaults: " \
+           f"[{SCHEMA_OF[command]}, _self_])" in line
+    other = "ubot_schema" if command != "ubot" else "pinball_schema"
+    (tmp_path / f"{name}.yaml").write_text(f"defaults:\n  - {other}\n  - _self_\n")  # another command's config
+    assert main([*config_args(command, tmp_path), f"out={tmp_path / 'out'}"]) == 2
+    assert "this command reads a " in one_error_line(capsys, command)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "mountaincar", "env.idd=3"], "unknown key env.idd (EnvConfig has batched, factory, id, imports, kwargs)"),
+    (["train", "mountaincar", "train.cst.options.ordr=3"], "unknown key train.cst.options.ordr (OptionConfig has "),
+    (["pinball", "train.rnus=2"], "unknown key train.rnus (TrainConfig has cst, episodes, flat, "),
+    (["pinball", "+train.rnus=2"], "unknown key train.rnus (TrainConfig has cst, episodes, flat, "),
+    (["pinball", "fig4.skill_chaining.ordr=2"], "unknown key fig4.skill_chaining.ordr (SkillChainingConfig has "),
+    (["ubot", "merge.prior.w=1"], "unknown key merge.prior.w (PriorConfig has u, v, weight_var)"),
+    (["pinball", "engine=spark"], "engine=spark: Invalid value 'spark', expected one of [local, ray]"),
+    (["pinball", "train"], "Error parsing override 'train': missing EQUAL"),
+])
+def test_an_unknown_key_is_named_in_full(tmp_path, capsys, args, message):
+    assert main([*args, f"out={tmp_path / 'out'}"]) == 2
+    line = one_error_line(capsys, args[0])
+    assert message in line, line
+    assert not (tmp_path / "out").exists()
+
+
+def missing_logger() -> str:
+    import importlib.util
+
+    missing = [k for k in ("tensorboard", "wandb", "mlflow") if importlib.util.find_spec(k) is None]
+    if not missing:
+        pytest.skip("every logger backend is installed")
+    return missing[0]
+
+
+@pytest.mark.parametrize("args", [["train", "mountaincar"], ["pinball"], ["pinball", "figure4=true"]])
+def test_a_logger_that_cannot_be_made_is_refused_before_any_work(tmp_path, capsys, monkeypatch, args):
+    import cst_torchrl.experiments.pinball as pinball
+    import cst_torchrl.experiments.train as train
+
+    def no_work(*a, **k):
+        raise AssertionError("work began")
+
+    monkeypatch.setattr(pinball, "demonstrations", no_work)
+    monkeypatch.setattr(train, "demonstrations", no_work)
+    kind = missing_logger()
+    assert main([*args, f"out={tmp_path / 'out'}", f"train.logger={kind}"]) == 2
+    line = one_error_line(capsys, args[0])
+    assert f"train.logger={kind} needs the {kind} package (pip install {kind})" in line
+    assert not (tmp_path / "out").exists()
+
+
+WALK_ENV = '''
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+
+class Walk(EnvBase):
+    """x in [0, 1] from 0: action 1 steps +0.1, action 0 -0.05; x >= 1 ends the episode; -1 a step.
+    Its ``interrupt_at``-th step raises KeyboardInterrupt, as Ctrl-C would arrive there."""
+
+    def __init__(self, batch_size=(2,), interrupt_at=None):
+        super().__init__(batch_size=torch.Size(batch_size))
+        bs = tuple(self.batch_size)
+        self.observation_spec = Composite(observation=Bounded(0.0, 1.0, (*bs, 1), dtype=torch.float64), shape=bs)
+        self.action_spec = Categorical(2, shape=bs)
+        self.reward_spec = Unbounded((*bs, 1), dtype=torch.float64)
+        self.interrupt_at, self.steps = interrupt_at, 0
+
+    def _reset(self, td):
+        return TensorDict(observation=torch.zeros(*self.batch_size, 1, dtype=torch.float64), batch_size=self.batch_size)
+
+    def _step(self, td):
+        self.steps += 1
+        if self.steps == self.interrupt_at:
+            raise KeyboardInterrupt
+        x = (td.get("observation") + torch.where(td.get("action") == 1, 0.1, -0.05).unsqueeze(-1)).clamp(0.0, 1.0)
+        goal = x >= 1.0 - 1e-9
+        return TensorDict(observation=x, reward=-torch.ones_like(x), terminated=goal, done=goal.clone(),
+                          batch_size=self.batch_size)
+
+    def _set_seed(self, seed):
+        pass
+
+
+def demonstrate(n=2):
+    x = torch.arange(10, dtype=torch.float64)[:, None] / 10
+    return [TensorDict({"observation": x, "action": torch.ones(10, dtype=torch.long),
+                        ("next", "reward"): -torch.ones(10, 1, dtype=torch.float64)}, batch_size=[10])
+            for _ in range(n)]
+'''
+
+WALK_CONFIG = """defaults:
+  - train_schema
+  - _self_
+env: {factory: "walk_env:Walk", kwargs: {interrupt_at: null}, batched: true}
+demos: {demonstrator: "walk_env:demonstrate"}
+segment: {preset: MODELS, merge_order: 3, alignment_variance: 0}
+train: {runs: 2, episodes: 6, max_actions: 15, flat_baseline: false}
+"""
+
+
+@pytest.fixture()
+def walk(tmp_path, monkeypatch):
+    """A config for `cst-torchrl train` on :class:`Walk` (its module importable here and in the
+    spawned workers, which take this process's ``sys.path``)."""
+    (tmp_path / "walk_env.py").write_text(WALK_ENV)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    (tmp_path / "models.yaml").write_text("models:\n  - {name: x, columns: [0], low: [0], high: [1], order: 1}\n")
+    (tmp_path / "walk.yaml").write_text(WALK_CONFIG.replace("MODELS", str(tmp_path / "models.yaml")))
+    return ["train", str(tmp_path / "walk.yaml"), f"out={tmp_path / 'out'}"]
+
+
+def test_ctrl_c_while_training_names_the_checkpoint_and_the_run_resumes_from_it(walk, tmp_path, capfd):
+    out = tmp_path / "out"
+    assert main([*walk, "env.kwargs.interrupt_at=40"]) == 130  # in the worker's 40th step: 2 or more episodes done
+    lines = capfd.readouterr().err.strip().splitlines()
+    assert lines[-1] == (f"cst-torchrl train: interrupted; checkpoint written to {out / 'cst.ckpt'}; resume with the "
+                         f"same command and train.resume=true")
+    done = (out / "cst.csv").read_text().splitlines()
+    assert (out / "cst.ckpt").exists() and 2 < len(done) < 1 + 2 * 6 and not (out / "summary.json").exists()
+    assert main([*walk, "train.resume=true"]) == 0
+    rows = (out / "cst.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 6 and set(done) <= set(rows)  # the episodes before Ctrl-C are kept ...
+    bar = next(b for b in capfd.readouterr().err.split("\r") if "episodes" in b)  # the worker's bar as it starts
+    assert f"| {len(done) - 1}/12 " in bar, bar  # ... not rerun
+    assert (out / "summary.json").exists() and (out / "cst_agent.pt").exists()
+
+
+@pytest.mark.slow
+def test_a_real_ctrl_c_stops_every_process_after_its_checkpoint(walk, tmp_path):
+    """SIGINT to the command's process group, as the terminal sends it, while both agents train."""
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-m", "cst_torchrl.cli", *walk, "train.episodes=100000", "train.flat_baseline=true"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, start_new_session=True)
+    err = []
+    reader = threading.Thread(target=lambda: err.extend(iter(lambda: proc.stderr.read1(4096), b"")), daemon=True)
+    reader.start()
+    t0 = time.time()
+    while not all(re.search(rb"%s episodes: +\d+%%\|[^|]*\| *[1-9]" % a, b"".join(err)) for a in (b"cst", b"flat")):
+        assert proc.poll() is None and time.time() - t0 < 300, b"".join(err).decode()  # both agents ...
+        time.sleep(0.2)  # ... have finished an episode: both are in the training loop
+    os.killpg(proc.pid, signal.SIGINT)
+    assert proc.wait(timeout=120) == 130
+    reader.join(timeout=10)
+    last = b"".join(err).decode().strip().splitlines()[-1]
+    out = tmp_path / "out"
+    assert last == (f"cst-torchrl train: interrupted; checkpoints written to {out / 'cst.ckpt'}, {out / 'flat.ckpt'}; "
+                    f"resume with the same command and train.resume=true")
+    assert (out / "cst.ckpt").exists() and (out / "flat.ckpt").exists()
+
+
+@pytest.mark.parametrize("command, target", [
+    (["segment", "d.npz", "--models", "pinball"], "cst_torchrl.experiments.segment.run"),
+    (["ubot"], "cst_torchrl.experiments.ubot.run"),
+    (["pinball", "figure4=true"], "cst_torchrl.experiments.figure4.run"),
+])
+def test_ctrl_c_outside_training_is_one_line_too(monkeypatch, capsys, command, target):
+    def ctrl_c(*a, **k):
+        raise KeyboardInterrupt
+
+    module, _, name = target.rpartition(".")
+    monkeypatch.setattr(module + "." + name, ctrl_c)
+    assert main(command) == 130
+    out, err = capsys.readouterr()
+    assert err == f"cst-torchrl {command[0]}: interrupted; no checkpoint was written\n"

@@ -366,7 +366,7 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
     tr = Trainer(agent, env, episodes, runs, seed, envs_per_run, max_episode_steps, observation_key, device, backend)
     ckpt = Path(checkpoint_path) if checkpoint_path is not None else None
     if resume and ckpt is not None and ckpt.exists():
-        tr.load_state_dict(read_checkpoint(ckpt, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "training checkpoint"),
+        tr.load_state_dict(read_checkpoint(ckpt, CHECKPOINT_FORMAT, CHECKPOINT_VERSION),
                            str(ckpt))
     bar = None
     if progress:

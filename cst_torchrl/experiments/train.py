@@ -16,19 +16,30 @@ This module imports no domain: the env, the demonstrator and the preset are name
 from __future__ import annotations
 
 import dataclasses
-
 import importlib
-import importlib.util
 import json
+import os
+import signal
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from cst_torchrl.experiments.config import TrainCommandConfig
+from cst_torchrl.agents import TrainingInterrupted
+from cst_torchrl.experiments.config import TrainCommandConfig, logger_kind
+from cst_torchrl.trajectories import load_trajectories
 
-__all__ = ["run", "demonstrations", "build_tree", "make_env", "learn", "train_agent"]
+__all__ = ["run", "demonstrations", "build_tree", "make_env", "learn", "train_agent", "train_agents", "RunInterrupted"]
+
+
+class RunInterrupted(TrainingInterrupted):
+    """Ctrl-C during :func:`train_agents`: raised once every agent's worker has stopped, each after
+    writing its checkpoint; ``checkpoints`` lists those written (``checkpoint``: the first, or ``None``)."""
+
+    def __init__(self, checkpoints: list[Path]):
+        super().__init__(checkpoints[0] if checkpoints else None)
+        self.checkpoints = list(checkpoints)
 
 
 def _import(name: str):
@@ -49,8 +60,6 @@ def demonstrations(cfg: TrainCommandConfig) -> list[dict]:
     if (d.path is None) == (d.demonstrator is None):
         raise ValueError("demos: give exactly one of path (a saved TensorDict directory or .npz) and demonstrator")
     if d.path is not None:
-        from cst_torchrl.cli import load_trajectories
-
         trajs = load_trajectories(d.path)
         if any("action" not in t for t in trajs):
             raise ValueError(f"{d.path}: the demonstrations need their actions ('action')")
@@ -125,19 +134,6 @@ def make_env(cfg: TrainCommandConfig, runs: int):
     return env
 
 
-_LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
-
-
-def logger_kind(kind) -> str:
-    """``kind`` (a :class:`~cst_torchrl.experiments.config.Logger`) as TorchRL's name; a backend
-    whose package is missing is one clear error."""
-    kind = getattr(kind, "value", kind)
-    package = _LOGGER_PACKAGES.get(kind)
-    if package is not None and importlib.util.find_spec(package) is None:
-        raise ValueError(f"train.logger={kind} needs the {package} package (pip install {package})")
-    return kind
-
-
 def make_logger(kind, log_dir: Path, name: str):
     """The TorchRL logger ``kind`` writing under ``log_dir`` as experiment ``name`` (``None`` for ``none``)."""
     from torchrl.record.loggers import get_logger
@@ -169,20 +165,80 @@ def train_agent(cfg: TrainCommandConfig, name: str, out: str) -> dict:
             "primitive_share": float(log.primitive_choices.sum()) / max(int(log.choices.sum()), 1)}
 
 
+_interrupted = False  # this worker process had its Ctrl-C: it starts no further training
+_training = False  # ... and is inside _train_in_worker, where a Ctrl-C stops it (idle, it ignores one)
+
+
+def _interrupt_once(signum, frame) -> None:
+    """A worker's SIGINT: the first one while it trains raises ``KeyboardInterrupt`` (``train``
+    then writes its checkpoint); later ones, the parent's forwarded copy among them, and one while
+    it waits for work (whose death would break the pool and kill the others) are only noted."""
+    global _interrupted
+    first, _interrupted = not _interrupted, True
+    if first and _training:
+        raise KeyboardInterrupt
+
+
+def _init_worker() -> None:
+    signal.signal(signal.SIGINT, _interrupt_once)
+
+
+def _train_in_worker(cfg: TrainCommandConfig, name: str, out: str) -> dict:
+    """:func:`train_agent` in a worker: an interruption is a record ``{"interrupted": checkpoint}``."""
+    global _training
+    _training = True
+    try:
+        if _interrupted:
+            return {"interrupted": None}
+        return train_agent(cfg, name, out)
+    except TrainingInterrupted as e:
+        return {"interrupted": None if e.checkpoint is None else str(e.checkpoint)}
+    finally:
+        _training = False
+
+
+def _outcome(future) -> dict:
+    """A worker's record after a Ctrl-C: a worker that stopped outside ``train`` wrote nothing."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        return future.result()
+    except (KeyboardInterrupt, BrokenProcessPool):
+        return {"interrupted": None}
+
+
+def train_agents(cfg: TrainCommandConfig, names: list[str], out: Path) -> list[dict]:
+    """The records of :func:`train_agent` for each agent of ``names``, each trained in a spawned
+    process of its own. Ctrl-C (the terminal's, which reaches every process, or one sent to this
+    process alone, which it passes on) stops each worker after it wrote its checkpoint; then
+    :class:`RunInterrupted` names them (``train.resume=true`` continues)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(len(names), mp_context=ctx, initializer=_init_worker) as pool:
+        futures = [pool.submit(_train_in_worker, cfg, n, str(out)) for n in names]
+        try:
+            records = [f.result() for f in futures]
+        except KeyboardInterrupt:
+            for p in mp.active_children():
+                os.kill(p.pid, signal.SIGINT)
+            records = [_outcome(f) for f in futures]
+    stopped = [r for r in records if "interrupted" in r]
+    if stopped:
+        raise RunInterrupted([Path(r["interrupted"]) for r in stopped if r["interrupted"] is not None])
+    return records
+
+
 def learn(cfg: TrainCommandConfig, out: Path, title: str) -> dict:
     """Train the CST agent on the tree saved in ``out`` (and the flat one), each in its own
     process; write ``learning_curves.png``, ``goal_rate.png`` and ``<agent>.json``; return the
     summary (goal rates and returns, overall and from episode 10 on, per episode, per run)."""
-    import multiprocessing as mp
-
     from cst_torchrl.plotting import plot_learning_curves
 
     t = cfg.train
     names = ["cst", "flat"] if t.flat_baseline else ["cst"]
-    with mp.get_context("spawn").Pool(len(names)) as pool:
-        records = pool.starmap(train_agent, [(cfg, n, str(out)) for n in names])
-        pool.close()  # workers exit on their own and release their semaphores (tqdm's lock): the
-        pool.join()   # `with` alone terminates them, and the resource tracker reports a leak at exit
+    records = train_agents(cfg, names, out)
     curves, goals, summary = {}, {}, {}
     late = slice(min(9, t.episodes - 1), None)  # episode 10 (1-based) on, or the last one of a short run
     for n, rec in zip(names, records):
@@ -212,7 +268,7 @@ def run(cfg: TrainCommandConfig) -> dict:
     from cst_torchrl.presets import load_preset
 
     load_preset(cfg.segment.preset)  # a malformed preset is refused before any work
-    logger_kind(cfg.train.logger)  # likewise a logger whose backend is not installed
+    logger_kind(cfg.train.logger)  # likewise a logger whose backend is not installed (a config built in Python)
     make_env(cfg, cfg.train.runs).close()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
