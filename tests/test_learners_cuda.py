@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from cst_torchrl.learners import InitiationClassifier, LinearQ, ridge_cv
+from cst_torchrl.learners import InitiationClassifier, LinearQ, TDConfig, ridge_cv
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
@@ -17,7 +17,7 @@ def test_linear_q_on_cuda_matches_cpu():
     rew, term = torch.randn(B, dtype=torch.float64), torch.rand(B) < 0.3
     out = []
     for dev in ("cpu", "cuda"):
-        q = LinearQ(R, A, m, O, alpha=0.1, dtype=torch.float64, device=dev)
+        q = LinearQ(R, A, m, O, TDConfig(alpha=0.1), dtype=torch.float64, device=dev)
         to = lambda t: t.to(dev)
         for _ in range(3):
             q.sarsa_update(to(phi), to(act), to(rew), to(nphi), to(nact), to(term), to(run), to(opt),

@@ -152,17 +152,14 @@ def test_per_pair_sweep_counts_follow_new_points():
 
 
 def test_compiled_sweeps_equal_the_torch_reference():
-    from cst_torchrl.learners.kernels import torch_reference
-
     x, y = _disc_data(200, 3)
     g = torch.Generator().manual_seed(4)
     s = torch.rand(40, 2, generator=g, dtype=torch.float64)
     clfs = []
-    for ref in (False, True):
-        clf = InitiationClassifier(2, 3, dim=2, dtype=torch.float64, max_sweeps=300)
-        with torch_reference() if ref else torch.no_grad():
-            clf.fit(x, torch.arange(len(x)) % 2, torch.arange(len(x)) % 3, y, background="none")
-            clf.add(s, s[:, 0] > 0.5, torch.arange(40) % 2, 1)  # 20 points a pair: 300 sweeps (the cap)
+    for backend in ("numba", "torch"):
+        clf = InitiationClassifier(2, 3, dim=2, dtype=torch.float64, max_sweeps=300, backend=backend)
+        clf.fit(x, torch.arange(len(x)) % 2, torch.arange(len(x)) % 3, y, background="none")
+        clf.add(s, s[:, 0] > 0.5, torch.arange(40) % 2, 1)  # 20 points a pair: 300 sweeps (the cap)
         clfs.append(clf)
     assert clfs[0].fitted.all()
     torch.testing.assert_close(clfs[0].weight, clfs[1].weight, rtol=1e-9, atol=1e-9)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from cst_torchrl.basis import FourierBasis
-from cst_torchrl.learners import LinearQ, discounted_sum, epsilon_greedy
+from cst_torchrl.learners import LinearQ, TDConfig, discounted_sum, epsilon_greedy
 
 
 def _gen(seed=0):
@@ -14,7 +14,7 @@ def _gen(seed=0):
 
 
 def test_sarsa_update_equals_hand_computation():
-    q = LinearQ(1, 2, 3, alpha=0.5, step_scales=torch.tensor([1.0, 0.5, 0.25]), gamma=0.9, dtype=torch.float64)
+    q = LinearQ(1, 2, 3, step_scales=torch.tensor([1.0, 0.5, 0.25]), dtype=torch.float64, config=TDConfig(alpha=0.5, gamma=0.9))
     q.weight[0, 0] = torch.tensor([[1.0, 2.0, 3.0], [-1.0, 0.0, 1.0]], dtype=torch.float64)
     phi = torch.tensor([[1.0, 0.5, -1.0]], dtype=torch.float64)
     nphi = torch.tensor([[0.0, 1.0, 2.0]], dtype=torch.float64)
@@ -30,7 +30,7 @@ def test_sarsa_update_equals_hand_computation():
 
 
 def test_q_learning_update_uses_max_and_terminal_drops_bootstrap():
-    q = LinearQ(1, 3, 2, alpha=1.0, gamma=1.0, dtype=torch.float64)
+    q = LinearQ(1, 3, 2, dtype=torch.float64, config=TDConfig(alpha=1.0, gamma=1.0))
     q.weight[0, 0] = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 4.0]], dtype=torch.float64)
     phi = torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=torch.float64)
     nphi = torch.tensor([[1.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
@@ -42,7 +42,7 @@ def test_q_learning_update_uses_max_and_terminal_drops_bootstrap():
 
 def test_smdp_update_discounts_by_gamma_to_the_k():
     gamma, k = 0.9, 3
-    q = LinearQ(1, 2, 2, alpha=0.1, gamma=gamma, dtype=torch.float64)
+    q = LinearQ(1, 2, 2, dtype=torch.float64, config=TDConfig(alpha=0.1, gamma=gamma))
     q.weight[0, 0] = torch.tensor([[0.5, -0.5], [2.0, 1.0]], dtype=torch.float64)
     rewards = torch.tensor([[1.0, -1.0, 2.0]], dtype=torch.float64)
     G = discounted_sum(rewards, gamma)
@@ -62,9 +62,9 @@ def test_repeated_indices_accumulate_like_a_sequential_loop():
     """One (run, option), different actions, bootstraps reading an action nobody updates."""
     torch.manual_seed(0)
     R, O, A, m, B = 2, 3, 4, 5, 6
-    base = LinearQ(R, A, m, O, alpha=0.3, gamma=0.95, step_scales=torch.rand(m) + 0.5, dtype=torch.float64)
+    base = LinearQ(R, A, m, O, step_scales=torch.rand(m) + 0.5, dtype=torch.float64, config=TDConfig(alpha=0.3, gamma=0.95))
     base.weight.normal_()
-    seq = LinearQ(R, A, m, O, alpha=0.3, gamma=0.95, step_scales=base.step_scales, dtype=torch.float64)
+    seq = LinearQ(R, A, m, O, step_scales=base.step_scales, dtype=torch.float64, config=TDConfig(alpha=0.3, gamma=0.95))
     seq.weight.copy_(base.weight)
     phi = torch.randn(B, m, dtype=torch.float64)
     nphi = torch.randn(B, m, dtype=torch.float64)
@@ -82,7 +82,7 @@ def test_repeated_indices_accumulate_like_a_sequential_loop():
 
 def test_same_row_in_one_batch_sums_the_increments():
     """Documented semantics: deltas from the pre-batch weights, increments summed (minibatch)."""
-    q = LinearQ(1, 2, 2, alpha=0.5, dtype=torch.float64)
+    q = LinearQ(1, 2, 2, dtype=torch.float64, config=TDConfig(alpha=0.5))
     phi = torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=torch.float64)
     tgt = torch.tensor([1.0, 3.0], dtype=torch.float64)
     d = q.td_update(phi, torch.tensor([0, 0]), tgt, torch.tensor([0, 0]))
@@ -95,8 +95,8 @@ def test_same_row_in_one_batch_sums_the_increments():
 def test_batched_runs_equal_separate_learners():
     torch.manual_seed(1)
     R, O, A, m, B = 3, 2, 3, 4, 40
-    big = LinearQ(R, A, m, O, alpha=0.1, gamma=0.9, dtype=torch.float64)
-    small = [LinearQ(1, A, m, O, alpha=0.1, gamma=0.9, dtype=torch.float64) for _ in range(R)]
+    big = LinearQ(R, A, m, O, dtype=torch.float64, config=TDConfig(alpha=0.1, gamma=0.9))
+    small = [LinearQ(1, A, m, O, dtype=torch.float64, config=TDConfig(alpha=0.1, gamma=0.9)) for _ in range(R)]
     init = torch.randn(R, O, A, m, dtype=torch.float64)
     big.weight.copy_(init)
     for r in range(R):
@@ -144,7 +144,7 @@ def _chain_step(s, a, n=5):
 
 def test_q_learning_converges_to_q_star_on_a_chain():
     n, R = 5, 3
-    q = LinearQ(R, 2, n, alpha=0.5, gamma=1.0, dtype=torch.float64)
+    q = LinearQ(R, 2, n, dtype=torch.float64, config=TDConfig(alpha=0.5, gamma=1.0))
     eye = torch.eye(n, dtype=torch.float64)
     g = _gen(3)
     for it in range(300):
@@ -190,13 +190,13 @@ def test_epsilon_greedy_frequencies():
 
 def test_fourier_step_scales():
     b = FourierBasis(2, 1)
-    q = LinearQ.from_basis(b, num_runs=2, num_actions=3, num_options=2, alpha=1.0)
+    q = LinearQ.from_basis(b, num_runs=2, num_actions=3, num_options=2, config=TDConfig(alpha=1.0))
     torch.testing.assert_close(q.step_scales, b.step_scales().float())
     assert q.weight.dtype == torch.float32 and q.weight.shape == (2, 2, 3, b.num_features)
 
 
 def test_large_margin_update_equals_hand_computation():
-    q = LinearQ(1, 3, 2, alpha=0.5, step_scales=torch.tensor([1.0, 0.5]), dtype=torch.float64)
+    q = LinearQ(1, 3, 2, step_scales=torch.tensor([1.0, 0.5]), dtype=torch.float64, config=TDConfig(alpha=0.5))
     q.weight[0, 0] = torch.tensor([[1.0, 0.0], [2.0, 1.0], [0.0, 3.0]], dtype=torch.float64)
     phi = torch.tensor([[1.0, 1.0], [1.0, 0.0]], dtype=torch.float64)
     # row 0: Q = (1, 3, 3), a_E = 1, lifted by l = 2 -> (3, 3, 5): a* = 2, v = 5 - 3 = 2
@@ -220,7 +220,7 @@ def test_large_margin_update_equals_hand_computation():
 def test_large_margin_steps_make_the_expert_actions_lead_by_the_margin():
     # tabular features (one-hot states): the hinge is separable, so its steps reach v = 0 everywhere
     g = _gen(3)
-    q = LinearQ(2, 4, 6, num_options=2, alpha=0.3, dtype=torch.float64)
+    q = LinearQ(2, 4, 6, num_options=2, dtype=torch.float64, config=TDConfig(alpha=0.3))
     q.weight.normal_(generator=g)
     phi = torch.eye(6, dtype=torch.float64)
     expert = torch.randint(0, 4, (6,), generator=g)

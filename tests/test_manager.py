@@ -5,8 +5,9 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import step_mdp
 
 from cst_torchrl.basis import Abstraction
-from cst_torchrl.manager import OptionManager, OptionState
-from cst_torchrl.skills.option import OptionSet
+from cst_torchrl.learners import Observed
+from cst_torchrl.manager import OptionManager, OptionState, SarsaConfig
+from cst_torchrl.skills.option import OptionLearning, OptionSet
 
 X = Abstraction("x", (0,), (0.0,), (1.0,))
 FULL = Abstraction("full", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0, 1.0))
@@ -14,7 +15,7 @@ FULL = Abstraction("full", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0,
 
 def half_sets(runs=1):
     """Option 0 (root): x >= 0.5; option 1 (targets option 0): x <= 0.5 (see test_option)."""
-    opts = OptionSet(runs, [X], groups=[0, 0], parents=[-1, 0], step_caps=[5, 7], num_actions=3)
+    opts = OptionSet(runs, [X], [0, 0], [-1, 0], [5, 7], OptionLearning(), num_actions=3)
     init = opts.groups[0].initiation
     init.weight[:, 0] = torch.tensor([0.0, 4.0, 0.0])
     init.weight[:, 1] = torch.tensor([0.0, -4.0, 0.0])
@@ -23,28 +24,28 @@ def half_sets(runs=1):
 
 def test_the_manager_never_picks_an_option_outside_its_initiation_set():
     opts = half_sets()
-    man = OptionManager(opts, X, 1, actions=3, order=2, epsilon=1.0, generator=torch.Generator().manual_seed(0))
+    man = OptionManager(opts, X, 1, SarsaConfig(order=2, epsilon=1.0), actions=3, generator=torch.Generator().manual_seed(0))
     x = torch.rand(4000, 1, generator=torch.Generator().manual_seed(1))
     run = torch.zeros(4000, dtype=torch.long)
-    c = man.choose(x, run)
+    c = man.choose(Observed(x, run))
     inside = opts.contains(x, run)
     o = c - 3
     assert (inside[o >= 0].gather(1, o[o >= 0].unsqueeze(1))).all()
     # greedy with the options valued far above the primitives: the available option always wins
     man.q.weight[0, 0, 3:, 0] = 1000.0
-    c = man.choose(x, run, epsilon=0.0)
+    c = man.choose(Observed(x, run), epsilon=0.0)
     want = torch.where(x[:, 0] >= 0.5, 3, 4)  # option 0 above 0.5, option 1 below (its target not reached)
     assert torch.equal(c, want)
     # uniform exploration reaches both options where they are available
     man.q.weight.zero_()
-    c = man.choose(x, run)
+    c = man.choose(Observed(x, run))
     assert ((c == 3) & (x[:, 0] >= 0.5)).sum() > 400 and ((c == 4) & (x[:, 0] < 0.5)).sum() > 400  # 1 in 4 of ~2000 each
     assert not ((c == 3) & (x[:, 0] < 0.5)).any() and not ((c == 4) & (x[:, 0] > 0.5)).any()
 
 
 def test_smdp_update_over_a_k_step_option_equals_the_closed_form():
     torch.manual_seed(0)
-    man = OptionManager(half_sets(2), X, 2, actions=3, order=3, alpha=0.01, gamma=0.9)
+    man = OptionManager(half_sets(2), X, 2, SarsaConfig(order=3, alpha=0.01, gamma=0.9), actions=3)
     man.q.weight.normal_()
     W0 = man.q.weight.clone()
     s, s2 = torch.tensor([[0.3], [0.8]]), torch.tensor([[0.45], [0.2]])
@@ -65,8 +66,9 @@ def test_smdp_update_over_a_k_step_option_equals_the_closed_form():
 
 def pinball_manager(R=2, E=2):
     """Options whose sets hold everywhere (unfitted), valued high: every env runs option 0."""
-    opts = OptionSet(R, [FULL], groups=[0, 0], parents=[-1, 0], step_caps=[1000, 1000], num_actions=5)
-    man = OptionManager(opts, FULL, R, actions=5, envs_per_run=E, epsilon=0.0, generator=torch.Generator().manual_seed(0))
+    opts = OptionSet(R, [FULL], [0, 0], [-1, 0], [1000, 1000], OptionLearning(), num_actions=5)
+    man = OptionManager(opts, FULL, R, SarsaConfig(epsilon=0.0), actions=5, envs_per_run=E,
+                        generator=torch.Generator().manual_seed(0))
     man.q.weight[:, 0, 5, 0] = 100.0  # option 0 (choice 5); option 1's target (option 0's set) always holds
     return man
 

@@ -8,7 +8,8 @@ import torch
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners.ridge import ridge
 from cst_torchrl.regression import EvidencePrior, SufficientStats
-from cst_torchrl.skills.option import Option, OptionConfig, OptionSet, demonstrated_pairs
+from cst_torchrl.learners import Observed
+from cst_torchrl.skills.option import Option, OptionConfig, OptionLearning, OptionSet, demonstrated_pairs
 from cst_torchrl.skills.option_init import Imitation, LeastSquares, Replay
 
 
@@ -20,9 +21,14 @@ def demos(obs, actions=None, rewards=None, **kw):
 X = Abstraction("x", (0,), (0.0,), (1.0,))
 
 
+def option_set(runs, groups, parents, step_caps, dtype=torch.float32, **kw):
+    """Options over ``X`` with three actions and the learners' settings ``kw`` (:class:`OptionLearning`)."""
+    return OptionSet(runs, [X], groups, parents, step_caps, OptionLearning(**kw), num_actions=3, dtype=dtype)
+
+
 def two_options(**kw):
     """Option 0 targets the goal, option 1 targets option 0's initiation set {x >= 0.5}."""
-    opts = OptionSet(1, [X], groups=[0, 0], parents=[-1, 0], step_caps=[5, 7], num_actions=3, **kw)
+    opts = option_set(1, [0, 0], [-1, 0], [5, 7], **kw)
     init = opts.groups[0].initiation
     # polynomial features of z = 2x - 1: [1, z, z^2]; logit of option 0 = 4 z (x >= 0.5),
     # of option 1 = -4 z (x <= 0.5)
@@ -39,22 +45,22 @@ def test_termination_is_the_parents_initiation_set_and_the_goal_for_a_root():
     goal = torch.zeros(101, dtype=torch.bool)
     goal[::10] = True
     steps = torch.ones(101, dtype=torch.long)
-    ended1, succ1 = opts.terminates(x, run, torch.ones(101, dtype=torch.long), steps, goal)
+    ended1, succ1 = opts.terminates(Observed(x, run), torch.ones(101, dtype=torch.long), steps, goal)
     assert torch.equal(succ1, x[:, 0] >= 0.5) and torch.equal(ended1, succ1)  # goal flags do not matter
-    ended0, succ0 = opts.terminates(x, run, torch.zeros(101, dtype=torch.long), steps, goal)
+    ended0, succ0 = opts.terminates(Observed(x, run), torch.zeros(101, dtype=torch.long), steps, goal)
     assert torch.equal(succ0, goal) and torch.equal(ended0, goal)  # the root: the goal only
     # the step cap ends an execution without success
-    ended, succ = opts.terminates(x, run, torch.ones(101, dtype=torch.long), torch.full((101,), 7), goal)
+    ended, succ = opts.terminates(Observed(x, run), torch.ones(101, dtype=torch.long), torch.full((101,), 7), goal)
     assert ended.all() and torch.equal(succ, x[:, 0] >= 0.5)
     # no option running: nothing ends
-    ended, _ = opts.terminates(x, run, torch.full((101,), -1), steps, goal)
+    ended, _ = opts.terminates(Observed(x, run), torch.full((101,), -1), steps, goal)
     assert not ended.any()
 
 
 def test_available_needs_own_set_and_not_the_target():
     opts = two_options()
     x = torch.tensor([[0.2], [0.7]])
-    av = opts.available(x, torch.zeros(2, dtype=torch.long))
+    av = opts.available(Observed(x, torch.zeros(2, dtype=torch.long)))
     # x = 0.2: option 1 (its set, target not yet reached); x = 0.7: option 0 only
     assert av.tolist() == [[False, True], [True, False]]
 
@@ -62,9 +68,9 @@ def test_available_needs_own_set_and_not_the_target():
 def test_update_inside_only_learns_from_the_options_own_initiation_set():
     x = torch.tensor([[0.2], [0.7], [0.2], [0.7]])
     run, option = torch.zeros(4, dtype=torch.long), torch.tensor([0, 0, 1, 1])
-    assert two_options().learns_at(x, run, option).all()  # default: every executing step
+    assert two_options(update_inside_only=False).learns_at(Observed(x, run), option).all()  # every executing step
     # option 0's set is x >= 0.5, option 1's x <= 0.5
-    assert two_options(update_inside_only=True).learns_at(x, run, option).tolist() == [False, True, True, False]
+    assert two_options(update_inside_only=True).learns_at(Observed(x, run), option).tolist() == [False, True, True, False]
 
 
 def chain_demo():
@@ -80,13 +86,13 @@ def test_experience_replay_makes_the_demonstrated_action_greedy():
     obs, actions, rewards = chain_demo()
     for bonus in (0.0, 100.0):
         kw = {"termination_reward": bonus}
-        opts = OptionSet(1, [X], groups=[0, 0], parents=[-1, 0], step_caps=[50, 50], num_actions=3, **kw)
+        opts = option_set(1, [0, 0], [-1, 0], [50, 50], **kw)
         # option 1 = steps 0-9 (target: option 0), option 0 = steps 10-18 (target: the goal)
         opts.options = [Option(0, -1, 0, 0, 50, ((0, 10, 18),)), Option(1, 0, 0, 1, 50, ((0, 0, 9),))]
-        before = opts.q_values(obs, torch.zeros(19, dtype=torch.long), torch.zeros(19, dtype=torch.long)).clone()
+        before = opts.q_values(Observed(obs, torch.zeros(19, dtype=torch.long)), torch.zeros(19, dtype=torch.long)).clone()
         Replay(passes=10).apply(opts, demos(obs, actions, rewards))
         lab = torch.cat([torch.ones(10), torch.zeros(9)]).long()
-        q = opts.q_values(obs, torch.zeros(19, dtype=torch.long), lab)
+        q = opts.q_values(Observed(obs, torch.zeros(19, dtype=torch.long)), lab)
         assert torch.equal(before, torch.zeros_like(before))
         root = lab == 0
         # the root's segment ends at the goal (+100): its demonstrated action is greedy everywhere
@@ -102,16 +108,16 @@ def test_least_squares_init_sets_every_action_to_the_value_fit():
     basis = FourierBasis(1, 3)
     stats = SufficientStats.from_rewards(basis(X(obs)), rewards, 1.0)
     w = stats.weights(EvidencePrior(1e4, 1.0, 1.0))
-    opts = OptionSet(2, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3)
+    opts = option_set(2, [0], [-1], [50])
     LeastSquares().apply(opts, demos(obs, merge_order=3, prior=EvidencePrior(1e4, 1.0, 1.0),
                                      nodes=[SimpleNamespace(id=0)], value_stats=lambda node: stats))
-    q = opts.q_values(obs, torch.ones(19, dtype=torch.long), torch.zeros(19, dtype=torch.long)).double()
+    q = opts.q_values(Observed(obs, torch.ones(19, dtype=torch.long)), torch.zeros(19, dtype=torch.long)).double()
     v = basis(X(obs)) @ w
     assert torch.allclose(q, v.unsqueeze(-1).expand(-1, 3), atol=1e-2 * float(v.abs().max()))
 
 
 def test_refine_moves_the_initiation_set_toward_successes_and_failures():
-    opts = OptionSet(1, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3)
+    opts = option_set(1, [0], [-1], [50])
     g = torch.Generator().manual_seed(0)
     opts.fit_initiation([torch.linspace(0.3, 0.7, 40).unsqueeze(-1)], generator=g)
     run0, opt0 = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
@@ -133,14 +139,14 @@ def test_imitation_makes_the_demonstrated_actions_greedy_and_keeps_the_shared_pa
     run, opt = torch.full((40,), 2), torch.zeros(40, dtype=torch.long)
     added = []
     for seed in (0, None):  # a value fit's shape (the same for every action), then zeros
-        opts = OptionSet(3, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3, dtype=torch.float64)
+        opts = option_set(3, [0], [-1], [50], dtype=torch.float64)
         opts.options = [Option(0, -1, 0, 0, 50, ((0, 0, 39),))]
         if seed is not None:
             g = torch.Generator().manual_seed(seed)
             opts.groups[0].q.weight[:, 0] = torch.randn(opts.groups[0].q.num_features, dtype=torch.float64, generator=g)
-        before = opts.q_values(obs, run, opt).clone()
+        before = opts.q_values(Observed(obs, run), opt).clone()
         Imitation(margin=50.0, ridge=1e-6, scope="own").apply(opts, demos(obs, actions))
-        q = opts.q_values(obs, run, opt)
+        q = opts.q_values(Observed(obs, run), opt)
         assert torch.equal(q.argmax(1), actions)
         added.append(q - before)
     # the step adds margin * (the classifier's logits), whatever the option's values were
@@ -157,11 +163,10 @@ def test_imitation_scope_extends_the_fit_to_the_children():
     run, zero = torch.zeros(39, dtype=torch.long), torch.zeros(39, dtype=torch.long)
     greedy = {}
     for scope in ("own", "children"):
-        opts = OptionSet(1, [X], groups=[0, 0, 0], parents=[-1, 0, 1], step_caps=[50] * 3, num_actions=3,
-                         order=9, dtype=torch.float64)
+        opts = option_set(1, [0, 0, 0], [-1, 0, 1], [50] * 3, order=9, dtype=torch.float64)
         opts.options = [Option(k, k - 1, 0, k, 50, segs[k]) for k in range(3)]
         Imitation(margin=50.0, ridge=1e-6, scope=scope).apply(opts, demos(obs, actions))
-        greedy[scope] = opts.q_values(obs, run, zero).argmax(1)  # the root's greedy actions
+        greedy[scope] = opts.q_values(Observed(obs, run), zero).argmax(1)  # the root's greedy actions
     # the root imitates the demonstration on its own states, and on its child's with "children"
     assert torch.equal(greedy["own"][26:], actions[26:])
     assert not torch.equal(greedy["own"][13:], actions[13:])
@@ -189,10 +194,10 @@ def test_logistic_imitation_puts_the_switch_between_the_demonstrated_actions():
     grid = torch.cat([torch.linspace(0.0, 0.47, 30), torch.linspace(0.53, 1.0, 30)]).double().unsqueeze(-1)
     want = torch.where(grid[:, 0] < 0.5, 2, 0)
     run, opt = torch.zeros(60, dtype=torch.long), torch.zeros(60, dtype=torch.long)
-    opts = OptionSet(1, [X], groups=[0], parents=[-1], step_caps=[50], num_actions=3, order=3, dtype=torch.float64)
+    opts = option_set(1, [0], [-1], [50], order=3, dtype=torch.float64)
     opts.options = [Option(0, -1, 0, 0, 50, ((0, 0, 65),))]
     Imitation(margin=50.0, ridge=1e-4, scope="own").apply(opts, demos(obs, actions))
-    assert torch.equal(opts.q_values(grid, run, opt).argmax(1), want)
+    assert torch.equal(opts.q_values(Observed(grid, run), opt).argmax(1), want)
     # the one-hot ridge regression it replaced (same basis and penalty) lets the switch drift into the sparse side
     grp = opts.groups[0]
     phi = abstract_features(grp.abstraction, grp.basis, obs)
@@ -210,7 +215,7 @@ def test_margin_update_moves_only_the_executing_options_toward_their_own_demonst
     for _ in range(300):
         opts.margin_update(torch.zeros(4, dtype=torch.long), torch.zeros(4, dtype=torch.long), g)
     assert q.weight[0, 1].abs().max() == 0  # option 1 did not execute
-    qv = opts.q_values(x[:3], torch.zeros(3, dtype=torch.long), torch.zeros(3, dtype=torch.long))
+    qv = opts.q_values(Observed(x[:3], torch.zeros(3, dtype=torch.long)), torch.zeros(3, dtype=torch.long))
     assert (qv[:, 2] - qv[:, :2].max(1).values > 0.9).all()  # option 0's own pairs, action 2
 
 

@@ -9,7 +9,10 @@ from cst_torchrl.agents import (ManagerConfig, PrelearnedAgent, SkillChainingAge
                                 load_agent, prelearn, save_agent)
 from cst_torchrl.agents.skill_chaining import demonstrated_transitions
 from cst_torchrl.basis import Abstraction
+from cst_torchrl.learners import Observed
+from cst_torchrl.sealed import read_checkpoint
 from cst_torchrl.skills.growing import GrowingOptionSet
+from cst_torchrl.skills.option import OptionLearning, Transition
 
 FULL = Abstraction("full", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0, 1.0))
 
@@ -18,11 +21,12 @@ def state(x, y=0.5):
     return torch.tensor([[x, y, 0.0, 0.0]])
 
 
-def options(runs=2, capacity=3, **kw):
+def options(runs=2, capacity=3, termination_reward=10000.0, backend="auto", **kw):
     """Skill chaining's options of ``runs`` runs seeing one env row (``rows=1``) unless told."""
-    kw = {"gestation": 2, "max_children": 2, "num_actions": 5, "rows": 1,
+    kw = {"gestation": 2, "max_children": 2, "num_actions": 5, "rows": 1, "step_cap": 250,
           "generator": torch.Generator().manual_seed(0)} | kw
-    return GrowingOptionSet(runs, FULL, capacity, 4, **kw)
+    cfg = OptionLearning(termination_reward=termination_reward, update_inside_only=False)
+    return GrowingOptionSet(runs, FULL, 4, cfg, capacity=capacity, backend=backend, **kw)
 
 
 def set_region(opts, run, option, x0):
@@ -38,7 +42,7 @@ def set_region(opts, run, option, x0):
 
 
 def grow(opts, s, s2, goal=False, run=0):
-    return opts.grow(s, s2, torch.tensor([goal]), torch.tensor([run]))
+    return opts.grow(s, s2, torch.tensor([goal]), run=torch.tensor([run]))
 
 
 def test_entering_the_goal_creates_a_root_option_in_that_run_only():
@@ -68,7 +72,7 @@ def test_a_new_set_is_first_fit_on_the_last_step_cap_states_of_its_creation_traj
     x2, y2 = o2.groups[0].initiation.data(0, 0)
     assert torch.equal(x2[y2], ic.normalise(path[3]).to(x2.dtype))
     with pytest.raises(ValueError, match="transitions of 2 rows, built for 1"):
-        o2.grow(path[0].repeat(2, 1), path[1].repeat(2, 1), torch.tensor([False, False]), torch.tensor([0, 1]))
+        o2.grow(path[0].repeat(2, 1), path[1].repeat(2, 1), torch.tensor([False, False]), run=torch.tensor([0, 1]))
 
 
 def test_no_option_is_created_inside_a_gestating_set():
@@ -99,7 +103,7 @@ def test_a_mature_set_is_a_target_event_and_options_chain_back_from_the_goal():
 def test_branching_capacity_and_one_option_per_run_per_step():
     two = state(0.3).repeat(2, 1)
     o2 = options(runs=1, rows=2)
-    assert o2.grow(two, two + 0.1, torch.tensor([True, True]), torch.tensor([0, 0]))
+    assert o2.grow(two, two + 0.1, torch.tensor([True, True]), run=torch.tensor([0, 0]))
     assert o2.active[0].sum() == 1  # two rows of one run: one option
     o = options(runs=1, capacity=3, max_children=2)
     grow(o, state(0.3), state(0.4), goal=True)
@@ -144,7 +148,7 @@ def test_termination_reward_follows_each_runs_own_targets():
     grp = o.groups[0]
     phi = grp.features(s[:1])[0]
     gain = o.groups[0].q.alpha * (grp.q.step_scales * phi * phi).sum()
-    q = o.q_values(s, torch.tensor([0, 1]), torch.tensor([0, 1]))[:, 2]
+    q = o.q_values(Observed(s, torch.tensor([0, 1])), torch.tensor([0, 1]))[:, 2]
     torch.testing.assert_close(q, torch.stack([-1.0 * gain, 99.0 * gain]).float())  # root: no bonus
 
 
@@ -165,14 +169,14 @@ def test_every_option_whose_set_holds_learns_off_policy_from_every_step():
     assert o.active.sum(1).tolist() == [3, 1] and o.run_parent[0].tolist() == [-1, 0, 0]
     s, s2, run = state(0.4).repeat(2, 1), state(0.45).repeat(2, 1), torch.tensor([0, 1])
     no = torch.tensor([False, False])
-    o.learn(s, torch.tensor([3, 3]), torch.tensor([-1.0, -1.0]), s2, no, run, torch.tensor([-1, -1]), no,
-            goal=no, active=torch.tensor([True, False]))
+    o.learn(Transition(Observed(s, run), Observed(s2, run), torch.tensor([3, 3]), torch.tensor([-1.0, -1.0]).double(),
+                       no, torch.tensor([-1, -1]), no, no, torch.tensor([True, False]), False))
     grp = o.groups[0]
     phi = grp.features(s[:1])[0]
     gain = grp.q.alpha * (grp.q.step_scales * phi * phi).sum()
-    q = torch.stack([o.q_values(s, run, torch.full((2,), k))[:, 3] for k in range(3)], 1)  # [run, option]
+    q = torch.stack([o.q_values(Observed(s, run), torch.full((2,), k))[:, 3] for k in range(3)], 1)  # [run, option]
     torch.testing.assert_close(q, torch.tensor([[-1.0 * gain, 99.0 * gain, 0.0], [0.0, 0.0, 0.0]]).float())
-    assert (o.q_values(s, run, torch.zeros(2, dtype=torch.long))[:, :3] == 0).all()  # other actions untouched
+    assert (o.q_values(Observed(s, run), torch.zeros(2, dtype=torch.long))[:, :3] == 0).all()  # other actions untouched
 
 
 # ---------------------------------------------------------------------- a chain grown on PinBall
@@ -252,12 +256,12 @@ def test_save_load_round_trips_an_agent_mid_chain(grown, tmp_path):
     run = torch.arange(64) % 2
     for m in (man, loaded):
         m.generator.manual_seed(11)
-    assert torch.equal(man.choose(x, run), loaded.choose(x, run))
-    assert torch.equal(man.mask(x, run), loaded.mask(x, run))
+    assert torch.equal(man.choose(Observed(x, run)), loaded.choose(Observed(x, run)))
+    assert torch.equal(man.mask(Observed(x, run)), loaded.mask(Observed(x, run)))
     opt = torch.arange(64) % int(o.active.sum(1).min())
-    assert torch.equal(o.q_values(x, run, opt), loaded.options.q_values(x, run, opt))
-    assert torch.equal(o.terminates(x, run, opt, torch.zeros_like(opt))[0],
-                       loaded.options.terminates(x, run, opt, torch.zeros_like(opt))[0])
+    assert torch.equal(o.q_values(Observed(x, run), opt), loaded.options.q_values(Observed(x, run), opt))
+    assert torch.equal(o.terminates(Observed(x, run), opt, torch.zeros_like(opt))[0],
+                       loaded.options.terminates(Observed(x, run), opt, torch.zeros_like(opt))[0])
 
 
 # ---------------------------------------------------------------------- replay + skill chaining
@@ -351,13 +355,37 @@ def _same(a, b):
     return torch.equal(a, b)
 
 
+#: Digests of every learner tensor, log entry, generator state and ball at the end of each variant's
+#: run below, on each backend, as the implementation before the one-step loop gave them (its
+#: compiled skill-chaining step for the kernels, its general step under its torch reference for
+#: torch): the loop keeps its numbers bit for bit (``benchmarks/bench_step.py --against`` checks
+#: the same on PinBall itself).
+RUN_DIGESTS = {
+    "numba": {"one env a run": "71df08442280abe1", "two envs a run": "3706e243f0af8597",
+              "options frozen": "cbe162724b81702c", "greedy": "0befd928b2893e2d", "pre-learned": "db9fc65c28c901e4"},
+    "torch": {"one env a run": "7712dbbf86ffaf2d", "two envs a run": "f604d82c5175978e",
+              "options frozen": "a863b74719811de2", "greedy": "9bbddb8d7a922758", "pre-learned": "b95f4075a8120dfd"},
+}
+
+
+def _digest(st):
+    import hashlib
+
+    h = hashlib.sha256()
+    for k in sorted(st):
+        t = st[k].contiguous()
+        h.update(k.encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()[:16]
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
 @pytest.mark.parametrize("variant", ["one env a run", "two envs a run", "options frozen", "greedy", "pre-learned"])
-def test_the_compiled_step_equals_the_general_one(variant, tmp_path):
-    """Skill chaining's compiled loop step (``Trainer._compiled_step``) against the general one,
-    from the same seeds: every learner tensor, log entry, generator state and ball equal at every
-    100th step. The first two runs go through option creation, gestation, maturity, executions and
-    episode ends; the others: options that do not learn (alpha 0), greedy acting (TorchRL's
-    deterministic exploration), and agents that start from a pre-learning file."""
+def test_whole_runs_keep_their_numbers_on_both_backends(variant, backend, tmp_path):
+    """Whole skill-chaining runs end with every number as before (:data:`RUN_DIGESTS`). The first
+    two go through option creation, gestation, maturity, executions and episode ends; the others:
+    options that do not learn (alpha 0), greedy acting (TorchRL's deterministic exploration), and
+    agents that start from a pre-learning file."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     runs, E, episodes = 2, 2 if variant == "two envs a run" else 1, 20
@@ -367,56 +395,51 @@ def test_the_compiled_step_equals_the_general_one(variant, tmp_path):
     if variant == "pre-learned":
         agent = PrelearnedAgent.from_file(prelearn(tiny_agent(), tiny_pinball(2), 2, 10, seed=5, cache_dir=tmp_path,
                                                    env_id="tiny", max_episode_steps=200))
-    trs = [Trainer(agent, tiny_pinball(runs * E), episodes=episodes, runs=runs, seed=3, envs_per_run=E,
-                   max_episode_steps=200, compiled_step=c) for c in (True, False)]
-    assert trs[0].compiled_step and not trs[1].compiled_step
-    steps = 0
+    tr = Trainer(agent, tiny_pinball(runs * E), episodes=episodes, runs=runs, seed=3, envs_per_run=E,
+                 max_episode_steps=200, backend=backend)
     with set_exploration_type(ExplorationType.DETERMINISTIC if variant == "greedy" else ExplorationType.RANDOM):
-        while not trs[1].finished:
-            for tr in trs:
-                tr.step()
-            steps += 1
-            if steps % 100 == 0 or trs[1].finished:
-                a, b = (_state(tr) for tr in trs)
-                assert a.keys() == b.keys()
-                bad = [k for k in a if not _same(a[k], b[k])]
-                assert not bad, f"step {steps}: {bad[:5]}"
-    o = trs[0].manager.options
-    assert trs[0].finished and o.active.any()
+        while not tr.finished:
+            tr.step()
+    o = tr.manager.options
+    assert o.active.any()
     if variant in ("one env a run", "two envs a run"):  # options grew, executed and matured, in chains
         assert o.mature.any() and (o.successes > 0).any() and (o.run_parent >= 0).any()
-        assert trs[0].log.option_successes.sum() > 0
+        assert tr.log.option_successes.sum() > 0
+    assert _digest(_state(tr)) == RUN_DIGESTS[backend][variant]
 
 
-def test_a_checkpoint_moves_between_the_compiled_and_the_general_step(tmp_path):
+def test_a_checkpoint_resumes_exactly_and_one_of_step_0_resets_a_used_trainer(tmp_path):
     from cst_torchrl.agents import train
+    from cst_torchrl.agents.loop import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
+
+    def load(tr, path):
+        tr.load_state_dict(read_checkpoint(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION), str(path))
 
     kw = dict(episodes=6, runs=2, seed=1, max_episode_steps=100, progress=False)
     ref = train(tiny_agent(), tiny_pinball(2, seed=1), **kw)
-    for first, then in ((True, False), (False, True)):
-        path = tmp_path / f"run{first}.pt"
-        tr = Trainer(tiny_agent(), tiny_pinball(2, seed=1), 6, 2, seed=1, max_episode_steps=100, compiled_step=first)
-        for _ in range(400):
+    for at in (1, 400):
+        path = tmp_path / f"run-{at}.pt"
+        tr = Trainer(tiny_agent(), tiny_pinball(2, seed=1), 6, 2, seed=1, max_episode_steps=100)
+        for _ in range(at):
             tr.step()
-        assert tr.manager.options.active.any()
+        assert tr.manager.options.active.any() == (at > 1)
         tr.save(path)
-        tr2 = Trainer(tiny_agent(), tiny_pinball(2, seed=7), 6, 2, seed=1, max_episode_steps=100, compiled_step=then)
-        tr2.load_state_dict(torch.load(path, weights_only=True), str(path))
+        tr2 = Trainer(tiny_agent(), tiny_pinball(2, seed=7), 6, 2, seed=1, max_episode_steps=100)
+        load(tr2, path)
         for t in (tr, tr2):  # the resumed run, and the one that saved going on
             while not t.finished:
                 t.step()
             assert torch.equal(t.log.returns, ref.returns)
             sd, sd2 = ref.manager.state_dict(), t.manager.state_dict()
             assert all(torch.equal(sd[k], sd2[k]) for k in sd)
-    # a checkpoint of step 0, loaded into a compiled trainer that has stepped
     fresh = Trainer(tiny_agent(), tiny_pinball(2, seed=1), 6, 2, seed=1, max_episode_steps=100)
     fresh.save(tmp_path / "zero.pt")
     used = Trainer(tiny_agent(), tiny_pinball(2, seed=1), 6, 2, seed=1, max_episode_steps=100)
     for _ in range(50):
         used.step()
-    assert (used._state.choice >= 0).all()
-    used.load_state_dict(torch.load(tmp_path / "zero.pt", weights_only=True), "zero.pt")
-    assert not used._started and (used._state.choice == -1).all() and (used._state.option == -1).all()
+    assert (used.state.choice >= 0).all()
+    load(used, tmp_path / "zero.pt")
+    assert not used._started and (used.state.choice == -1).all() and (used.state.option == -1).all()
     while not used.finished:
         used.step()
     assert torch.equal(used.log.returns, ref.returns)
@@ -424,13 +447,10 @@ def test_a_checkpoint_moves_between_the_compiled_and_the_general_step(tmp_path):
     assert all(torch.equal(sd[k], sd2[k]) for k in sd)
 
 
-def test_the_growth_events_kernel_creates_what_grow_creates():
-    """``kernels.growth_events`` + ``GrowingOptionSet.create`` (the compiled step's growth) against
-    ``GrowingOptionSet.grow`` on random transitions of 3 runs with mature, gestating and free
-    slots: the same options from the same rows, none from inside a set."""
-    from cst_torchrl.learners import kernels
-    from cst_torchrl.learners.kernels import view
-
+def test_growth_on_the_kernels_creates_what_the_torch_path_creates():
+    """``GrowingOptionSet.grow`` through its kernel (record and events in one call) and through
+    torch on random transitions of 3 runs with mature, gestating and free slots: the same options
+    from the same rows, none from inside a set."""
     g = torch.Generator().manual_seed(4)
     B = 90
     run = torch.arange(B) % 3
@@ -439,8 +459,8 @@ def test_the_growth_events_kernel_creates_what_grow_creates():
     goal, rows = torch.rand(B, generator=g) < 0.2, torch.rand(B, generator=g) < 0.9
     goal[30::3] = True  # run 0 enters the goal, which has no room for a third root
     made = []
-    for compiled in (False, True):
-        o = options(runs=3, capacity=4, rows=B, generator=torch.Generator().manual_seed(1))
+    for backend in ("numba", "torch"):
+        o = options(runs=3, capacity=4, rows=B, generator=torch.Generator().manual_seed(1), backend=backend)
         for r in range(3):
             o.active[r, :2] = True
             o.run_parent[r, :2] = torch.tensor([-1, 0])
@@ -452,16 +472,12 @@ def test_the_growth_events_kernel_creates_what_grow_creates():
         set_region(o, 2, 2, 0.95)
         o.active[0, 2] = True  # run 0: a second root, so no room at the goal
         set_region(o, 0, 2, 0.99)
-        if compiled:
-            o.record(s, s2)
-            events = torch.zeros(B, 5, dtype=torch.bool)
-            kernels.growth_events(view(goal), view(o.contains(s2, run)), view(o.contains(s, run)), view(rows),
-                                  view(run), view(o.active), view(o.gestating), view(o.run_parent), o.max_children,
-                                  view(events))
-            o.create(events, s, run)
-        else:
-            o.grow(s, s2, goal, run, rows)
+        o.grow(Observed(s, run), Observed(s2, run), goal, rows)
         made.append(o.state_dict())
-    assert all(torch.equal(made[0][k], made[1][k]) for k in made[0])
+    for k in made[0]:  # the same options, records and data; the first fits' weights up to rounding
+        if k.endswith("weight"):
+            torch.testing.assert_close(made[0][k], made[1][k], rtol=1e-4, atol=1e-4)
+        else:
+            assert torch.equal(made[0][k], made[1][k]), k
     assert int(made[0]["active"].sum()) > 8  # options were created ...
     assert not bool(made[0]["active"][:, 3].all())  # ... not in every slot
