@@ -8,8 +8,10 @@ import torch
 
 from cst_torchrl.agents import (CSTAgent, CSTConfig, FlatAgent, FlatConfig, ManagerConfig, OptionConfig,
                                 SkillChainingConfig, train)
+from cst_torchrl.agents.loop import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl.regression import EvidencePrior, SufficientStats
+from cst_torchrl.sealed import read_checkpoint
 from cst_torchrl.skills import Segment, SkillChain
 from cst_torchrl.skills.option_init import Imitation, LeastSquares, Replay
 from cst_torchrl.skills.tree import SkillTree
@@ -63,15 +65,18 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, kind):
     else:
         agent = small_cst(init=[Replay()])
     kw = dict(episodes=3, runs=2, seed=3, max_episode_steps=60, progress=False)
-    ref, man_ref, _ = train(agent, pinball("pinball_empty", 2), log_path=tmp_path / "ref.csv",
-                            checkpoint_path=tmp_path / "ref.pt", **kw)
+    ref_run = train(agent, pinball("pinball_empty", 2), log_path=tmp_path / "ref.csv",
+                    checkpoint_path=tmp_path / "ref.pt", **kw)
+    ref, man_ref = ref_run.returns, ref_run.manager
     part = train(agent, pinball("pinball_empty", 2), log_path=tmp_path / "run.csv",
                  checkpoint_path=tmp_path / "run.pt", stop_after_steps=70, **kw).returns
     assert torch.isnan(part).any()  # interrupted before the end
-    payload = torch.load(tmp_path / "run.pt", weights_only=True)
+    payload = read_checkpoint(tmp_path / "run.pt", CHECKPOINT_FORMAT, CHECKPOINT_VERSION)
     assert payload["total_steps"] == 70
-    out, man, _ = train(agent, pinball("pinball_empty", 2, seed=9), log_path=tmp_path / "run.csv",
-                        checkpoint_path=tmp_path / "run.pt", resume=True, **kw)
+    res = train(agent, pinball("pinball_empty", 2, seed=9), log_path=tmp_path / "run.csv",
+                checkpoint_path=tmp_path / "run.pt", resume=True, **kw)
+    out, man = res.returns, res.manager
+    assert res.agent is not agent and res.agent.manager is man and agent.manager is None  # a trained copy
     assert not torch.isnan(ref).any()
     assert torch.equal(out, ref)
     for (name, a), (_, b) in zip(man_ref.state_dict().items(), man.state_dict().items()):
@@ -90,14 +95,14 @@ def test_a_checkpoint_of_another_configuration_is_refused(tmp_path):
     # a truncated checkpoint is one clear line
     data = (tmp_path / "c.pt").read_bytes()
     (tmp_path / "c.pt").write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match="unreadable training checkpoint"):
+    with pytest.raises(ValueError, match="c.pt: .*checkpoint fails its checksum"):
         train(agent, pinball("pinball_empty", 1), runs=1, resume=True, **kw)
 
 
 def test_cst_loop_runs_options_and_refines_their_initiation_sets():
     agent = small_cst(option_order=3, init=[Replay()], update_inside_only=False)
-    ret, man, log = train(agent, pinball("pinball_empty", 2), episodes=2, runs=2, seed=0, max_episode_steps=150,
-                          progress=False)
+    res = train(agent, pinball("pinball_empty", 2), episodes=2, runs=2, seed=0, max_episode_steps=150, progress=False)
+    man, log = res.manager, res.log
     assert log.option_starts.sum() > 0
     assert (log.option_starts.sum((0, 1)) >= log.option_successes.sum((0, 1))).all()
     assert (log.choices >= log.primitive_choices).all() and (log.choices > 0).all()

@@ -193,7 +193,7 @@ def test_the_options_learning_step_equals_the_torch_path():
 
 def test_the_loops_row_bookkeeping_equals_the_torch_path():
     from cst_torchrl.agents.episodes import EpisodeLog
-    from cst_torchrl.agents.loop import _Rows
+    from cst_torchrl.agents.rows import Rows as _Rows
 
     g = torch.Generator().manual_seed(9)
     B = 80

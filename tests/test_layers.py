@@ -138,25 +138,9 @@ def test_no_import_from_a_lower_layer_to_a_higher_one():
     assert not bad, "\n".join(bad)
 
 
-KNOWN_CYCLES = {
-    "skills.option <-> skills.option_init": {"cst_torchrl.skills.option", "cst_torchrl.skills.option_init"},
-}
-
-
-@pytest.mark.parametrize("case", [
-    "any other",
-    pytest.param("skills.option <-> skills.option_init", marks=pytest.mark.xfail(strict=True, reason=(
-        "skills.option imports option_init's steps (Imitation, LeastSquares, INIT_STEPS) inside functions and "
-        "skills.option_init imports skills.option.demonstrated_pairs inside Imitation: being removed with the "
-        "training-step rewrite"))),
-])
-def test_no_import_cycles(case):
+def test_no_import_cycles():
     found = cycles()
-    if case == "any other":
-        others = [c for c in found if not any(c <= k for k in KNOWN_CYCLES.values())]
-        assert not others, f"import cycles: {others}"
-    else:
-        assert not any(KNOWN_CYCLES[case] <= c for c in found), f"import cycle {case}"
+    assert not found, f"import cycles: {found}"
 
 
 def test_only_experiments_import_a_domain_and_envs_imports_no_cst_torchrl():

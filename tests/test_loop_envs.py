@@ -13,7 +13,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from cst_torchrl.actions import discrete_actions
 from cst_torchrl.agents import FlatAgent, FlatConfig, evaluate, train
 from cst_torchrl.basis import Abstraction
-from cst_torchrl.manager import OptionManager
+from cst_torchrl.manager import OptionManager, SarsaConfig
 
 X = Abstraction("x", (0,), (0.0,), (1.0,))
 
@@ -90,7 +90,7 @@ def test_pinball_through_gymenv_one_hot_categorical_and_pinballenv_gives_the_sam
 
 
 def test_deterministic_exploration_is_greedy():
-    man = OptionManager(None, X, 1, actions=4, order=1, epsilon=0.5, envs_per_run=500,
+    man = OptionManager(None, X, 1, SarsaConfig(order=1, epsilon=0.5), actions=4, envs_per_run=500,
                         generator=torch.Generator().manual_seed(0))
     man.q.weight[0, 0, 2, 0] = 1.0  # action 2 best everywhere
     td = TensorDict(observation=torch.rand(500, 1, generator=torch.Generator().manual_seed(1)), batch_size=[500])

@@ -18,8 +18,8 @@ from test_agents import FULL, pinball, small_cst
 def trained(kind="cst"):
     agent = small_cst(init=[Replay(passes=2), Imitation(margin=100.0)]) if kind == "cst" else \
         FlatAgent(FULL, FlatConfig(order=2))
-    return agent, train(agent, pinball("pinball_empty", 2), episodes=2, runs=2, max_episode_steps=80,
-                        progress=False).manager
+    trained = train(agent, pinball("pinball_empty", 2), episodes=2, runs=2, max_episode_steps=80, progress=False).agent
+    return trained, trained.manager
 
 
 @pytest.mark.parametrize("kind", ["cst", "flat"])
@@ -33,7 +33,7 @@ def test_a_saved_agent_loads_with_its_weights_settings_and_tree_and_acts_alike(t
         assert back.tree.describe() == agent.tree.describe()
         assert all(torch.equal(a, b) for a, b in zip(back.tree.actions, agent.tree.actions))
     # greedy episodes from the same starts: the same returns from the original and the loaded agent
-    assert back.manager is man and agent.manager is manager  # train and load_agent keep the learners on the agent
+    assert back.manager is man and agent.manager is manager  # the agents train and load_agent return hold them
     a = evaluate(agent, pinball("pinball_empty", 2, seed=4), episodes=2, max_episode_steps=80)
     b = evaluate(back, pinball("pinball_empty", 2, seed=4), episodes=2, max_episode_steps=80)
     assert torch.equal(a.returns, b.returns) and torch.equal(a.steps, b.steps)

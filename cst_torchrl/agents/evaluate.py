@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from cst_torchrl.actions import discrete_actions
-from cst_torchrl.agents.loop import flat_rows
+from cst_torchrl.agents.rows import flat_rows
 from cst_torchrl.manager import OptionManager
 
 __all__ = ["evaluate", "EvalResult"]

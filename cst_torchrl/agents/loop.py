@@ -53,16 +53,16 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from cst_torchrl._kernels import set_backend, uses_kernels, view
-from cst_torchrl._kernels.rows import loop_rows
+from cst_torchrl._kernels import set_backend
 from cst_torchrl.actions import discrete_actions
 from cst_torchrl.agents.episodes import EpisodeLog
+from cst_torchrl.agents.rows import Flags, Rows, flat_rows
 from cst_torchrl.learners import Observed
 from cst_torchrl.manager import ChoiceReturns, OptionState, greedy_now
 from cst_torchrl.sealed import read_checkpoint, write_checkpoint
 from cst_torchrl.skills.option import Transition
 
-__all__ = ["flat_rows", "TrainResult", "Trainer", "train", "CHECKPOINT_FORMAT", "TrainingInterrupted"]
+__all__ = ["TrainResult", "Trainer", "train", "CHECKPOINT_FORMAT", "TrainingInterrupted"]
 
 CHECKPOINT_FORMAT = "cst-torchrl/training-checkpoint"
 CHECKPOINT_VERSION = 3
@@ -88,79 +88,6 @@ class TrainResult(NamedTuple):
     @property
     def manager(self):
         return self.agent.manager
-
-
-class _Flags(NamedTuple):
-    """The rows' flags after one env step ``[B]`` bool (:meth:`_Rows.advance`) and whether any holds."""
-
-    done: Tensor       # the episode ended (goal, the env's end or the step cap)
-    executing: Tensor  # an option ran this step (in an active row)
-    target: Tensor     # the option reached its target or the episode its goal: its step is terminal
-    labelled: Tensor   # the execution ended with a label for its initiation set
-    finished: Tensor   # an episode of an active row ended
-    any_executing: bool
-    any_labelled: bool
-    any_finished: bool
-    any_done: bool
-
-
-class _Rows:
-    """Per-row loop state ``[B]``: the running choice's return ``G`` and length ``k``, the episode's
-    return and steps, the options' termination at the current state (``ended``, ``success``), and
-    the manager's features at the choices' starts ``phi_start [B, m]`` (``None`` until known)."""
-
-    FIELDS = ("G", "k", "ep_ret", "ep_steps", "ended", "success")
-
-    def __init__(self, B: int, device, backend: str):
-        self.backend = backend
-        f, z, b = torch.float64, torch.long, torch.bool
-        self.G, self.ep_ret = (torch.zeros(B, dtype=f, device=device) for _ in range(2))
-        self.k, self.ep_steps = (torch.zeros(B, dtype=z, device=device) for _ in range(2))
-        self.ended, self.success = (torch.zeros(B, dtype=b, device=device) for _ in range(2))
-        self.phi_start: Optional[Tensor] = None
-        self.flags = [torch.zeros(B, dtype=b, device=device) for _ in range(5)]  # _Flags' tensors, reused
-        self._np: Optional[tuple] = None
-
-    def load(self, d: dict) -> None:
-        for name in self.FIELDS:
-            setattr(self, name, d[name].to(self.G.device))
-        self.phi_start, self._np = None, None
-
-    def advance(self, decision, reward, goal, env_done, state: OptionState, active, max_steps: int, log: EpisodeLog,
-                num_actions: int) -> _Flags:
-        """One step's bookkeeping (float64 ``reward``, bool ``goal`` and ``env_done`` ``[B]`` from the
-        env, the manager's ``decision`` and ``state``): ``G``, ``k`` (restarted where ``decision``)
-        and the episode's return and steps add the step, the log counts the new choices; ``ended``
-        / ``success`` must already hold the options' termination at the new state. On the CPU in
-        one kernel (:func:`~cst_torchrl._kernels.rows.loop_rows`)."""
-        if uses_kernels(self.backend, self.G):
-            if self._np is None:  # the persistent tensors' views (the log's are replaced only by a load)
-                self._np = tuple(view(t) for t in (self.G, self.k, self.ep_ret, self.ep_steps, *self.flags))
-            option, _, choice, _ = state.np
-            any_flags = loop_rows(view(decision), view(reward), view(goal), view(env_done), option, view(active),
-                                  view(self.ended), view(self.success), int(max_steps), *self._np, choice,
-                                  num_actions, *log.np)
-            return _Flags(*self.flags, *any_flags)
-        new = (decision & active).nonzero().squeeze(-1)
-        log.count_choices(new, state.choice[new], num_actions)
-        self.G = self.G.masked_fill(decision, 0.0) + reward
-        self.k = self.k.masked_fill(decision, 0) + 1
-        self.ep_ret, self.ep_steps = self.ep_ret + reward, self.ep_steps + 1
-        done = goal | (self.ep_steps >= max_steps) | env_done
-        executing = (state.option >= 0) & active
-        labelled = executing & self.ended & ~(goal & ~self.success)
-        out = (done, executing, self.success | goal, labelled, done & active)
-        return _Flags(*out, *(bool(t.any()) for t in (executing, labelled, out[4], done)))
-
-    def clear(self, rows: Tensor) -> None:
-        for name in self.FIELDS:
-            getattr(self, name).masked_fill_(rows, 0)
-
-
-def flat_rows(td, key, B: int, *tail) -> Tensor:
-    """``td[key]`` as ``[B, *tail]`` (the env's batch flattened)."""
-    v = td.get(key)
-    return v if v.dim() == 1 + len(tail) and v.shape[0] == B else v.reshape(B, *tail)
 
 
 class Trainer:
@@ -193,7 +120,7 @@ class Trainer:
         self.options = self.manager.options
         self.grows = callable(getattr(self.options, "grow", None))
         self.log = EpisodeLog(self.R, self.episodes, self.manager.num_options, self.B, self.E)
-        self.rows = _Rows(self.B, self.device, backend or "auto")
+        self.rows = Rows(self.B, self.device, backend or "auto")
         self.total = 0
         self.td = env.reset()
         obs = self.obs(self.td)
@@ -233,11 +160,12 @@ class Trainer:
         self._started = True
         return action, decision
 
-    def _env_step(self, action: Tensor, decision: Tensor) -> tuple[Observed, Tensor, Tensor, _Flags]:
+    def _env_step(self, action: Tensor, decision: Tensor) -> tuple[Observed, Tensor, Tensor, Flags]:
         """Stage 2: the env's step from the rows' ``action [B]``; the options' termination at ``s'``
         and the rows' bookkeeping. Returns ``s'``, the reward (float64), the goal and the rows' flags."""
         B, rows = self.B, self.rows
-        self.td.set("action", self.actions.encode(action).to(self.td.device))
+        act = self.actions.encode(action)
+        self.td.set("action", act.reshape(tuple(self.env.batch_size) + tuple(act.shape[1:])).to(self.td.device))
         self.td = self.env.step(self.td)
         n = self.td.get("next")
         nxt = Observed(self.obs(n), self.run)
@@ -251,7 +179,7 @@ class Trainer:
                              self.log, self.manager.num_actions)
         return nxt, reward, goal, flags
 
-    def _learn_options(self, t: Transition, flags: _Flags) -> None:
+    def _learn_options(self, t: Transition, flags: Flags) -> None:
         """Stage 3: the options' learning, their initiation sets' labels, their growth."""
         opts = self.options
         if opts is None:
@@ -273,7 +201,7 @@ class Trainer:
         self.log.record(i, rows.ep_ret[i], rows.ep_steps[i], goal[i])
         self._active = None
 
-    def _next_state(self, nxt: Observed, flags: _Flags) -> None:
+    def _next_state(self, nxt: Observed, flags: Flags) -> None:
         """Stage 5: ``s'`` becomes the state; the ended rows start their next episode."""
         td = self.env.step_mdp(self.td)
         self._s = nxt
@@ -294,7 +222,7 @@ class Trainer:
             "agent": self.agent.name, "runs": self.R, "episodes": self.episodes, "envs_per_run": self.E,
             "seed": self.seed, "total_steps": self.total, "started": self._started,
             "manager": self.manager.state_dict(), "generator": self.generator.get_state(),
-            "rows": {name: getattr(self.rows, name) for name in _Rows.FIELDS}, "log": self.log.state_dict(),
+            "rows": {name: getattr(self.rows, name) for name in Rows.FIELDS}, "log": self.log.state_dict(),
             "state": self.state._asdict(), "env_td": self.td.exclude("next", "_reset").to_dict(),
             "env_rng": env.rng_state() if hasattr(env, "rng_state") else None,
         }
