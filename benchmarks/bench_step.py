@@ -122,7 +122,7 @@ def main() -> None:
     sys.path.insert(0, str(ROOT))
     tree = Path(a.tree)
     if not tree.exists():
-        from cst_torchrl.experiments.config import load_config
+        from cst_torchrl.experiments.compose import load_config
         from cst_torchrl.experiments.pinball import build_tree, demonstrations
 
         cfg = load_config("pinball", [])

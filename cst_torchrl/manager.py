@@ -241,7 +241,7 @@ class OptionManager(TensorDictModuleBase, KernelModule):
         option, steps, choice, start = state.np
         q, mask, new, prev = self._work(B)
         phi, W = self.features(s), self.q.np("weight", (self.num_runs, A + O, -1))
-        args = (view(phi), W, s.run_np, view(inside), view(parent), option, steps, choice, view(ended), view(u),
+        args = (s.np(phi), W, s.run_np, s.np(inside), s.np(parent), option, steps, choice, view(ended), view(u),
                 0.0 if greedy else self.q.epsilon, A, q, mask, new, view(need), view(s.obs.to(state.start.dtype)),
                 start)
         if returns is None:
@@ -276,7 +276,7 @@ class OptionManager(TensorDictModuleBase, KernelModule):
         if uses_kernels(self.backend, W):
             R, O, A, m = W.shape
             kernels.complete_choices(bool(completes), self.q.np("weight", (R * O, A, m)), self.q.np("step_scales"),
-                                     view(start_features), view(phi), view(choice), view(next_choice), view(reward),
+                                     view(start_features), s.np(phi), view(choice), view(next_choice), view(reward),
                                      view(duration), view(decision), view(active), s.run_np, self.q.gamma,
                                      self.q.alpha)
             return

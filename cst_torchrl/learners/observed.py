@@ -20,15 +20,36 @@ from cst_torchrl._kernels.initiation import abstract
 
 __all__ = ["Observed"]
 
+_BY_ID: dict = {}     # (kind, id(a), id(b), dtype) -> key: the fast lookup
+_BY_VALUE: dict = {}  # (kind, a, b, dtype) -> key: equal abstractions and bases share one
+_KEPT: list = []      # the objects behind the ids, so that no id is reused while it is a key
+
+
+def _key(kind: str, a, b, dtype) -> int:
+    """A small int naming what ``kind`` of ``a`` (an abstraction) and ``b`` (a basis or ``None``) in ``dtype``."""
+    ident = (kind, id(a), id(b), dtype)
+    k = _BY_ID.get(ident)
+    if k is None:
+        k = _BY_ID[ident] = _BY_VALUE.setdefault((kind, a, b, dtype), len(_BY_VALUE))
+        _KEPT.append((a, b))
+    return k
+
 
 class Observed:
     """Observations ``obs [B, D]`` of env rows of runs ``run [B]`` (long) and a memo of what was
     computed at them."""
 
-    __slots__ = ("obs", "run", "_memo", "_run_np")
+    __slots__ = ("obs", "run", "_memo", "_run_np", "_views")
 
     def __init__(self, obs: Tensor, run: Tensor):
-        self.obs, self.run, self._memo, self._run_np = obs, run, {}, None
+        self.obs, self.run, self._memo, self._run_np, self._views = obs, run, {}, None, {}
+
+    def np(self, t: Tensor):
+        """The numpy view of ``t`` (a CPU tensor, e.g. the features this state keeps), made once."""
+        v = self._views.get(id(t))
+        if v is None or v[1] is not t:
+            v = self._views[id(t)] = (view(t), t)
+        return v[0]
 
     @property
     def run_np(self):
@@ -57,10 +78,10 @@ class Observed:
             abstract(view(self.obs.contiguous()), view(columns), view(low), view(span), view(u))
             return u
 
-        return self.memo(("unit", abstraction, dtype), make)
+        return self.memo(_key("unit", abstraction, None, dtype), make)
 
     def features(self, abstraction, basis, dtype: torch.dtype, backend: str = "auto") -> Tensor:
         """``basis(abstraction(obs))`` in ``dtype``: ``[B, m]``
         (:func:`~cst_torchrl.basis.abstract_features`, the same numbers)."""
-        return self.memo(("features", abstraction, basis, dtype),
+        return self.memo(_key("features", abstraction, basis, dtype),
                          lambda: basis(self.unit(abstraction, dtype, backend)))

@@ -102,7 +102,11 @@ class GrowingOptionSet(OptionSet):
     # ------------------------------------------------------------------ per-step queries
     def _contains(self, s: Observed) -> Tensor:
         """Initiation sets ``[B, O]``: an option's classifier, nowhere for an unused slot."""
-        return super()._contains(s) & self.active[s.run]
+        return super()._contains(s) & s.memo((id(self), "slots"), lambda: self.active[s.run])
+
+    def forget(self, s: Observed) -> None:
+        super().forget(s)
+        s.forget((id(self), "slots"))
 
     def targets(self, run: Tensor) -> Tensor:
         """Each row's options' targets ``[B, O]``: its run's own (``run_parent``)."""
@@ -126,9 +130,9 @@ class GrowingOptionSet(OptionSet):
             q = self.groups[0].q
             R, O, A, m = q.weight.shape
             kernels.option_off_policy_q_learning(
-                q.np("weight", (R * O, A, m)), q.np("step_scales"), view(self.features(t.s)),
-                view(self.features(t.next)), O, t.s.run_np, self.np("local"), self.np("run_parent"),
-                view(inside), view(next_inside), view(t.active), view(t.goal), view(t.action), view(t.reward),
+                q.np("weight", (R * O, A, m)), q.np("step_scales"), t.s.np(self.features(t.s)),
+                t.next.np(self.features(t.next)), O, t.s.run_np, self.np("local"), self.np("run_parent"),
+                t.s.np(inside), t.next.np(next_inside), view(t.active), view(t.goal), view(t.action), view(t.reward),
                 self.termination_reward, q.gamma, q.alpha)
             return
         b, o = (inside & t.active.reshape(-1, 1)).nonzero(as_tuple=True)
@@ -186,8 +190,8 @@ class GrowingOptionSet(OptionSet):
         if uses_kernels(self.backend, self.active) and s.obs.shape[0] == self.recent.shape[0]:
             events = torch.empty(B, 1 + O, dtype=torch.bool)
             hit = kernels.growth_step(view(s.obs), view(nxt.obs), *self._cast_work(), self.np("recent"),
-                                      self.np("recent_count"), self.np("last"), view(goal), view(self.contains(nxt)),
-                                      view(self.contains(s)), view(rows), s.run_np, self.np("active"),
+                                      self.np("recent_count"), self.np("last"), view(goal), nxt.np(self.contains(nxt)),
+                                      s.np(self.contains(s)), view(rows), s.run_np, self.np("active"),
                                       self.np("gestating"), self.np("run_parent"), self.max_children, view(events))
         else:
             self.record(s.obs, nxt.obs)

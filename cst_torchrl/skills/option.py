@@ -419,7 +419,7 @@ class OptionSet(KernelModule):
         g = torch.zeros(B, dtype=torch.bool, device=option.device) if goal is None else goal.reshape(-1).bool()
         if uses_kernels(self.backend, inside):
             ended, success = torch.empty(B, dtype=torch.bool), torch.empty(B, dtype=torch.bool)
-            kernels.option_termination(view(inside), view(self.targets_at(s)), view(g.contiguous()), view(option),
+            kernels.option_termination(s.np(inside), s.np(self.targets_at(s)), view(g.contiguous()), view(option),
                                        view(steps), self.np("step_cap"), view(ended), view(success))
             return ended, success
         opt = option.clamp(min=0)
@@ -459,7 +459,7 @@ class OptionSet(KernelModule):
             W = grp.q.weight
             u = torch.rand(option.shape[0] * (2 * self.num_actions + 1), generator=generator)
             action = torch.empty(option.shape[0], dtype=torch.long)
-            kernels.option_act(view(self.features(s)), grp.q.np("weight", (-1, *W.shape[2:])), W.shape[1],
+            kernels.option_act(s.np(self.features(s)), grp.q.np("weight", (-1, *W.shape[2:])), W.shape[1],
                                s.run_np, self.np("local"), view(option), view(choice), view(u), float(eps),
                                np.empty((option.shape[0], self.num_actions), dtype=view(W[:0, 0, 0]).dtype),
                                view(action))
@@ -548,7 +548,7 @@ class OptionSet(KernelModule):
         inside = self.contains(t.s) if self.update_inside_only else torch.zeros(0, 0, dtype=torch.bool)
         block = torch.empty(t.option.shape[0], dtype=torch.long)
         n = kernels.option_q_learning(
-            W, q.np("step_scales"), view(self.features(t.s)), view(self.features(t.next)), O, t.s.run_np,
+            W, q.np("step_scales"), t.s.np(self.features(t.s)), t.next.np(self.features(t.next)), O, t.s.run_np,
             self.np("local"), self.np("parent"), view(t.option), view(t.executing), view(inside),
             self.update_inside_only, view(t.action), view(t.reward), view(t.target), self.termination_reward,
             q.gamma, q.alpha, view(block))
