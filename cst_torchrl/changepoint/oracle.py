@@ -13,16 +13,24 @@ the trajectory's end, so ``b = sum_i R_t(i) phi_i`` and ``sum_i R_t(i)^2`` are d
 (discounted) prefix sums. Their rounding is far below any preset prior's ridge (scores agree with
 per-segment sums to 1e-9 nats at ``s2 = 1e4``); a segment whose difference of prefix sums is not
 positive-definite under a very broad prior is summed from its own data.
+
+``backend="numba"`` (what ``"auto"`` takes for CPU tensors) computes the same table and DP with
+the compiled kernels of :mod:`cst_torchrl.changepoint._oracle_kernel`: each segment's statistics by
+rank-one updates of a factor instead of prefix sums (``O(T^2 m^2)``, no positive-definiteness to
+lose), the DP with the same scores and tie-breaking. ``"torch"`` is the reference, and the CUDA path.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from cst_torchrl.basis import Model
+from cst_torchrl.changepoint import _oracle_kernel
+from cst_torchrl.changepoint._backend import choose_backend
 from cst_torchrl.regression import EvidencePrior, discounted_returns
 
 __all__ = ["exact_map_segmentation", "map_path", "segment_log_evidence_table", "segment_terms"]
@@ -101,12 +109,39 @@ def segment_terms(
 
 def segment_log_evidence_table(
     models: list[Model], observation: Tensor, y: Tensor, gamma: float, prior: EvidencePrior,
-    motor: Tensor | None = None,
+    motor: Tensor | None = None, backend: str = "auto",
 ) -> Tensor:
     """``E[j, t, q] = log P(j, t, q)`` for data ``j..t-1``, ``[T+1, T+1, Q]`` (``-inf`` where ``t <= j``,
-    or where ``motor [T]`` switches inside ``j..t-1`` or differs from model ``q``'s)."""
+    or where ``motor [T]`` switches inside ``j..t-1`` or differs from model ``q``'s). ``backend``:
+    ``"torch"``, ``"numba"`` (float64 on the CPU; a view of a ``[Q, T+1 (t), T+1 (j)]`` array) or
+    ``"auto"`` (numba for float64 CPU tensors)."""
+    if choose_backend(backend, observation.device, observation.dtype) == "numba":
+        return _numba_table(models, observation, y, gamma, prior, motor)
     terms = segment_terms(models, observation, y, gamma, prior.weight_var, motor)
     return _table(terms, models, prior, observation.shape[0])
+
+
+def _numba_table(models: list[Model], observation: Tensor, y: Tensor, gamma: float, prior: EvidencePrior,
+                 motor: Tensor | None) -> Tensor:
+    """:func:`segment_log_evidence_table` by :func:`_oracle_kernel.evidence_table`, model by model."""
+    T = observation.shape[0]
+    S = torch.cat([discounted_returns(y, gamma), y.new_zeros(1)]).numpy()
+    n = torch.arange(T + 1, dtype=torch.float64)
+    gpow = (torch.as_tensor(gamma, dtype=torch.float64) ** n).numpy()
+    n_table = (torch.lgamma(0.5 * (n + prior.v)) - 0.5 * n * math.log(math.pi)).numpy()
+    Et = np.full((len(models), T + 1, T + 1), -np.inf)
+    run_start = _run_starts(motor, T)
+    for q, model in enumerate(models):
+        phi = np.ascontiguousarray(model.features(observation).numpy())
+        m = phi.shape[1]
+        const = -0.5 * m * math.log(prior.weight_var) + 0.5 * prior.v * math.log(prior.u) - math.lgamma(0.5 * prior.v)
+        _oracle_kernel.evidence_table(phi, S, gpow, n_table, const, prior.u, prior.v, prior.weight_var, Et[q])
+        if motor is not None:  # the segments segment_terms leaves out
+            ok = run_start[:, None] <= torch.arange(T + 1)[None, :]  # [t - 1, j]: no switch inside j..t-1
+            if model.abstraction.motor is not None:
+                ok &= torch.cat([motor == model.abstraction.motor, torch.zeros(1, dtype=torch.bool)])[None, :]
+            Et[q, 1:][~ok.numpy()] = -np.inf
+    return torch.from_numpy(Et).permute(2, 1, 0)
 
 
 def _table(terms, models: list[Model], prior: EvidencePrior, T: int) -> Tensor:
@@ -132,7 +167,7 @@ def _run_starts(motor: Tensor | None, T: int) -> Tensor | None:
 def exact_map_segmentation(
     models: list[Model], observation: Tensor, y: Tensor, *, gamma: float = 1.0,
     expected_length: float = 100.0, prior: EvidencePrior = EvidencePrior(),
-    motor: Tensor | None = None, log_bias: Tensor | None = None,
+    motor: Tensor | None = None, log_bias: Tensor | None = None, backend: str = "auto",
 ) -> tuple[list[tuple[int, int]], float]:
     """The MAP segmentation of one trajectory: ``[(start, model), ...]`` and its log-probability.
 
@@ -141,9 +176,12 @@ def exact_map_segmentation(
         motor: ``[T]`` integer motor abstraction per step (see ``ChangepointDetector.segment``).
         log_bias: ``[T]`` alignment log-pdf at each data index (``AlignmentBias.log_pdf``): a
             segment starting at ``j > 0`` adds ``log_bias[j - 1]``, the pdf at the changepoint state.
+        backend: ``"torch"``, ``"numba"`` (the compiled table and DP, CPU only) or ``"auto"``
+            (numba for CPU tensors).
     """
     T, dev = observation.shape[0], observation.device
     obs, y = observation.double(), y.double()
+    backend = choose_backend(backend, dev)
     motor = None if motor is None else torch.as_tensor(motor, device=dev).long()
     if motor is not None:
         fits = torch.zeros(T, dtype=torch.bool, device=dev)
@@ -152,14 +190,16 @@ def exact_map_segmentation(
         if not fits.all():
             t = int(torch.nonzero(~fits)[0])
             raise ValueError(f"no model fits motor abstraction {int(motor[t])} (step {t})")
-    E = segment_log_evidence_table(models, obs, y, gamma, prior, motor)
-    return map_path(E, models, expected_length, log_bias)
+    E = segment_log_evidence_table(models, obs, y, gamma, prior, motor, backend)
+    return map_path(E, models, expected_length, log_bias, backend)
 
 
 def map_path(E: Tensor, models: list[Model], expected_length: float,
-             log_bias: Tensor | None = None) -> tuple[list[tuple[int, int]], float]:
+             log_bias: Tensor | None = None, backend: str = "auto") -> tuple[list[tuple[int, int]], float]:
     """The DP over an evidence table ``E [T+1, T+1, Q]``: the MAP ``[(start, model), ...]`` and its
-    log-probability (length prior, model priors, alignment bias; see the module docstring)."""
+    log-probability (length prior, model priors, alignment bias; see the module docstring).
+    ``backend``: ``"torch"``, ``"numba"`` (:func:`_oracle_kernel.viterbi`, the same scores and
+    tie-breaking) or ``"auto"`` (numba for a float64 CPU table)."""
     T, dev = E.shape[0] - 1, E.device
     f64 = dict(dtype=torch.float64, device=dev)
     pri = torch.tensor([m.prior for m in models], **f64)
@@ -171,7 +211,27 @@ def map_path(E: Tensor, models: list[Model], expected_length: float,
     bias = torch.zeros(T + 1, **f64)
     if log_bias is not None:
         bias[1:] = torch.as_tensor(log_bias, **f64)
-    best = torch.full((T + 1,), -math.inf, **f64)
+    if choose_backend(backend, dev, E.dtype) == "numba":
+        arg = np.zeros((T + 1, 2), dtype=np.int64)
+        Et = np.ascontiguousarray(E.permute(2, 1, 0).numpy())  # no copy for the numba table's own view
+        log_prob = _oracle_kernel.viterbi(Et, *(x.numpy() for x in (logpi, log_g, log_surv, bias)), arg)
+        arg = arg.tolist()
+    else:
+        arg, log_prob = _viterbi_torch(E, logpi, log_g, log_surv, bias)
+    path, t = [], T
+    while t > 0:
+        j, q = arg[t]
+        path.append((j, q))
+        t = j
+    return path[::-1], float(log_prob)
+
+
+def _viterbi_torch(E: Tensor, logpi: Tensor, log_g: Tensor, log_surv: Tensor,
+                   bias: Tensor) -> tuple[list[tuple[int, int]], Tensor]:
+    """The DP's forward pass in torch: ``(j*, q*)`` per end ``[T + 1]`` and ``MAP_T`` (the arguments
+    as :func:`_oracle_kernel.viterbi`'s, ``E [T+1, T+1, Q]``)."""
+    T, dev = E.shape[0] - 1, E.device
+    best = torch.full((T + 1,), -math.inf, dtype=torch.float64, device=dev)
     best[0] = 0.0
     arg: list[tuple[int, int]] = [(0, 0)] * (T + 1)
     for t in range(1, T + 1):
@@ -180,10 +240,5 @@ def map_path(E: Tensor, models: list[Model], expected_length: float,
         scores = (best[:t] + bias[:t] + prior_len)[:, None] + logpi[None] + E[:t, t]  # [t, Q]
         flat = int(torch.argmax(scores))
         best[t] = scores.flatten()[flat]
-        arg[t] = divmod(flat, len(models))
-    path, t = [], T
-    while t > 0:
-        j, q = arg[t]
-        path.append((j, q))
-        t = j
-    return path[::-1], float(best[T])
+        arg[t] = divmod(flat, E.shape[2])
+    return arg, best[T]
