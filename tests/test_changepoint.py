@@ -69,9 +69,10 @@ def test_per_column_data_gets_the_right_abstraction_per_segment():
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000), lengths=st.lists(st.integers(6, 20), min_size=1, max_size=3),
-       gamma=st.sampled_from([0.0, 1.0, 0.9]))
-def test_online_without_resampling_is_the_exact_map(seed, lengths, gamma):
-    """Property: N above the particle count makes the online detector the exact MAP (the DP)."""
+       gamma=st.sampled_from([0.0, 1.0, 0.9]), backend=st.sampled_from(["torch", "numba"]))
+def test_online_without_resampling_is_the_exact_map(seed, lengths, gamma, backend):
+    """Property: N above the particle count makes the online detector the exact MAP (the DP), on
+    either backend (the DP on the other one)."""
     g = torch.Generator().manual_seed(seed)
     T = sum(lengths)
     x = torch.rand(T, 2, generator=g)
@@ -79,9 +80,10 @@ def test_online_without_resampling_is_the_exact_map(seed, lengths, gamma):
     w = torch.repeat_interleave(torch.randn(len(lengths), generator=g) * 3, torch.tensor(lengths))
     y = w * x[torch.arange(T), col] + 0.1 * torch.randn(T, generator=g)
     prior = EvidencePrior(1e2, 0.1, 1.0)
-    path, log_prob = exact_map_segmentation(PER_COLUMN, x, y, gamma=gamma, expected_length=10, prior=prior)
+    other = {"torch": "numba", "numba": "torch"}[backend]
+    path, log_prob = exact_map_segmentation(PER_COLUMN, x, y, gamma=gamma, expected_length=10, prior=prior, backend=other)
     det = ChangepointDetector(PER_COLUMN, expected_length=10, num_kept=2 * T + 1, max_particles=2 * T + 3,
-                              gamma=gamma, prior=prior)
+                              gamma=gamma, prior=prior, backend=backend)
     chain = det.segment(x, y, generator=g) if gamma else det.segment(x, target=y, generator=g)
     assert starts_models(chain) == path
     assert chain.log_prob == pytest.approx(log_prob, abs=1e-6)
@@ -155,17 +157,18 @@ def test_exact_map_scores_are_the_direct_ones_on_a_ubot_demonstration(weight_var
     assert abs(log_prob - direct - (len(path) - 1) * math.log(p)) < tol
 
 
-def test_online_with_motor_and_alignment_without_resampling_is_the_exact_map():
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_online_with_motor_and_alignment_without_resampling_is_the_exact_map(backend):
     x, y, col = per_column(4, n=(12, 10, 14))
     models = [Model(Abstraction(f"x{i}", (i,), (0.0,), (1.0,), motor=i), PolynomialBasis(1, 1)) for i in range(2)]
     models.append(Model(Abstraction("both", (0, 1), (0.0, 0.0), (1.0, 1.0)), PolynomialBasis(2, 1)))
     bias = AlignmentBias(torch.tensor([[0.3, 0.6], [0.8, 0.2]]), 0.05, Abstraction("xy", (0, 1), (0.0, 0.0), (1.0, 1.0)))
     T = x.shape[0]
     det = ChangepointDetector(models, expected_length=12, num_kept=3 * T + 1, max_particles=3 * T + 3, gamma=0.9,
-                              prior=EvidencePrior(1e2, 0.1, 1.0))
+                              prior=EvidencePrior(1e2, 0.1, 1.0), backend=backend)
     chain = det.segment(x, y, motor=col, alignment=bias, generator=torch.Generator().manual_seed(0))
     path, log_prob = exact_map_segmentation(models, x, y, gamma=0.9, expected_length=12, prior=det.prior, motor=col,
-                                            log_bias=bias.log_pdf(x))
+                                            log_bias=bias.log_pdf(x), backend=backend)
     assert starts_models(chain) == path and chain.log_prob == pytest.approx(log_prob, abs=1e-6)
 
 
@@ -351,11 +354,15 @@ def test_parameter_validation():
         ChangepointDetector([LINEAR], num_kept=50, max_particles=30)
     with pytest.raises(ValueError, match="at least one model"):
         ChangepointDetector([])
+    with pytest.raises(ValueError, match="backend must be one of"):
+        ChangepointDetector([LINEAR], backend="cuda")
 
 
+@pytest.mark.parametrize("backend", ["torch", "numba"])
 @pytest.mark.parametrize("gamma, motor", [(1.0, False), (0.95, False), (0.0, True)])
-def test_resampling_detector_equals_the_plain_per_particle_reference(gamma, motor):
-    """With frequent resampling (M=6, N=12) the block recursion makes the reference's every draw."""
+def test_resampling_detector_equals_the_plain_per_particle_reference(gamma, motor, backend):
+    """With frequent resampling (M=6, N=12) the block recursion and the compiled kernel make the
+    reference's every draw."""
     g = torch.Generator().manual_seed(0)
     T = 240
     x = torch.rand(T, 2, generator=g)
@@ -366,7 +373,8 @@ def test_resampling_detector_equals_the_plain_per_particle_reference(gamma, moto
     mot = col if motor else None
     path, lp = reference_segment(models, x, y, gamma=gamma, expected_length=40, num_kept=6, max_particles=12,
                                  motor=mot, generator=torch.Generator().manual_seed(3))
-    det = ChangepointDetector(models, expected_length=40, num_kept=6, max_particles=12, gamma=gamma, prior=EvidencePrior())
+    det = ChangepointDetector(models, expected_length=40, num_kept=6, max_particles=12, gamma=gamma, prior=EvidencePrior(),
+                              backend=backend)
     chain = det.segment(x, y, motor=mot, generator=torch.Generator().manual_seed(3))
     assert starts_models(chain) == path
     assert chain.log_prob == pytest.approx(lp, abs=1e-6)

@@ -2,11 +2,15 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from cst_torchrl.basis import Abstraction, Model, PolynomialBasis
-from cst_torchrl.changepoint import exact_map_segmentation
+from cst_torchrl.changepoint import (
+    AlignmentBias, ChangepointDetector, exact_map_segmentation, sor_threshold, stratified_optimal_resample,
+)
+from cst_torchrl.changepoint import _filter_kernel
 from cst_torchrl.changepoint._backend import choose_backend
 from cst_torchrl.changepoint.oracle import map_path, segment_log_evidence_table
 from cst_torchrl.regression import EvidencePrior
@@ -101,3 +105,76 @@ def test_backend_choice_is_explicit():
         choose_backend("numba", "cuda")
     with pytest.raises(ValueError, match="backend must be one of"):
         choose_backend("fast", "cpu")
+
+
+def _chains(det_kw: dict, models, *args, **kw) -> dict:
+    """The detector's chains through each backend (the same seed)."""
+    out = {}
+    for backend in ("torch", "numba"):
+        det = ChangepointDetector(models, backend=backend, **det_kw)
+        chains = det.segment(*args, generator=torch.Generator().manual_seed(11), **kw)
+        out[backend] = chains if isinstance(chains, list) else [chains]
+    return out
+
+
+def _assert_same_chains(out: dict) -> None:
+    for a, b in zip(out["numba"], out["torch"], strict=True):
+        assert [(s.start, s.end, s.model) for s in a] == [(s.start, s.end, s.model) for s in b]
+        assert a.log_prob == pytest.approx(b.log_prob, rel=1e-9, abs=1e-9)
+        assert [s.log_evidence for s in a] == [s.log_evidence for s in b]  # from the same segments' data
+
+
+@pytest.mark.parametrize("gamma, M, N", [(1.0, 4, 8), (0.9, 6, 12), (0.0, 30, 50)])
+def test_compiled_detector_equals_the_torch_recursion_with_resampling(gamma, M, N):
+    """Batched rows of different lengths, two models of different feature counts, frequent
+    resampling: the same chains as the block recursion, draw for draw."""
+    from test_changepoint import QUADRATIC, LINEAR, figure2
+
+    xs, ys = zip(*(figure2(s, n=(20 + 9 * s, 45, 30 + 4 * s), noise=0.3) for s in range(5)))
+    T = max(x.shape[0] for x in xs)
+    X = torch.stack([torch.nn.functional.pad(x, (0, 0, 0, T - x.shape[0]), value=0.5) for x in xs])
+    Y = torch.stack([torch.nn.functional.pad(y, (0, T - y.shape[0])) for y in ys])
+    lengths = torch.tensor([x.shape[0] for x in xs])
+    out = _chains(dict(expected_length=30, num_kept=M, max_particles=N, gamma=gamma, prior=EvidencePrior()),
+                  [LINEAR, QUADRATIC], X, Y, lengths=lengths)
+    _assert_same_chains(out)
+    assert sum(len(c) for c in out["numba"]) > 2 * len(xs)
+
+
+def test_compiled_detector_equals_the_torch_recursion_with_motor_and_alignment():
+    """Motor switches (forced changepoints, models restricted), an alignment bias, resampling."""
+    from test_changepoint import per_column
+
+    x, y, col = per_column(4, n=(40, 35, 50))
+    models = [Model(Abstraction(f"x{i}", (i,), (0.0,), (1.0,), motor=i), PolynomialBasis(1, 1)) for i in range(2)]
+    models.append(Model(BOTH, PolynomialBasis(2, 1)))
+    bias = AlignmentBias(torch.tensor([[0.3, 0.6], [0.8, 0.2]]), 0.05, BOTH)
+    out = _chains(dict(expected_length=12, num_kept=5, max_particles=9, gamma=0.9, prior=EvidencePrior(1e2, 0.1, 1.0)),
+                  models, x, y, motor=col, alignment=bias)
+    _assert_same_chains(out)
+
+
+def test_compiled_detector_equals_the_torch_recursion_on_the_benchmark_data():
+    """PinBall-like data, one 16-feature model, the paper's M = 30, N = 50, 8 x 600 steps batched."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_segmentation import PRIOR, detector, synthetic
+
+    obs, rew = synthetic(8, 600, seed=3)
+    out = _chains(dict(expected_length=100, num_kept=30, max_particles=50, prior=PRIOR), detector().models, obs, rew)
+    _assert_same_chains(out)
+
+
+def test_compiled_sor_keeps_the_same_particles_as_the_torch_one():
+    g = torch.Generator().manual_seed(0)
+    for scale in (1.0, 6.0, 3000.0):
+        log_w = scale * torch.log(torch.rand(40, 50, generator=g))
+        u = 1 - torch.rand(40, generator=g, dtype=torch.float64)
+        keep = stratified_optimal_resample(log_w, 30, u)
+        for row in range(40):
+            mine = np.empty(50, dtype=bool)
+            _filter_kernel.sor_keep(log_w[row].numpy(), 30, float(u[row]), mine)
+            assert mine.tolist() == keep[row].tolist()
+            assert _filter_kernel.sor_threshold(log_w[row].numpy(), 30) == float(sor_threshold(log_w[row:row + 1], 30)[0])

@@ -21,8 +21,10 @@ import torch
 from torch import Tensor
 
 from cst_torchrl.basis import Abstraction, Model
+from cst_torchrl.changepoint._backend import BACKENDS, choose_backend
 from cst_torchrl.changepoint.alignment import AlignmentBias
 from cst_torchrl.changepoint.blocks import BlockRecursion
+from cst_torchrl.changepoint.compiled import CompiledRecursion
 from cst_torchrl.changepoint.oracle import exact_map_segmentation
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.skills.chain import Segment, SkillChain
@@ -79,6 +81,10 @@ class ChangepointDetector:
             (the DP of :func:`exact_map_segmentation`, ``O(T^2)``) instead of the particle filter's;
             ``0`` (the default): the particle filter for all, as the paper. The presets set it for
             demonstrations, where the paper's particle counts miss the MAP (``docs/deviations.md``).
+        backend: ``"torch"`` (the block recursion of ``blocks.py``, and the exact DP's torch path;
+            the reference, and the one for CUDA), ``"numba"`` (the compiled kernels, float64 on the
+            CPU: ``compiled.py``, the same chains draw for draw) or ``"auto"`` (the default: numba
+            for float64 on the CPU, torch otherwise).
     """
 
     models: Sequence[Model]
@@ -91,6 +97,7 @@ class ChangepointDetector:
     batch_chunk: int = 64
     max_block: int = 24
     exact_below: int = 0
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         self.models = list(self.models)
@@ -102,6 +109,8 @@ class ChangepointDetector:
             raise ValueError("expected_length must exceed 1")
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError("gamma must be in [0, 1]")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
 
     # ------------------------------------------------------------------ public API
     def prior_for(self, rewards: Sequence[Tensor], direct: bool = False) -> EvidencePrior:
@@ -174,20 +183,20 @@ class ChangepointDetector:
             n = int(lengths[b])
             path, log_prob = exact_map_segmentation(
                 self.models, obs[b, :n], y[b, :n], gamma=gamma, expected_length=self.expected_length, prior=prior,
-                motor=None if motor is None else motor[b, :n], log_bias=None if log_bias is None else log_bias[b, :n])
+                motor=None if motor is None else motor[b, :n], log_bias=None if log_bias is None else log_bias[b, :n],
+                backend=self.backend)
             chains[b] = self._chain(obs[b, :n], y[b, :n], path, log_prob, gamma, prior)
         # the particle filter for the rest, longest first: the active ones are always a prefix of the batch
         order = torch.argsort(lengths.cpu(), descending=True, stable=True).to(obs.device)
         order = order[lengths[order] >= self.exact_below]
+        compiled = choose_backend(self.backend, obs.device, obs.dtype) == "numba"
         for lo in range(0, order.numel(), self.batch_chunk):  # chunks of rows keep the working set in cache
             rows = order[lo : lo + self.batch_chunk]
             Tc = int(lengths[rows[0]])
-            rec = BlockRecursion(
-                self.features, obs[rows, :Tc], y[rows, :Tc], lengths[rows].tolist(), allowed[rows, :Tc],
-                switch[rows, : Tc + 1], None if log_bias is None else log_bias[rows, :Tc], self._log_priors(obs),
-                gamma, self.expected_length, self.num_kept, self.max_particles,
-                prior.weight_var, prior.u, prior.v, self.max_block,
-            )
+            args = (self.features, obs[rows, :Tc], y[rows, :Tc], lengths[rows].tolist(), allowed[rows, :Tc],
+                    switch[rows, : Tc + 1], None if log_bias is None else log_bias[rows, :Tc], self._log_priors(obs),
+                    gamma, self.expected_length, self.num_kept, self.max_particles, prior.weight_var, prior.u, prior.v)
+            rec = CompiledRecursion(*args) if compiled else BlockRecursion(*args, self.max_block)
             bp, log_prob = rec.run(seeds[rows])
             bp = bp.cpu()
             for rank, b in enumerate(rows.tolist()):
