@@ -178,3 +178,25 @@ def test_compiled_sor_keeps_the_same_particles_as_the_torch_one():
             _filter_kernel.sor_keep(log_w[row].numpy(), 30, float(u[row]), mine)
             assert mine.tolist() == keep[row].tolist()
             assert _filter_kernel.sor_threshold(log_w[row].numpy(), 30) == float(sor_threshold(log_w[row:row + 1], 30)[0])
+
+
+def test_compiled_detector_equals_the_plain_reference_on_pinball_demonstrations():
+    """The PinBall preset (s2 = 1e8, the goal's reward 1e4) at the paper's M = 30, N = 50 on planner
+    demonstrations: the reference's chains, draw for draw. (The block recursion's Woodbury blocks
+    lose about 0.1 nat to rounding at this prior on the third: it keeps a chain that scores below
+    the exact MAP while reporting one above it.)"""
+    from envs.pinball import demonstrate
+    from reference_detector import reference_segment
+
+    from cst_torchrl.presets import load_preset
+
+    preset = load_preset("pinball")
+    det = preset.detector(num_kept=30, max_particles=50, exact_below=0, backend="numba")
+    demos = [td for seed in (1, 2) for td in demonstrate("pinball_hard_multi", n_per_start=1, seed=seed,
+                                                         dtype=torch.float64).trajectories]  # as bench_map.py's
+    for k, td in enumerate(demos):
+        x, r = td["observation"], td["next", "reward"].reshape(-1)
+        chain = det.segment(x, r, generator=torch.Generator().manual_seed(k))
+        path, lp = reference_segment(list(preset.models), x, r, expected_length=100, num_kept=30, max_particles=50,
+                                     prior=preset.prior, generator=torch.Generator().manual_seed(k))
+        assert [(s.start, s.model) for s in chain] == path and chain.log_prob == pytest.approx(lp, abs=1e-6)
