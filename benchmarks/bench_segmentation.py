@@ -1,12 +1,16 @@
-"""Segmentation speed and memory (issue 2's targets). Prints a table and appends it to RESULTS.md.
+"""Segmentation speed and memory (issues 2 and 26). Prints a table and appends it to RESULTS.md.
 
-    python benchmarks/bench_segmentation.py            # all figures (about 5 minutes here)
+    python benchmarks/bench_segmentation.py            # all figures (about 3 minutes here)
     python benchmarks/bench_segmentation.py --quick    # smaller sizes, no 10^6-step run
+    python benchmarks/bench_segmentation.py --no-write # leave RESULTS.md alone
 
-Figures: steps/s of one trajectory (1 model, order-1 Fourier in 4-D = 16 features, M=30, N=50,
-T=10,000); trajectory-steps/s of 256 trajectories x 1,000 steps in one batched call; the speed-up
+Figures, each through the torch path (``backend="torch"``, the block recursion and the torch DP:
+the reference) and the compiled kernels (``backend="numba"``, the default on the CPU) in the same
+run: steps/s of one trajectory (1 model, order-1 Fourier in 4-D = 16 features, M=30, N=50,
+T=10,000); trajectory-steps/s of 128 trajectories x 1,000 steps in one batched call (whether the
+two backends give the same chains); the exact MAP DP of one 1,000-step trajectory; the speed-up
 over the plain per-particle reference (same output checked); the peak memory of one 10^6-step
-trajectory (a separate process, its max RSS); this machine's float64 matmul rate, for scale.
+trajectory (default backend; a separate process, its max RSS); this machine's float64 matmul rate.
 Medians over repeats; the machine is shared, so ratios measured in the same run are what count.
 """
 
@@ -28,7 +32,7 @@ sys.path.insert(0, str(HERE.parent / "tests"))
 from reference_detector import reference_segment  # noqa: E402  (the plain per-particle reference, a test helper)
 
 from cst_torchrl.basis import Abstraction, Model  # noqa: E402
-from cst_torchrl.changepoint import ChangepointDetector  # noqa: E402
+from cst_torchrl.changepoint import ChangepointDetector, exact_map_segmentation  # noqa: E402
 from cst_torchrl.regression import EvidencePrior  # noqa: E402
 
 FULL = Abstraction("pinball-state", (0, 1, 2, 3), (0.0, 0.0, -1.0, -1.0), (1.0, 1.0, 1.0, 1.0))
@@ -87,64 +91,91 @@ def peak_memory_child(T: int) -> None:
     print(f"{peak:.1f} {peak - base:.1f} {dt:.1f} {len(chain)}")
 
 
+def _chains(chains) -> list:
+    return [[(c.start, c.model) for c in chain] for chain in chains]
+
+
+def speed_rows(quick: bool) -> list[tuple[str, ...]]:
+    """The detector and the DP through both backends: ``(figure, torch, numba, target)`` rows."""
+    T1 = 2_000 if quick else 10_000
+    B, T = (64, 500) if quick else (128, 1_000)
+    obs, rew = synthetic(1, T1)
+    obs_b, rew_b = synthetic(B, T, seed=1)
+    obs_m, rew_m = synthetic(1, 1_000, seed=2)
+    single, batched, dp, chains = {}, {}, {}, {}
+    for backend in ("torch", "numba"):
+        det = detector(backend=backend)
+        det.segment(obs[0, :200], rew[0, :200])  # warm-up (and the kernels' compile or cache load)
+        ts = timed(lambda: det.segment(obs[0], rew[0], generator=torch.Generator().manual_seed(0)), 3)
+        single[backend] = T1 / statistics.median(ts)
+        ts = timed(lambda: chains.__setitem__(backend, det.segment(obs_b, rew_b, generator=torch.Generator().manual_seed(0))),
+                   2 if quick or backend == "torch" else 3)
+        batched[backend] = B * T / statistics.median(ts)
+        exact_map_segmentation(det.models, obs_m[0, :50], rew_m[0, :50], prior=PRIOR, backend=backend)
+        dp[backend] = statistics.median(timed(lambda: exact_map_segmentation(
+            det.models, obs_m[0], rew_m[0], prior=PRIOR, backend=backend), 3))
+    same = sum(a == b for a, b in zip(_chains(chains["torch"]), _chains(chains["numba"])))
+    return [
+        (f"one trajectory, T={T1}: steps/s", f"{single['torch']:,.0f}", f"{single['numba']:,.0f}", ">= 20,000"),
+        (f"{B} x {T} batched: trajectory-steps/s", f"{batched['torch']:,.0f}", f"{batched['numba']:,.0f}", ">= 100,000"),
+        ("  the same chains, numba as torch", "", f"{same} / {B}", f"{B} / {B}"),
+        ("exact MAP DP, T=1000, 16 features: s", f"{dp['torch']:.3f}", f"{dp['numba']:.3f}", "<= 0.05"),
+        ("  at ~75 kflop a trajectory-step: GFLOP/s", f"{75_000 * batched['torch'] / 1e9:.2f}",
+         f"{75_000 * batched['numba'] / 1e9:.2f}", f"matmul peak here {matmul_gflops():.1f}"),
+    ]
+
+
+def reference_rows(quick: bool) -> list[tuple[str, ...]]:
+    """The plain per-particle reference against both backends (the same output checked)."""
+    Tr = 600 if quick else 2_000
+    obs_r, rew_r = synthetic(1, Tr, seed=2)
+    t = time.perf_counter()
+    ref_path, ref_lp = reference_segment(detector().models, obs_r[0], rew_r[0], expected_length=100, num_kept=30,
+                                         max_particles=50, prior=PRIOR, generator=torch.Generator().manual_seed(7))
+    t_ref = time.perf_counter() - t
+    speed, same = {}, {}
+    for backend in ("torch", "numba"):
+        det = detector(backend=backend)
+        ts = timed(lambda: det.segment(obs_r[0], rew_r[0], generator=torch.Generator().manual_seed(7)), 3)
+        chain = det.segment(obs_r[0], rew_r[0], generator=torch.Generator().manual_seed(7))
+        same[backend] = [(s.start, s.model) for s in chain] == ref_path and abs(chain.log_prob - ref_lp) < 1e-6
+        speed[backend] = f"{t_ref / statistics.median(ts):.1f}x"
+    return [(f"plain reference, T={Tr}: steps/s", f"{Tr / t_ref:,.0f}", "", "baseline"),
+            (f"  speed-up of the detector (same output: {same['torch']} / {same['numba']})", speed["torch"],
+             speed["numba"], ">= 10x")]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--peak-child", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.peak_child:
         peak_memory_child(args.peak_child)
         return
-    rows = []
     threads = torch.get_num_threads()
-    T1 = 2_000 if args.quick else 10_000
-    obs, rew = synthetic(1, T1)
-    det = detector()
-    det.segment(obs[0, :200], rew[0, :200])  # warm-up
-    ts = timed(lambda: det.segment(obs[0], rew[0], generator=torch.Generator().manual_seed(0)), 3)
-    single = T1 / statistics.median(ts)
-    rows.append(("one trajectory, T=%d: steps/s" % T1, f"{single:,.0f}", ">= 10,000"))
-
-    B, T = (64, 500) if args.quick else (256, 1_000)
-    obs_b, rew_b = synthetic(B, T, seed=1)
-    ts = timed(lambda: det.segment(obs_b, rew_b, generator=torch.Generator().manual_seed(0)), 1 if not args.quick else 2)
-    batched = B * T / statistics.median(ts)
-    flops = 75_000 * batched
-    peak = matmul_gflops()
-    rows.append((f"{B} x {T} batched: trajectory-steps/s", f"{batched:,.0f}", ">= 100,000"))
-    rows.append(("  at ~75 kflop a trajectory-step: GFLOP/s", f"{flops / 1e9:.2f}", f"matmul peak here {peak:.1f}"))
-
-    Tr = 600 if args.quick else 2_000
-    obs_r, rew_r = synthetic(1, Tr, seed=2)
-    g1, g2 = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
-    t = time.perf_counter()
-    ref_path, ref_lp = reference_segment(det.models, obs_r[0], rew_r[0], expected_length=100, num_kept=30,
-                                         max_particles=50, prior=PRIOR, generator=g1)
-    t_ref = time.perf_counter() - t
-    ts = timed(lambda: det.segment(obs_r[0], rew_r[0], generator=torch.Generator().manual_seed(7)), 3)
-    chain = det.segment(obs_r[0], rew_r[0], generator=g2)
-    same = [(s.start, s.model) for s in chain] == ref_path and abs(chain.log_prob - ref_lp) < 1e-6
-    rows.append((f"plain reference, T={Tr}: steps/s", f"{Tr / t_ref:,.0f}", "baseline"))
-    rows.append(("  speed-up of the detector (same output: %s)" % same, f"{t_ref / statistics.median(ts):.1f}x",
-                 ">= 10x"))
-
+    rows = speed_rows(args.quick) + reference_rows(args.quick)
     if not args.quick:
         out = subprocess.run([sys.executable, __file__, "--peak-child", "1000000"], capture_output=True,
                              text=True, check=True).stdout.split()
-        rows.append(("one 10^6-step trajectory: peak RSS MB (above the data)", f"{out[0]} ({out[1]})", "< 500"))
-        rows.append(("  its time s / segments", f"{out[2]} / {out[3]}", ""))
+        rows.append(("one 10^6-step trajectory (numba): peak RSS MB (above the data)", "", f"{out[0]} ({out[1]})", "< 500"))
+        rows.append(("  its time s / segments", "", f"{out[2]} / {out[3]}", ""))
 
     width = max(len(r[0]) for r in rows)
-    lines = [f"| {'figure':{width}} | value | target |", f"|{'-' * (width + 2)}|-------|--------|"]
-    lines += [f"| {a:{width}} | {b} | {c} |" for a, b, c in rows]
+    lines = [f"| {'figure':{width}} | torch | numba | target |", f"|{'-' * (width + 2)}|------:|------:|--------|"]
+    lines += [f"| {a:{width}} | {b} | {c} | {d} |" for a, b, c, d in rows]
     stamp = (f"{datetime.date.today()} · {platform.node()} · {platform.processor() or platform.machine()} · "
              f"torch {torch.__version__} · {threads} threads{' · quick' if args.quick else ''}")
     text = "\n".join(lines)
     print(stamp)
     print(text)
+    if args.no_write:
+        return
+    cmd = f"OMP_NUM_THREADS=1 python benchmarks/bench_segmentation.py{' --quick' if args.quick else ''}"
     results = HERE / "RESULTS.md"
     prev = results.read_text() if results.exists() else "# Benchmark results\n"
-    results.write_text(prev.rstrip() + f"\n\n## Segmentation ({stamp})\n\n`python benchmarks/bench_segmentation.py`\n\n{text}\n")
+    results.write_text(prev.rstrip() + f"\n\n## Segmentation ({stamp})\n\n`{cmd}`\n\n{text}\n")
 
 
 if __name__ == "__main__":

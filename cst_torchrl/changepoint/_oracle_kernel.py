@@ -14,7 +14,9 @@ pivots, so a segment costs ``O(m^2)`` and the table ``O(T^2 m^2)``. A block of `
 consecutive ends advances together, row by row (the same ``phi_i`` for every lane), so the inner
 loops run over lanes.
 
-Compiled on first use (``cache=True``, as ``envs/pinball/kernel.py``).
+Compiled on first use (``cache=True``, as ``envs/pinball/kernel.py``), with numpy's error model:
+a division is the IEEE one without Python's zero check (the pivots are positive), which lets the
+loops over lanes run as vector instructions; the results are the same.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from numba import njit
 LANES = 32  # ends advanced together (the factors of a block stay in the L1/L2 cache)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _extend(L, D, w, sc, m):
     """Rank-one update of every lane: ``L [m, m+1, LANES]`` (column ``k``, row ``r > k`` of the unit
     lower factor), ``D [m+1, LANES]`` (pivots), by the row ``w [m+1, LANES]`` (features, then the
@@ -56,7 +58,7 @@ def _extend(L, D, w, sc, m):
         D[m, l] += sc[0, l] * w[m, l] * w[m, l]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def evidence_table(phi, S, gpow, n_table, const, u, v, weight_var, out):
     """Fill ``out [T+1 (t), T+1 (j)]`` with ``log P(j, t)`` for every segment ``[j, t)``, ``j < t``
     (other entries are left as they are).
@@ -93,7 +95,7 @@ def evidence_table(phi, S, gpow, n_table, const, u, v, weight_var, out):
                                   - 0.5 * (n + v) * math.log(max(D[m, l], 0.0) + u))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def viterbi(Et, logpi, log_g, log_surv, bias, arg):
     """The MAP DP over ``Et [Q, T+1 (t), T+1 (j)]``: returns ``MAP_T``; ``arg [T+1, 2]`` receives
     ``(j*, q*)`` per end. Scores as the torch path adds them, ``(((MAP_j + bias_j) + prior(t - j))

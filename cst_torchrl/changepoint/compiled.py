@@ -55,7 +55,7 @@ class CompiledRecursion:
         m = self.feats(self.obs[:1, :1]).shape[-1]
         K = self.max_particles + Q - 1
         state = (np.zeros((B, m, m, K)), np.zeros((B, m, K)), np.zeros((B, m, K)), np.zeros((B, m, K)),
-                 np.zeros((B, m, K)), np.zeros((B, 5, K)), np.zeros((B, 2, K), dtype=np.int64))
+                 np.zeros((B, 5, K)), np.zeros((B, 2, K), dtype=np.int64))
         fp, tables = self._constants(T, m)
         allowed, switch = self.allowed.numpy(), self.switch.numpy()
         counts = np.array([_filter_kernel.add_particles(state, b, 0, 0, 0.0, allowed[b, 0], fp) for b in range(B)],
