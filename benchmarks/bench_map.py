@@ -4,7 +4,9 @@ For each domain's preset, the particle filter at several particle counts (M kept
 ``exact_below=0``, whatever the preset says) against the exact DP (``exact_map_segmentation``, with the motor constraint for uBot) on real demonstrations:
 PinBall planner demonstrations of pinball_hard_multi (seeds 1..P, one per start) and clean uBot
 demonstrations (``envs.ubot.generate_demonstrations``). A miss is a segmentation other than the
-DP's; its gap is the DP's log-probability minus the detector's (nats).
+DP's; its gap is the DP's log-probability minus the detector's (nats). Detector and DP run through
+both backends in the same run (``"torch"``: the block recursion and the torch DP; ``"numba"``: the
+compiled kernels), each backend's detector against its own DP; the DPs' segmentations are checked equal.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_map.py`` (``--quick``: fewer
 demonstrations; ``--no-write``: leave RESULTS.md alone). It prints a table and replaces the
@@ -50,27 +52,46 @@ def ubot_demos(n: int) -> list[dict]:
                  motor=td["motor"]) for td in generate_demonstrations(n, seed=0)]
 
 
-def compare(preset_name: str, demos: list[dict], counts: list[tuple[int, int]]) -> tuple[list[dict], float]:
-    """Per particle count: misses, their gaps, the detector's time; and the DP's median time."""
+BACKENDS = ("torch", "numba")
+
+
+def exact_maps(preset, demos: list[dict], kw: dict) -> tuple[dict, dict]:
+    """Per backend: the DP's ``(path, log_prob)`` of every demonstration and its median time."""
+    exact, dp = {}, {}
+    for backend in BACKENDS:
+        exact_map_segmentation(list(preset.models), demos[0]["observation"][:20], demos[0]["reward"][:20],
+                               backend=backend, **kw)  # warm-up (the kernels' compile or cache load)
+        exact[backend], times = [], []
+        for d in demos:
+            t0 = time.perf_counter()
+            exact[backend].append(exact_map_segmentation(list(preset.models), d["observation"], d["reward"],
+                                                         motor=d["motor"], backend=backend, **kw))
+            times.append(time.perf_counter() - t0)
+        dp[backend] = statistics.median(times)
+    if [p for p, _ in exact["torch"]] != [p for p, _ in exact["numba"]]:
+        raise AssertionError("the two backends' exact DPs disagree")
+    return exact, dp
+
+
+def compare(preset_name: str, demos: list[dict], counts: list[tuple[int, int]]) -> tuple[list[dict], dict]:
+    """Per particle count and backend: misses, their gaps, the detector's time; and each DP's median time."""
     preset = load_preset(preset_name)
     kw = dict(gamma=preset.detector_kw.get("gamma", 1.0), expected_length=preset.detector_kw.get("expected_length", 100.0),
               prior=preset.prior)
-    exact, dp_times = [], []
-    for d in demos:
-        t0 = time.perf_counter()
-        exact.append(exact_map_segmentation(list(preset.models), d["observation"], d["reward"], motor=d["motor"], **kw))
-        dp_times.append(time.perf_counter() - t0)
+    exact, dp = exact_maps(preset, demos, kw)
     rows = []
     for m, n in counts:
-        det = preset.detector(num_kept=m, max_particles=n, exact_below=0)  # the particle filter itself
-        gaps, t0 = [], time.perf_counter()
-        for k, (d, (path, log_prob)) in enumerate(zip(demos, exact)):
-            chain = det.segment(d["observation"], d["reward"], motor=d["motor"], generator=torch.Generator().manual_seed(k))
-            if [(s.start, s.model) for s in chain] != path:
-                gaps.append(log_prob - chain.log_prob)
-        rows.append(dict(M=m, N=n, misses=len(gaps), max_gap=max(gaps, default=0.0),
-                         seconds=(time.perf_counter() - t0) / len(demos)))
-    return rows, statistics.median(dp_times)
+        row = dict(M=m, N=n)
+        for backend in BACKENDS:
+            det = preset.detector(num_kept=m, max_particles=n, exact_below=0, backend=backend)  # the particle filter itself
+            gaps, t0 = [], time.perf_counter()
+            for k, (d, (path, log_prob)) in enumerate(zip(demos, exact[backend])):
+                chain = det.segment(d["observation"], d["reward"], motor=d["motor"], generator=torch.Generator().manual_seed(k))
+                if [(s.start, s.model) for s in chain] != path:
+                    gaps.append(log_prob - chain.log_prob)
+            row[backend] = dict(misses=len(gaps), max_gap=max(gaps, default=0.0), seconds=(time.perf_counter() - t0) / len(demos))
+        rows.append(row)
+    return rows, dp
 
 
 def main(argv=None) -> None:
@@ -89,14 +110,17 @@ def main(argv=None) -> None:
              f"{datetime.date.today().isoformat()}; `{u.system} {u.release} {u.machine}`, nproc {os.cpu_count()}, "
              f"torch {torch.__version__}. The detector (each preset's settings, at several particle counts) against "
              "the exact DP; a miss is any other segmentation, its gap the DP's log-probability minus the detector's.",
+             "Each cell: torch / numba (the same run).",
              "", "| preset | demonstrations (lengths) | M, N | misses | largest gap (nats) | detector s/demo | exact DP s/demo |",
              "|---|---|---|---:|---:|---:|---:|"]
     for name, demos, counts in domains:
         rows, dp = compare(name, demos, counts)
         lengths = [d["observation"].shape[0] for d in demos]
         for r in rows:
+            t, n = r["torch"], r["numba"]
             lines.append(f"| {name} | {len(demos)} ({min(lengths)}-{max(lengths)} steps) | {r['M']}, {r['N']} | "
-                         f"{r['misses']} | {r['max_gap']:.2f} | {r['seconds']:.3f} | {dp:.3f} |")
+                         f"{t['misses']} / {n['misses']} | {t['max_gap']:.2f} / {n['max_gap']:.2f} | "
+                         f"{t['seconds']:.3f} / {n['seconds']:.4f} | {dp['torch']:.3f} / {dp['numba']:.4f} |")
             print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"
     print(text)
