@@ -44,7 +44,7 @@ class CompiledRecursion:
     weight_var: float
     u: float
     v: float
-    chunk_rows: int = 1 << 16
+    chunk_rows: int = 1 << 14
 
     def run(self, seeds: Tensor) -> tuple[Tensor, list[float]]:
         """``seeds [B]`` (int64): each trajectory's stream of resampling draws. Returns the
@@ -57,14 +57,14 @@ class CompiledRecursion:
         state = (np.zeros((B, m, m, K)), np.zeros((B, m, K)), np.zeros((B, m, K)), np.zeros((B, m, K)),
                  np.zeros((B, 5, K)), np.zeros((B, 2, K), dtype=np.int64))
         fp, tables = self._constants(T, m)
-        allowed, switch = self.allowed.numpy(), self.switch.numpy()
+        allowed, switch = self.allowed.contiguous().numpy(), self.switch.contiguous().numpy()
         counts = np.array([_filter_kernel.add_particles(state, b, 0, 0, 0.0, allowed[b, 0], fp) for b in range(B)],
                           dtype=np.int64)
         draws = np.zeros(B, dtype=np.int64)
         bp = np.zeros((B, T + 1, 2), dtype=np.int32)
         final = np.zeros(B)
-        log_bias = np.zeros((B, T)) if self.log_bias is None else self.log_bias.numpy()
-        rest = (self.y.numpy(), np.asarray(self.lengths, dtype=np.int64), self._uniforms(seeds, T, Q), log_bias)
+        log_bias = np.zeros((B, T)) if self.log_bias is None else self.log_bias.contiguous().numpy()
+        rest = (self.y.contiguous().numpy(), np.asarray(self.lengths, dtype=np.int64), self._uniforms(seeds, T, Q), log_bias)
         ip = np.array([self.num_kept, self.max_particles], dtype=np.int64)
         step = max(1, self.chunk_rows // B)
         for lo in range(0, T, step):

@@ -173,7 +173,8 @@ class ChangepointDetector:
                 raise ValueError(f"motor must be [B, T] = {(B, T)}, got {tuple(motor.shape)}")
         log_bias = self._log_bias(obs, alignment)
         valid = torch.arange(T, device=obs.device) < lengths[:, None]
-        obs, y = obs * valid[..., None], y * valid  # padding is never read, but keep it finite
+        if not bool(valid.all()):  # padding is never read, but keep it finite (no copy without padding)
+            obs, y = obs * valid[..., None], y * valid
         allowed, switch = self._motor_masks(motor, B, T, obs.device)
         prior = self.prior_for([y[b, : lengths[b]] for b in range(B)], direct=target is not None)
         # one seed per trajectory: its resampling draws do not depend on the rest of the batch
@@ -192,9 +193,9 @@ class ChangepointDetector:
         compiled = choose_backend(self.backend, obs.device, obs.dtype) == "numba"
         for lo in range(0, order.numel(), self.batch_chunk):  # chunks of rows keep the working set in cache
             rows = order[lo : lo + self.batch_chunk]
-            Tc = int(lengths[rows[0]])
-            args = (self.features, obs[rows, :Tc], y[rows, :Tc], lengths[rows].tolist(), allowed[rows, :Tc],
-                    switch[rows, : Tc + 1], None if log_bias is None else log_bias[rows, :Tc], self._log_priors(obs),
+            Tc, sel = int(lengths[rows[0]]), _as_slice(rows)
+            args = (self.features, obs[sel, :Tc], y[sel, :Tc], lengths[rows].tolist(), allowed[sel, :Tc],
+                    switch[sel, : Tc + 1], None if log_bias is None else log_bias[sel, :Tc], self._log_priors(obs),
                     gamma, self.expected_length, self.num_kept, self.max_particles, prior.weight_var, prior.u, prior.v)
             rec = CompiledRecursion(*args) if compiled else BlockRecursion(*args, self.max_block)
             bp, log_prob = rec.run(seeds[rows])
@@ -275,6 +276,13 @@ def _warn_if_padded(obs: Tensor, y: Tensor) -> None:
             f"T = {obs.shape[1]} steps long (pass lengths=[B] for padded trajectories)",
             UserWarning, stacklevel=3,
         )
+
+
+def _as_slice(rows: Tensor) -> Tensor | slice:
+    """``rows [n]`` (distinct row indices) as a slice where they are consecutive and ascending: the
+    same rows as a view, without the copy an index tensor makes (a 10^6-step trajectory's data)."""
+    lo = int(rows[0])
+    return slice(lo, lo + rows.numel()) if int(rows[-1]) - lo == rows.numel() - 1 and bool((rows.diff() > 0).all()) else rows
 
 
 def _backtrack(bp: Tensor, length: int) -> list[tuple[int, int]]:
