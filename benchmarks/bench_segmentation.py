@@ -11,13 +11,16 @@ T=10,000); trajectory-steps/s of 128 trajectories x 1,000 steps in one batched c
 two backends give the same chains); the exact MAP DP of one 1,000-step trajectory; the speed-up
 over the plain per-particle reference (same output checked); the peak memory of one 10^6-step
 trajectory (default backend; a separate process, its max RSS); this machine's float64 matmul rate.
-Medians over repeats; the machine is shared, so ratios measured in the same run are what count.
+Medians over repeats, each cell as wall time and, in brackets, the process's CPU time (the machine
+is shared: a single-threaded run waiting for a core counts in the first only); ratios measured in
+the same run are what count.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import platform
 import statistics
 import subprocess
@@ -64,6 +67,22 @@ def timed(fn, repeats: int) -> list[float]:
     return out
 
 
+def medians(fn, repeats: int) -> tuple[float, float]:
+    """Median wall and median CPU seconds of ``repeats`` calls (the process's CPU time: on a shared
+    machine a single-threaded run waits for the CPU, which the wall time counts and this does not)."""
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return statistics.median(wall), statistics.median(cpu)
+
+
+def _rate(work: float, seconds: tuple[float, float]) -> str:
+    return f"{work / seconds[0]:,.0f} ({work / seconds[1]:,.0f})"
+
+
 def matmul_gflops() -> float:
     a = torch.randn(1024, 1024, dtype=torch.float64)
     a @ a
@@ -96,7 +115,8 @@ def _chains(chains) -> list:
 
 
 def speed_rows(quick: bool) -> list[tuple[str, ...]]:
-    """The detector and the DP through both backends: ``(figure, torch, numba, target)`` rows."""
+    """The detector and the DP through both backends: ``(figure, torch, numba, target)`` rows, each
+    cell the median wall figure and, in brackets, the median CPU one."""
     T1 = 2_000 if quick else 10_000
     B, T = (64, 500) if quick else (128, 1_000)
     obs, rew = synthetic(1, T1)
@@ -106,22 +126,21 @@ def speed_rows(quick: bool) -> list[tuple[str, ...]]:
     for backend in ("torch", "numba"):
         det = detector(backend=backend)
         det.segment(obs[0, :200], rew[0, :200])  # warm-up (and the kernels' compile or cache load)
-        ts = timed(lambda: det.segment(obs[0], rew[0], generator=torch.Generator().manual_seed(0)), 3)
-        single[backend] = T1 / statistics.median(ts)
-        ts = timed(lambda: chains.__setitem__(backend, det.segment(obs_b, rew_b, generator=torch.Generator().manual_seed(0))),
-                   2 if quick or backend == "torch" else 3)
-        batched[backend] = B * T / statistics.median(ts)
+        single[backend] = _rate(T1, medians(lambda: det.segment(obs[0], rew[0], generator=torch.Generator().manual_seed(0)), 3))
+        batched[backend] = medians(lambda: chains.__setitem__(backend, det.segment(
+            obs_b, rew_b, generator=torch.Generator().manual_seed(0))), 2 if quick or backend == "torch" else 3)
         exact_map_segmentation(det.models, obs_m[0, :50], rew_m[0, :50], prior=PRIOR, backend=backend)
-        dp[backend] = statistics.median(timed(lambda: exact_map_segmentation(
-            det.models, obs_m[0], rew_m[0], prior=PRIOR, backend=backend), 3))
+        wall, cpu = medians(lambda: exact_map_segmentation(det.models, obs_m[0], rew_m[0], prior=PRIOR, backend=backend), 3)
+        dp[backend] = f"{wall:.3f} ({cpu:.3f})"
     same = sum(a == b for a, b in zip(_chains(chains["torch"]), _chains(chains["numba"])))
     return [
-        (f"one trajectory, T={T1}: steps/s", f"{single['torch']:,.0f}", f"{single['numba']:,.0f}", ">= 20,000"),
-        (f"{B} x {T} batched: trajectory-steps/s", f"{batched['torch']:,.0f}", f"{batched['numba']:,.0f}", ">= 100,000"),
+        (f"one trajectory, T={T1}: steps/s", single["torch"], single["numba"], ">= 20,000"),
+        (f"{B} x {T} batched: trajectory-steps/s", _rate(B * T, batched["torch"]), _rate(B * T, batched["numba"]),
+         ">= 100,000"),
         ("  the same chains, numba as torch", "", f"{same} / {B}", f"{B} / {B}"),
-        ("exact MAP DP, T=1000, 16 features: s", f"{dp['torch']:.3f}", f"{dp['numba']:.3f}", "<= 0.05"),
-        ("  at ~75 kflop a trajectory-step: GFLOP/s", f"{75_000 * batched['torch'] / 1e9:.2f}",
-         f"{75_000 * batched['numba'] / 1e9:.2f}", f"matmul peak here {matmul_gflops():.1f}"),
+        ("exact MAP DP, T=1000, 16 features: s", dp["torch"], dp["numba"], "<= 0.05"),
+        ("  at ~75 kflop a trajectory-step: GFLOP/s (wall)", f"{75_000 * B * T / batched['torch'][0] / 1e9:.2f}",
+         f"{75_000 * B * T / batched['numba'][0] / 1e9:.2f}", f"matmul peak here {matmul_gflops():.1f}"),
     ]
 
 
@@ -166,7 +185,8 @@ def main() -> None:
     lines = [f"| {'figure':{width}} | torch | numba | target |", f"|{'-' * (width + 2)}|------:|------:|--------|"]
     lines += [f"| {a:{width}} | {b} | {c} | {d} |" for a, b, c, d in rows]
     stamp = (f"{datetime.date.today()} · {platform.node()} · {platform.processor() or platform.machine()} · "
-             f"torch {torch.__version__} · {threads} threads{' · quick' if args.quick else ''}")
+             f"torch {torch.__version__} · {threads} threads · load average {os.getloadavg()[0]:.1f} on "
+             f"{os.cpu_count()} cores{' · quick' if args.quick else ''}")
     text = "\n".join(lines)
     print(stamp)
     print(text)
