@@ -109,8 +109,9 @@ def main(argv=None) -> None:
              f"`OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_map.py{' --quick' if args.quick else ''}`, "
              f"{datetime.date.today().isoformat()}; `{u.system} {u.release} {u.machine}`, nproc {os.cpu_count()}, "
              f"torch {torch.__version__}. The detector (each preset's settings, at several particle counts) against "
-             "the exact DP; a miss is any other segmentation, its gap the DP's log-probability minus the detector's.",
-             "Each cell: torch / numba (the same run).",
+             "the exact DP; a miss is any other segmentation, its gap the DP's log-probability minus the detector's "
+             "(negative: the detector reports more than the MAP, rounding in its evidences). Each cell: torch / numba "
+             "(the same run; each backend's detector against its own DP, the two DPs' segmentations equal).",
              "", "| preset | demonstrations (lengths) | M, N | misses | largest gap (nats) | detector s/demo | exact DP s/demo |",
              "|---|---|---|---:|---:|---:|---:|"]
     for name, demos, counts in domains:
