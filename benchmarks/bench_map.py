@@ -83,13 +83,16 @@ def compare(preset_name: str, demos: list[dict], counts: list[tuple[int, int]]) 
     for m, n in counts:
         row = dict(M=m, N=n)
         for backend in BACKENDS:
-            det = preset.detector(num_kept=m, max_particles=n, exact_below=0, backend=backend)  # the particle filter itself
+            # the particle filter itself
+            det = preset.detector(num_kept=m, max_particles=n, exact_below=0, backend=backend)
             gaps, t0 = [], time.perf_counter()
             for k, (d, (path, log_prob)) in enumerate(zip(demos, exact[backend])):
-                chain = det.segment(d["observation"], d["reward"], motor=d["motor"], generator=torch.Generator().manual_seed(k))
+                chain = det.segment(d["observation"], d["reward"], motor=d["motor"],
+                                    generator=torch.Generator().manual_seed(k))
                 if [(s.start, s.model) for s in chain] != path:
                     gaps.append(log_prob - chain.log_prob)
-            row[backend] = dict(misses=len(gaps), max_gap=max(gaps, default=0.0), seconds=(time.perf_counter() - t0) / len(demos))
+            row[backend] = dict(misses=len(gaps), max_gap=max(gaps, default=0.0),
+                                seconds=(time.perf_counter() - t0) / len(demos))
         rows.append(row)
     return rows, dp
 

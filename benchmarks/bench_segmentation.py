@@ -126,11 +126,13 @@ def speed_rows(quick: bool) -> list[tuple[str, ...]]:
     for backend in ("torch", "numba"):
         det = detector(backend=backend)
         det.segment(obs[0, :200], rew[0, :200])  # warm-up (and the kernels' compile or cache load)
-        single[backend] = _rate(T1, medians(lambda: det.segment(obs[0], rew[0], generator=torch.Generator().manual_seed(0)), 3))
+        single[backend] = _rate(T1, medians(lambda: det.segment(obs[0], rew[0],
+                                                                generator=torch.Generator().manual_seed(0)), 3))
         batched[backend] = medians(lambda: chains.__setitem__(backend, det.segment(
             obs_b, rew_b, generator=torch.Generator().manual_seed(0))), 2 if quick or backend == "torch" else 3)
         exact_map_segmentation(det.models, obs_m[0, :50], rew_m[0, :50], prior=PRIOR, backend=backend)
-        wall, cpu = medians(lambda: exact_map_segmentation(det.models, obs_m[0], rew_m[0], prior=PRIOR, backend=backend), 3)
+        wall, cpu = medians(lambda: exact_map_segmentation(det.models, obs_m[0], rew_m[0], prior=PRIOR,
+                                                           backend=backend), 3)
         dp[backend] = f"{wall:.3f} ({cpu:.3f})"
     same = sum(a == b for a, b in zip(_chains(chains["torch"]), _chains(chains["numba"])))
     return [
@@ -178,7 +180,8 @@ def main() -> None:
     if not args.quick:
         out = subprocess.run([sys.executable, __file__, "--peak-child", "1000000"], capture_output=True,
                              text=True, check=True).stdout.split()
-        rows.append(("one 10^6-step trajectory (numba): peak RSS MB (above the data)", "", f"{out[0]} ({out[1]})", "< 500"))
+        rows.append(("one 10^6-step trajectory (numba): peak RSS MB (above the data)", "", f"{out[0]} ({out[1]})",
+                     "< 500"))
         rows.append(("  its time s / segments", "", f"{out[2]} / {out[3]}", ""))
 
     width = max(len(r[0]) for r in rows)

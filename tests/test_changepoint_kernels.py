@@ -177,7 +177,8 @@ def test_compiled_sor_keeps_the_same_particles_as_the_torch_one():
             mine = np.empty(50, dtype=bool)
             _filter_kernel.sor_keep(log_w[row].numpy(), 30, float(u[row]), mine)
             assert mine.tolist() == keep[row].tolist()
-            assert _filter_kernel.sor_threshold(log_w[row].numpy(), 30) == float(sor_threshold(log_w[row:row + 1], 30)[0])
+            threshold = float(sor_threshold(log_w[row:row + 1], 30)[0])
+            assert _filter_kernel.sor_threshold(log_w[row].numpy(), 30) == threshold
 
 
 def test_compiled_detector_equals_the_plain_reference_on_pinball_demonstrations():

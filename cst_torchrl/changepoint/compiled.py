@@ -64,7 +64,8 @@ class CompiledRecursion:
         bp = np.zeros((B, T + 1, 2), dtype=np.int32)
         final = np.zeros(B)
         log_bias = np.zeros((B, T)) if self.log_bias is None else self.log_bias.contiguous().numpy()
-        rest = (self.y.contiguous().numpy(), np.asarray(self.lengths, dtype=np.int64), self._uniforms(seeds, T, Q), log_bias)
+        rest = (self.y.contiguous().numpy(), np.asarray(self.lengths, dtype=np.int64), self._uniforms(seeds, T, Q),
+                log_bias)
         ip = np.array([self.num_kept, self.max_particles], dtype=np.int64)
         step = max(1, self.chunk_rows // B)
         for lo in range(0, T, step):

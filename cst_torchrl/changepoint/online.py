@@ -281,8 +281,9 @@ def _warn_if_padded(obs: Tensor, y: Tensor) -> None:
 def _as_slice(rows: Tensor) -> Tensor | slice:
     """``rows [n]`` (distinct row indices) as a slice where they are consecutive and ascending: the
     same rows as a view, without the copy an index tensor makes (a 10^6-step trajectory's data)."""
-    lo = int(rows[0])
-    return slice(lo, lo + rows.numel()) if int(rows[-1]) - lo == rows.numel() - 1 and bool((rows.diff() > 0).all()) else rows
+    lo, n = int(rows[0]), rows.numel()
+    consecutive = int(rows[-1]) - lo == n - 1 and bool((rows.diff() > 0).all())
+    return slice(lo, lo + n) if consecutive else rows
 
 
 def _backtrack(bp: Tensor, length: int) -> list[tuple[int, int]]:
