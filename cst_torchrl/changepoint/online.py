@@ -3,7 +3,9 @@
 One call segments ``B`` trajectories of different lengths. The recursion (``blocks.py``) keeps
 for each particle its segment start ``j``, model ``q``, ``logMAP_j`` and the sufficient statistics
 of its segment as ``P^{-1}``, ``log|P|``, ``b``, the trace ``z``, ``S``, ``c``, ``e``; it advances
-whole blocks of steps between resamplings at once, exactly.
+whole blocks of steps between resamplings at once, exactly. That is the torch path (the reference,
+and the one for CUDA); on the CPU in float64 the compiled kernel (``compiled.py``) makes the same
+recursion step by step (``backend=``, the same chains draw for draw).
 
 Conventions (docs/algorithm.md, "Conventions"): data index ``i = 0..T-1``; after step ``t`` (``t = i + 1``) a
 particle with start ``j`` covers data ``j..t-1``; ``logMAP_0 = 0``. Several models of different
