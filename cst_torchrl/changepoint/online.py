@@ -3,7 +3,9 @@
 One call segments ``B`` trajectories of different lengths. The recursion (``blocks.py``) keeps
 for each particle its segment start ``j``, model ``q``, ``logMAP_j`` and the sufficient statistics
 of its segment as ``P^{-1}``, ``log|P|``, ``b``, the trace ``z``, ``S``, ``c``, ``e``; it advances
-whole blocks of steps between resamplings at once, exactly.
+whole blocks of steps between resamplings at once, exactly. That is the torch path (the reference,
+and the one for CUDA); on the CPU in float64 the compiled kernel (``compiled.py``) makes the same
+recursion step by step (``backend=``, the same chains draw for draw).
 
 Conventions (docs/algorithm.md, "Conventions"): data index ``i = 0..T-1``; after step ``t`` (``t = i + 1``) a
 particle with start ``j`` covers data ``j..t-1``; ``logMAP_0 = 0``. Several models of different
@@ -21,8 +23,10 @@ import torch
 from torch import Tensor
 
 from cst_torchrl.basis import Abstraction, Model
+from cst_torchrl.changepoint._backend import BACKENDS, choose_backend
 from cst_torchrl.changepoint.alignment import AlignmentBias
 from cst_torchrl.changepoint.blocks import BlockRecursion
+from cst_torchrl.changepoint.compiled import CompiledRecursion
 from cst_torchrl.changepoint.oracle import exact_map_segmentation
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.skills.chain import Segment, SkillChain
@@ -79,6 +83,10 @@ class ChangepointDetector:
             (the DP of :func:`exact_map_segmentation`, ``O(T^2)``) instead of the particle filter's;
             ``0`` (the default): the particle filter for all, as the paper. The presets set it for
             demonstrations, where the paper's particle counts miss the MAP (``docs/deviations.md``).
+        backend: ``"torch"`` (the block recursion of ``blocks.py``, and the exact DP's torch path;
+            the reference, and the one for CUDA), ``"numba"`` (the compiled kernels, float64 on the
+            CPU: ``compiled.py``, the same chains draw for draw) or ``"auto"`` (the default: numba
+            for float64 on the CPU, torch otherwise).
     """
 
     models: Sequence[Model]
@@ -91,6 +99,7 @@ class ChangepointDetector:
     batch_chunk: int = 64
     max_block: int = 24
     exact_below: int = 0
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         self.models = list(self.models)
@@ -102,6 +111,8 @@ class ChangepointDetector:
             raise ValueError("expected_length must exceed 1")
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError("gamma must be in [0, 1]")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
 
     # ------------------------------------------------------------------ public API
     def prior_for(self, rewards: Sequence[Tensor], direct: bool = False) -> EvidencePrior:
@@ -164,7 +175,8 @@ class ChangepointDetector:
                 raise ValueError(f"motor must be [B, T] = {(B, T)}, got {tuple(motor.shape)}")
         log_bias = self._log_bias(obs, alignment)
         valid = torch.arange(T, device=obs.device) < lengths[:, None]
-        obs, y = obs * valid[..., None], y * valid  # padding is never read, but keep it finite
+        if not bool(valid.all()):  # padding is never read, but keep it finite (no copy without padding)
+            obs, y = obs * valid[..., None], y * valid
         allowed, switch = self._motor_masks(motor, B, T, obs.device)
         prior = self.prior_for([y[b, : lengths[b]] for b in range(B)], direct=target is not None)
         # one seed per trajectory: its resampling draws do not depend on the rest of the batch
@@ -174,20 +186,20 @@ class ChangepointDetector:
             n = int(lengths[b])
             path, log_prob = exact_map_segmentation(
                 self.models, obs[b, :n], y[b, :n], gamma=gamma, expected_length=self.expected_length, prior=prior,
-                motor=None if motor is None else motor[b, :n], log_bias=None if log_bias is None else log_bias[b, :n])
+                motor=None if motor is None else motor[b, :n], log_bias=None if log_bias is None else log_bias[b, :n],
+                backend=self.backend)
             chains[b] = self._chain(obs[b, :n], y[b, :n], path, log_prob, gamma, prior)
         # the particle filter for the rest, longest first: the active ones are always a prefix of the batch
         order = torch.argsort(lengths.cpu(), descending=True, stable=True).to(obs.device)
         order = order[lengths[order] >= self.exact_below]
+        compiled = choose_backend(self.backend, obs.device, obs.dtype) == "numba"
         for lo in range(0, order.numel(), self.batch_chunk):  # chunks of rows keep the working set in cache
             rows = order[lo : lo + self.batch_chunk]
-            Tc = int(lengths[rows[0]])
-            rec = BlockRecursion(
-                self.features, obs[rows, :Tc], y[rows, :Tc], lengths[rows].tolist(), allowed[rows, :Tc],
-                switch[rows, : Tc + 1], None if log_bias is None else log_bias[rows, :Tc], self._log_priors(obs),
-                gamma, self.expected_length, self.num_kept, self.max_particles,
-                prior.weight_var, prior.u, prior.v, self.max_block,
-            )
+            Tc, sel = int(lengths[rows[0]]), _as_slice(rows)
+            args = (self.features, obs[sel, :Tc], y[sel, :Tc], lengths[rows].tolist(), allowed[sel, :Tc],
+                    switch[sel, : Tc + 1], None if log_bias is None else log_bias[sel, :Tc], self._log_priors(obs),
+                    gamma, self.expected_length, self.num_kept, self.max_particles, prior.weight_var, prior.u, prior.v)
+            rec = CompiledRecursion(*args) if compiled else BlockRecursion(*args, self.max_block)
             bp, log_prob = rec.run(seeds[rows])
             bp = bp.cpu()
             for rank, b in enumerate(rows.tolist()):
@@ -266,6 +278,14 @@ def _warn_if_padded(obs: Tensor, y: Tensor) -> None:
             f"T = {obs.shape[1]} steps long (pass lengths=[B] for padded trajectories)",
             UserWarning, stacklevel=3,
         )
+
+
+def _as_slice(rows: Tensor) -> Tensor | slice:
+    """``rows [n]`` (distinct row indices) as a slice where they are consecutive and ascending: the
+    same rows as a view, without the copy an index tensor makes (a 10^6-step trajectory's data)."""
+    lo, n = int(rows[0]), rows.numel()
+    consecutive = int(rows[-1]) - lo == n - 1 and bool((rows.diff() > 0).all())
+    return slice(lo, lo + n) if consecutive else rows
 
 
 def _backtrack(bp: Tensor, length: int) -> list[tuple[int, int]]:
