@@ -155,35 +155,38 @@ def test_large_margin_update_equals_the_torch_rule():
     torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-5)
 
 
-def _transition(g, B, run, option, action, reward, target, executing, goal=None, active=None):
-    s, nxt = Observed(_obs(g, B), run), Observed(_obs(g, B), run)
-    goal = torch.zeros(B, dtype=torch.bool) if goal is None else goal
-    active = torch.ones(B, dtype=torch.bool) if active is None else active
-    return Transition(s, nxt, action, reward, goal, option, executing, target, active, bool(executing.any()))
+def _transition(g, B, run, option, action, reward, steps, goal, active):
+    return Transition(Observed(_obs(g, B), run), Observed(_obs(g, B), run), action, reward, goal, option, steps, active)
 
 
-def test_the_options_learning_step_equals_the_torch_path():
-    """One step of intra-option Q-learning and the large-margin step on full-batch rows (executing
-    or not, inside their option's initiation set or not, reaching their target or not), draws
+def _fresh(t):
+    """``t`` with states that keep nothing yet."""
+    return Transition(Observed(t.s.obs, t.s.run), Observed(t.next.obs, t.next.run), *t[2:])
+
+
+def test_the_options_step_equals_the_torch_path():
+    """The options' termination at ``s'`` and one step of intra-option Q-learning and the
+    large-margin step on full-batch rows (executing or not, active or not, inside their option's
+    initiation set or not, reaching their target, the goal or their step cap or not), draws
     included: the kernels and the torch path agree; frozen options (alpha 0) neither learn nor draw."""
     g = torch.Generator().manual_seed(6)
     B = 60
     run, option = torch.randint(0, 2, (B,), generator=g), torch.randint(-1, 3, (B,), generator=g)
     action = torch.randint(0, 3, (B,), generator=g)
     reward = torch.randn(B, generator=g, dtype=torch.float64)
-    target, executing = torch.rand(B, generator=g) < 0.3, torch.rand(B, generator=g) < 0.8
-    executing &= option >= 0
-    t = _transition(g, B, run, option, action, reward, target, executing)
+    goal, active = torch.rand(B, generator=g) < 0.2, torch.rand(B, generator=g) < 0.8
+    t = _transition(g, B, run, option, action, reward, torch.randint(0, 8, (B,), generator=g), goal, active)
     demos = [torch.rand(n, 2, generator=g) for n in (4, 1, 7)], [torch.randint(0, 3, (n,), generator=g) for n in (4, 1, 7)]
     for inside_only, alpha in ((True, 0.0005), (False, 0.0005), (True, 0.0)):
         def learn(backend, inside_only=inside_only, alpha=alpha):
             opts = _options(2, backend, update_inside_only=inside_only, large_margin=3.0, alpha=alpha)
             opts.set_demonstrations(*demos)
             gen = torch.Generator().manual_seed(7)
-            opts.learn(Transition(Observed(t.s.obs, run), Observed(t.next.obs, run), *t[2:]), gen)
-            return opts.groups[0].q.weight.clone(), gen.get_state()
+            ended, success = opts.step(_fresh(t), gen)
+            return opts.groups[0].q.weight.clone(), gen.get_state(), ended, success
 
-        (w, gen), (w_ref, gen_ref) = _both(learn)
+        (w, gen, *ends), (w_ref, gen_ref, *ends_ref) = _both(learn)
+        assert all(torch.equal(a, b) for a, b in zip(ends, ends_ref)) and ends[1].any() and (ends[0] & ~ends[1]).any()
         fresh = _options(2, "torch").groups[0].q.weight
         assert torch.equal(w, fresh) == (alpha == 0)  # some options learnt, or none (frozen)
         torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-4)
@@ -261,14 +264,14 @@ def test_skill_chainings_own_targets_per_run_in_the_kernels():
 
 def test_skill_chainings_off_policy_learning_step_equals_the_torch_path():
     """Every (row, option) whose set holds at ``s`` learns, terminal where its own run's target holds
-    at ``s'`` or the episode ends, with the termination reward for non-roots (``GrowingOptionSet.learn``)."""
+    at ``s'`` or the episode ends, with the termination reward for non-roots (``GrowingOptionSet.step``)."""
     g = torch.Generator().manual_seed(12)
     B, R, O = 60, 2, 4
     run = torch.randint(0, R, (B,), generator=g)
     goal, active = torch.rand(B, generator=g) < 0.2, torch.rand(B, generator=g) < 0.8
     action, reward = torch.randint(0, 3, (B,), generator=g), -torch.rand(B, generator=g, dtype=torch.float64)
     none = torch.full((B,), -1)
-    t = _transition(g, B, run, none, action, reward, goal, none >= 0, goal, active)
+    t = _transition(g, B, run, none, action, reward, torch.zeros(B, dtype=torch.long), goal, active)
     w_init, w0 = torch.randn(R, O, 6, generator=g), torch.randn(R, O, 3, 9, generator=g)
 
     def rules(backend):
@@ -278,7 +281,8 @@ def test_skill_chainings_off_policy_learning_step_equals_the_torch_path():
         grp = opts.groups[0]
         grp.q.weight.copy_(w0)
         grp.initiation.weight.copy_(w_init)
-        opts.learn(Transition(Observed(t.s.obs, run), Observed(t.next.obs, run), *t[2:]))
+        ended, _ = opts.step(_fresh(t))
+        assert not ended.any()  # no option executing
         return grp.q.weight.clone()
 
     out, ref = _both(rules)

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from cst_torchrl.basis import Abstraction
-from cst_torchrl.learners import InitiationClassifier, logistic_grad
+from cst_torchrl.learners import InitiationClassifier, InitiationConfig, logistic_grad
 
 
 def _disc_data(n, seed, centre=(0.5, 0.5), r2=0.1, margin=0.03):
@@ -58,7 +58,7 @@ def test_gradient_matches_finite_differences():
 
 
 def test_one_point_one_sweep_uses_the_paper_learning_rate():
-    clf = InitiationClassifier(1, 1, dim=2, lr=0.1, dtype=torch.float64)
+    clf = InitiationClassifier(1, 1, dim=2, dtype=torch.float64, config=InitiationConfig(lr=0.1))
     x = torch.tensor([[0.75, 0.25]], dtype=torch.float64)
     clf.fit(x, 0, 0, torch.tensor([True]), background="none", sweeps=1)
     f = clf.features(x)[0]
@@ -83,7 +83,7 @@ def test_refinement_moves_the_boundary():
 
 
 def test_store_is_a_bounded_ring_buffer():
-    clf = InitiationClassifier(2, 1, dim=1, capacity=5, sweeps_per_point=0, dtype=torch.float64)
+    clf = InitiationClassifier(2, 1, dim=1, dtype=torch.float64, config=InitiationConfig(capacity=5, sweeps_per_point=0))
     pts = torch.linspace(0, 1, 8, dtype=torch.float64).unsqueeze(-1)
     clf.add(pts[:3], torch.ones(3, dtype=torch.bool), 1, 0)
     clf.add(pts[3:], torch.tensor([True, False, True, False, True]), 1, 0)
@@ -122,12 +122,12 @@ def test_first_fit_on_positives_with_uniform_background():
 
 
 def test_fit_resets_previous_data():
-    clf = InitiationClassifier(1, 1, dim=2, max_sweeps=5, dtype=torch.float64)
+    clf = InitiationClassifier(1, 1, dim=2, dtype=torch.float64, config=InitiationConfig(max_sweeps=5))
     x, y = _disc_data(100, 6)
     clf.fit(x, 0, 0, y, background="none")
     clf.fit(x[:10], 0, 0, y[:10], background="none")
     assert int(clf.size[0, 0]) == 10
-    ref = InitiationClassifier(1, 1, dim=2, max_sweeps=5, dtype=torch.float64)
+    ref = InitiationClassifier(1, 1, dim=2, dtype=torch.float64, config=InitiationConfig(max_sweeps=5))
     ref.fit(x[:10], 0, 0, y[:10], background="none")
     torch.testing.assert_close(clf.weight, ref.weight)
     with pytest.raises(ValueError):
@@ -157,7 +157,7 @@ def test_compiled_sweeps_equal_the_torch_reference():
     s = torch.rand(40, 2, generator=g, dtype=torch.float64)
     clfs = []
     for backend in ("numba", "torch"):
-        clf = InitiationClassifier(2, 3, dim=2, dtype=torch.float64, max_sweeps=300, backend=backend)
+        clf = InitiationClassifier(2, 3, dim=2, dtype=torch.float64, backend=backend, config=InitiationConfig(max_sweeps=300))
         clf.fit(x, torch.arange(len(x)) % 2, torch.arange(len(x)) % 3, y, background="none")
         clf.add(s, s[:, 0] > 0.5, torch.arange(40) % 2, 1)  # 20 points a pair: 300 sweeps (the cap)
         clfs.append(clf)
@@ -172,8 +172,8 @@ def test_first_fit_holds_where_the_density_exceeds_ratio_times_uniform(ratio):
     # N(x; mu, s) >= ratio (the box [0, 1] has uniform density 1): |x - mu| <= s sqrt(2 ln(1 / (ratio s sqrt(2 pi))))
     mu, s, n = 0.5, 0.1, 8000
     x = mu + s * torch.randn(n, 1, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    clf = InitiationClassifier(1, 1, Abstraction("x", columns=(0,), low=(0.0,), high=(1.0,)), negative_ratio=ratio,
-                               l2=0.0, capacity=2 * n)
+    clf = InitiationClassifier(1, 1, Abstraction("x", columns=(0,), low=(0.0,), high=(1.0,)),
+                               InitiationConfig(negative_ratio=ratio, capacity=2 * n), l2=0.0)
     clf.fit(x, 0, 0, generator=torch.Generator().manual_seed(1), sweeps=20000)
     half = s * (2 * torch.log(torch.tensor(1 / (ratio * s * (2 * torch.pi) ** 0.5)))).sqrt().item()
     grid = torch.linspace(0, 1, 2001, dtype=torch.float64).unsqueeze(1)

@@ -169,8 +169,8 @@ def test_every_option_whose_set_holds_learns_off_policy_from_every_step():
     assert o.active.sum(1).tolist() == [3, 1] and o.run_parent[0].tolist() == [-1, 0, 0]
     s, s2, run = state(0.4).repeat(2, 1), state(0.45).repeat(2, 1), torch.tensor([0, 1])
     no = torch.tensor([False, False])
-    o.learn(Transition(Observed(s, run), Observed(s2, run), torch.tensor([3, 3]), torch.tensor([-1.0, -1.0]).double(),
-                       no, torch.tensor([-1, -1]), no, no, torch.tensor([True, False]), False))
+    o.step(Transition(Observed(s, run), Observed(s2, run), torch.tensor([3, 3]), torch.tensor([-1.0, -1.0]).double(),
+                      no, torch.tensor([-1, -1]), torch.zeros(2, dtype=torch.long), torch.tensor([True, False])))
     grp = o.groups[0]
     phi = grp.features(s[:1])[0]
     gain = grp.q.alpha * (grp.q.step_scales * phi * phi).sum()

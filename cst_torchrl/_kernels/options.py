@@ -213,3 +213,41 @@ def growth_step(obs, next_obs, cast_obs, cast_next, recent, recent_count, last, 
     record_transitions(cast_obs, cast_next, recent, recent_count, last)
     return growth_events(goal, next_inside, inside, rows, run, slot_active, gestating, run_parent, max_children,
                          events)
+
+
+@njit(cache=True)
+def _executing(option, active, success, goal, executing, target):
+    """The rows where an option ran in an ``active`` row, and whose step is terminal for it
+    (``success`` or the episode's ``goal``)."""
+    for b in range(option.shape[0]):
+        executing[b] = option[b] >= 0 and active[b]
+        target[b] = success[b] or goal[b]
+
+
+@njit(cache=True)
+def option_step(next_inside, parent, goal, option, steps, step_cap, ended, success, active, learning, W, scales, phi,
+                next_phi, num_options, run, local, option_parent, inside, inside_only, action, reward,
+                termination_reward, gamma, alpha, executing, target, block):
+    """The options' part of one step (:meth:`OptionSet.step <cst_torchrl.skills.option.OptionSet.step>`):
+    :func:`option_termination` at ``s'`` into ``ended, success [B]``, then where ``learning``
+    :func:`option_q_learning` of the executing rows (``executing``, ``target [B]``: work arrays).
+    Returns the number of updates (their blocks in ``block[:n]``)."""
+    option_termination(next_inside, parent, goal, option, steps, step_cap, ended, success)
+    if not learning:
+        return 0
+    _executing(option, active, success, goal, executing, target)
+    return option_q_learning(W, scales, phi, next_phi, num_options, run, local, option_parent, option, executing,
+                             inside, inside_only, action, reward, target, termination_reward, gamma, alpha, block)
+
+
+@njit(cache=True)
+def growing_step(next_inside, parent, goal, option, steps, step_cap, ended, success, active, learning, W, scales, phi,
+                 next_phi, num_options, run, local, run_parent, inside, action, reward, termination_reward, gamma,
+                 alpha):
+    """Skill chaining's options' part of one step (:meth:`GrowingOptionSet.step
+    <cst_torchrl.skills.growing.GrowingOptionSet.step>`): :func:`option_termination` at ``s'``,
+    then where ``learning`` :func:`option_off_policy_q_learning`."""
+    option_termination(next_inside, parent, goal, option, steps, step_cap, ended, success)
+    if learning:
+        option_off_policy_q_learning(W, scales, phi, next_phi, num_options, run, local, run_parent, inside,
+                                     next_inside, active, goal, action, reward, termination_reward, gamma, alpha)

@@ -16,12 +16,12 @@ One step (:meth:`Trainer.step`), its stages each a method that calls the learner
    makes a new choice ``c'`` where none runs and takes the options' actions; the choices that
    just completed, ``(s_0, c)`` with return ``G`` over ``k`` steps, get SMDP Sarsa toward ``c'``
    (:meth:`~cst_torchrl.manager.OptionManager.complete`).
-2. :meth:`~Trainer._env_step`: ``env.step``; the options' termination at ``s'`` and the rows'
-   bookkeeping of the step (returns, lengths, the episode log's counts).
-3. :meth:`~Trainer._learn_options`: the options learn from ``(s, a, r, s')``
-   (:meth:`OptionSet.learn <cst_torchrl.skills.option.OptionSet.learn>`); an execution that reached
-   its target or its step cap labels its start state for the option's initiation set
-   (``refine``); options that grow (skill chaining) see the transition and may create options.
+2. :meth:`~Trainer._env_step`: ``env.step``; the options' termination at ``s'`` and their learning
+   from ``(s, a, r, s')`` (:meth:`OptionSet.step <cst_torchrl.skills.option.OptionSet.step>`); the
+   rows' bookkeeping of the step (returns, lengths, the episode log's counts).
+3. :meth:`~Trainer._refine_and_grow`: an execution that reached its target or its step cap labels
+   its start state for the option's initiation set (``refine``); options that grow (skill
+   chaining) see the transition and may create options.
 4. :meth:`~Trainer._end_episodes`: the choices of ended episodes get a terminal update (goal) or
    one bootstrapped from a choice at ``s'`` (truncation); the episodes are recorded (:class:`EpisodeLog`).
 5. :meth:`~Trainer._next_state`: ``env.step_mdp`` and a partial reset (``"_reset"``) of the ended rows.
@@ -141,12 +141,11 @@ class Trainer:
             self._active = self.log.active(self.run)
         s = self._s
         action, decision = self._act(s)
-        nxt, reward, goal, flags = self._env_step(action, decision)
-        self._learn_options(Transition(s, nxt, action, reward, goal, self.state.option, flags.executing,
-                                       flags.target, self._active, flags.any_executing), flags)
+        t, flags = self._env_step(s, action, decision)
+        self._refine_and_grow(t, flags)
         if flags.any_finished:
-            self._end_episodes(nxt, goal, flags.finished)
-        self._next_state(nxt, flags)
+            self._end_episodes(t.next, t.goal, flags.finished)
+        self._next_state(t.next, flags)
 
     def _act(self, s: Observed) -> tuple[Tensor, Tensor]:
         """Stage 1: the manager's decisions and the options' actions at ``s``; the SMDP update of
@@ -160,31 +159,32 @@ class Trainer:
         self._started = True
         return action, decision
 
-    def _env_step(self, action: Tensor, decision: Tensor) -> tuple[Observed, Tensor, Tensor, Flags]:
-        """Stage 2: the env's step from the rows' ``action [B]``; the options' termination at ``s'``
-        and the rows' bookkeeping. Returns ``s'``, the reward (float64), the goal and the rows' flags."""
+    def _env_step(self, s: Observed, action: Tensor, decision: Tensor) -> tuple[Transition, Flags]:
+        """Stages 2 and 3: the env's step from the rows' ``action [B]``; the options' termination at
+        ``s'`` and their learning from the step (:meth:`OptionSet.step
+        <cst_torchrl.skills.option.OptionSet.step>`); the rows' bookkeeping."""
         B, rows = self.B, self.rows
         act = self.actions.encode(action)
         self.td.set("action", act.reshape(tuple(self.env.batch_size) + tuple(act.shape[1:])).to(self.td.device))
         self.td = self.env.step(self.td)
         n = self.td.get("next")
-        nxt = Observed(self.obs(n), self.run)
         reward = flat_rows(n, "reward", B).to(self.device, torch.float64).contiguous()
         goal = flat_rows(n, "terminated", B).to(self.device).bool().contiguous()
         env_done = flat_rows(n, "done", B).to(self.device).bool().contiguous()
         self.total += 1
+        t = Transition(s, Observed(self.obs(n), self.run), action, reward, goal, self.state.option, self.state.steps,
+                       self._active)
         if self.options is not None:
-            rows.ended, rows.success = self.options.terminates(nxt, self.state.option, self.state.steps, goal)
-        flags = rows.advance(decision, reward, goal, env_done, self.state, self._active, self.max_episode_steps,
-                             self.log, self.manager.num_actions)
-        return nxt, reward, goal, flags
+            rows.ended, rows.success = self.options.step(t, self.generator)
+        return t, rows.advance(decision, reward, goal, env_done, self.state, self._active, self.max_episode_steps,
+                               self.log, self.manager.num_actions)
 
-    def _learn_options(self, t: Transition, flags: Flags) -> None:
-        """Stage 3: the options' learning, their initiation sets' labels, their growth."""
+    def _refine_and_grow(self, t: Transition, flags: Flags) -> None:
+        """Stage 3 (the rest): the ended executions label their initiation sets; options that grow
+        (skill chaining) see the transition and may create options."""
         opts = self.options
         if opts is None:
             return
-        opts.learn(t, self.generator)
         if flags.any_labelled:
             j = flags.labelled.nonzero().squeeze(-1)
             opts.refine(self.state.start[j], self.rows.success[j], self.run[j], t.option[j])

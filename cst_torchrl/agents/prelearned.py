@@ -59,6 +59,7 @@ def prelearn(agent: SkillChainingAgent, env, runs: int, episodes: int = 250, see
     env.set_seed(seed)
     res = train(agent, env, episodes, runs, seed, envs_per_run=envs_per_run, max_episode_steps=max_episode_steps,
                 progress=progress, logger=logger)
+    path.parent.mkdir(parents=True, exist_ok=True)
     return save_agent(path, agent, res.manager)
 
 

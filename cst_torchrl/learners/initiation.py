@@ -44,22 +44,39 @@ Decisions (documented, tested):
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from cst_torchrl.basis import Abstraction, PolynomialBasis
 from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
 from cst_torchrl._kernels import initiation as kernels
+from cst_torchrl.basis import Abstraction, PolynomialBasis
 
-__all__ = ["InitiationClassifier", "logistic_grad", "KERNEL_MAX_PAIRS"]
+__all__ = ["InitiationClassifier", "InitiationConfig", "logistic_grad", "KERNEL_MAX_PAIRS"]
 
 #: Sweeps over fewer pairs than this run in the compiled kernel on the CPU, more in the batched
 #: torch loop (300 points, 100 sweeps, one core: 1 pair 2.4 ms against 7.6 ms, 16 pairs 14.0 ms
 #: against 14.4 ms, 64 pairs 50.5 ms against 48.2 ms, 500 pairs 405 ms against 305 ms).
 KERNEL_MAX_PAIRS = 16
+
+
+@dataclass
+class InitiationConfig:
+    """Settings of the options' initiation classifiers (:class:`InitiationClassifier`):
+    polynomial ``order`` (paper: 2), learning rate ``lr`` (paper: 0.1), ``sweeps_per_point``
+    (paper: 100) capped at ``max_sweeps`` a call, ``negative_ratio`` uniform pseudo-negatives per
+    positive in the first fit (1; CST's options: 0.25, :class:`OptionConfig`), ``capacity`` stored
+    points per (run, option)."""
+
+    order: int = 2
+    lr: float = 0.1
+    sweeps_per_point: int = 100
+    max_sweeps: int = 1000
+    negative_ratio: float = 1.0
+    capacity: int = 2000
 
 
 def logistic_grad(w: Tensor, feats: Tensor, labels: Tensor, valid: Tensor, l2: float = 0.0) -> Tensor:
@@ -82,17 +99,15 @@ class InitiationClassifier(KernelModule):
         num_runs, num_options: ``R``, ``O``.
         abstraction: maps observations ``[..., D]`` to ``[..., d]`` in ``[0, 1]``; ``None``: inputs
             are already normalised, of dimension ``dim``.
+        config: :class:`InitiationConfig`: polynomial ``order`` (paper: 2), the paper's learning
+            rate ``lr`` (0.1, capped at ``1/L`` per sweep, module docstring), ``sweeps_per_point``
+            (paper: 100) capped at ``max_sweeps`` a call for one pair, ``negative_ratio``
+            pseudo-negatives per positive for ``background="uniform"``, ``capacity`` stored points
+            per ``(run, option)`` (a ring buffer of the latest).
         dim: ``d`` when ``abstraction`` is ``None``.
-        order: polynomial order (paper: 2).
-        lr: the paper's learning rate ``eta`` (0.1), capped at ``1/L`` per sweep (module docstring).
-        sweeps_per_point: gradient sweeps per new data point (paper: 100).
-        max_sweeps: cap on the sweeps of one call for one pair (1,000).
-        capacity: stored points per ``(run, option)`` (2,000; a ring buffer of the latest).
         l2: optional ridge on the weights (0: plain logistic regression as in the paper).
-        negative_ratio: pseudo-negatives per positive for ``background="uniform"``.
         dtype, device: of the weights and the store (float32 default).
         backend: ``"auto"``, ``"torch"`` or ``"numba"`` (:mod:`cst_torchrl._kernels`).
-
     Buffers: ``weight [R, O, F]``, ``store_x [R, O, C, d]`` (normalised states),
     ``store_y [R, O, C]`` (bool labels), ``size [R, O]``, ``ptr [R, O]``, ``fitted [R, O]``.
     """
@@ -102,15 +117,10 @@ class InitiationClassifier(KernelModule):
         num_runs: int,
         num_options: int,
         abstraction: Optional[Abstraction] = None,
+        config: Optional[InitiationConfig] = None,
         *,
         dim: Optional[int] = None,
-        order: int = 2,
-        lr: float = 0.1,
-        sweeps_per_point: int = 100,
-        max_sweeps: int = 1000,
-        capacity: int = 2000,
         l2: float = 0.0,
-        negative_ratio: float = 1.0,
         dtype: torch.dtype = torch.float32,
         device: Optional[torch.device | str] = None,
         backend: str = "auto",
@@ -122,14 +132,15 @@ class InitiationClassifier(KernelModule):
         d = abstraction.dim if abstraction is not None else int(dim)
         if abstraction is not None and dim is not None and int(dim) != d:
             raise ValueError(f"dim={dim} disagrees with the abstraction's {d}")
+        c = self.config = InitiationConfig() if config is None else config
         self.abstraction = abstraction
-        self.basis = PolynomialBasis(d, order)
+        self.basis = PolynomialBasis(d, c.order)
         self._exponents = self.basis.coefficients.long()  # [F, d], for the compiled logits
         self._scratch: dict = {}
         self.num_runs, self.num_options, self.dim = int(num_runs), int(num_options), d
-        self.lr, self.capacity = float(lr), int(capacity)
-        self.sweeps_per_point, self.max_sweeps = int(sweeps_per_point), int(max_sweeps)
-        self.l2, self.negative_ratio = float(l2), float(negative_ratio)
+        self.lr, self.capacity = float(c.lr), int(c.capacity)
+        self.sweeps_per_point, self.max_sweeps = int(c.sweeps_per_point), int(c.max_sweeps)
+        self.l2, self.negative_ratio = float(l2), float(c.negative_ratio)
         R, O, C, F = self.num_runs, self.num_options, self.capacity, self.basis.num_features
         kw = dict(device=device)
         self.register_buffer("weight", torch.zeros(R, O, F, dtype=dtype, **kw))

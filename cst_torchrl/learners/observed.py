@@ -83,5 +83,8 @@ class Observed:
     def features(self, abstraction, basis, dtype: torch.dtype, backend: str = "auto") -> Tensor:
         """``basis(abstraction(obs))`` in ``dtype``: ``[B, m]``
         (:func:`~cst_torchrl.basis.abstract_features`, the same numbers)."""
-        return self.memo(_key("features", abstraction, basis, dtype),
-                         lambda: basis(self.unit(abstraction, dtype, backend)))
+        k = _key("features", abstraction, basis, dtype)
+        v = self._memo.get(k)
+        if v is None:
+            v = self._memo[k] = basis(self.unit(abstraction, dtype, backend))
+        return v

@@ -117,28 +117,33 @@ class GrowingOptionSet(OptionSet):
 
     # ------------------------------------------------------------------ learning
     @torch.no_grad()
-    def learn(self, t: Transition, generator: Optional[torch.Generator] = None) -> None:
-        """Skill chaining's off-policy learning (Konidaris & Barto 2009): the step of every
-        ``active`` env row updates, by Q-learning, *every* option of the row's run whose initiation
-        set holds at ``s``, the executing one or not; the step is terminal for an option whose
-        target holds at ``s'`` or where the episode terminated (``goal``). On the CPU in one kernel
-        (:func:`~cst_torchrl._kernels.options.option_off_policy_q_learning`)."""
-        if not self.learning:
-            return
-        inside, next_inside = self.contains(t.s), self.contains(t.next)
-        if uses_kernels(self.backend, inside):
-            q = self.groups[0].q
-            R, O, A, m = q.weight.shape
-            kernels.option_off_policy_q_learning(
-                q.np("weight", (R * O, A, m)), q.np("step_scales"), t.s.np(self.features(t.s)),
-                t.next.np(self.features(t.next)), O, t.s.run_np, self.np("local"), self.np("run_parent"),
-                t.s.np(inside), t.next.np(next_inside), view(t.active), view(t.goal), view(t.action), view(t.reward),
-                self.termination_reward, q.gamma, q.alpha)
-            return
-        b, o = (inside & t.active.reshape(-1, 1)).nonzero(as_tuple=True)
-        if b.numel():
-            hold = self.target_holds(t.next, goal=t.goal)[b, o] | t.goal[b]
-            self._q_update(t.s, t.next, b, t.action, t.reward, hold, o)
+    def step(self, t: Transition, generator: Optional[torch.Generator] = None) -> tuple[Tensor, Tensor]:
+        """The options' termination at ``s'`` (:meth:`terminates`, returned) and skill chaining's
+        off-policy learning (Konidaris & Barto 2009): the step of every ``active`` env row updates,
+        by Q-learning, *every* option of the row's run whose initiation set holds at ``s``, the
+        executing one or not; the step is terminal for an option whose target holds at ``s'`` or
+        where the episode terminated (``goal``). On the CPU in one kernel
+        (:func:`~cst_torchrl._kernels.options.growing_step`); ``generator`` is unused."""
+        if not uses_kernels(self.backend, t.reward):
+            ended, success = self.terminates(t.next, t.option, t.steps, t.goal)
+            if self.learning:
+                b, o = (self.contains(t.s) & t.active.reshape(-1, 1)).nonzero(as_tuple=True)
+                if b.numel():
+                    hold = self.target_holds(t.next, goal=t.goal)[b, o] | t.goal[b]
+                    self._q_update(t.s, t.next, b, t.action, t.reward, hold, o)
+            return ended, success
+        q = self.groups[0].q
+        R, O, A, m = q.weight.shape
+        ended, success = self._step_work(t.option.shape[0])[:2]
+        learning = self.learning
+        phi, next_phi = (s.np(self.features(s)) if learning else np.empty((0, 0), dtype=np.float32) for s in (t.s, t.next))
+        kernels.growing_step(
+            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), view(t.option),
+            view(t.steps), self.np("step_cap"), view(ended), view(success), view(t.active), learning,
+            q.np("weight", (R * O, A, m)), q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"),
+            self.np("run_parent"), t.s.np(self.contains(t.s)), view(t.action), view(t.reward), self.termination_reward,
+            q.gamma, q.alpha)
+        return ended, success
 
     @torch.no_grad()
     def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:

@@ -63,36 +63,18 @@ from torch import Tensor, nn
 from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
 from cst_torchrl._kernels import options as kernels
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
-from cst_torchrl.learners import InitiationClassifier, LinearQ, Observed, TDConfig, epsilon_greedy
+from cst_torchrl.learners import InitiationClassifier, InitiationConfig, LinearQ, Observed, TDConfig, epsilon_greedy
 from cst_torchrl.skills.demonstrations import demonstrated_pairs
 
 __all__ = ["Option", "OptionSet", "OptionConfig", "OptionLearning", "InitiationConfig", "Transition",
            "demonstrated_pairs", "observed"]
 
 
-@dataclass
-class InitiationConfig:
-    """Settings of the options' initiation classifiers (:class:`~cst_torchrl.learners.InitiationClassifier`):
-    polynomial ``order`` (paper: 2), learning rate ``lr`` (paper: 0.1), ``sweeps_per_point``
-    (paper: 100) capped at ``max_sweeps`` a call, ``negative_ratio`` uniform pseudo-negatives per
-    positive in the first fit (1; CST's options: 0.25, :class:`OptionConfig`), ``capacity`` stored
-    points per (run, option)."""
-
-    order: int = 2
-    lr: float = 0.1
-    sweeps_per_point: int = 100
-    max_sweeps: int = 1000
-    negative_ratio: float = 1.0
-    capacity: int = 2000
-
-
 class Transition(NamedTuple):
-    """One loop step of every env row ``[B]``, as the options learn from it: the states ``s`` and
-    ``next`` (:class:`~cst_torchrl.learners.Observed`), the primitive ``action`` (long), ``reward``
-    (float64), ``goal`` (the episode terminated), the executing ``option`` (-1: none), the rows
-    where it ran in an ``active`` row (``executing``) and whose step is terminal for it (``target``:
-    its target reached or the goal), ``active`` (the row's run is short of its episodes), and
-    whether any row is ``executing``."""
+    """One loop step of every env row ``[B]``, as the options see it: the states ``s`` and ``next``
+    (:class:`~cst_torchrl.learners.Observed`), the primitive ``action`` (long), ``reward``
+    (float64), ``goal`` (bool: the episode terminated), the executing ``option`` (-1: none) after
+    ``steps`` steps (long), and the ``active`` rows (bool: the row's run is short of its episodes)."""
 
     s: Observed
     next: Observed
@@ -100,10 +82,8 @@ class Transition(NamedTuple):
     reward: Tensor
     goal: Tensor
     option: Tensor
-    executing: Tensor
-    target: Tensor
+    steps: Tensor
     active: Tensor
-    any_executing: bool
 
 
 def observed(s, run: Optional[Tensor] = None) -> Observed:
@@ -224,8 +204,8 @@ class _Group(KernelModule):
         self.basis = FourierBasis(abstraction.dim, config.order)
         self.q = LinearQ.from_basis(self.basis, num_runs, num_actions, num_options, config, dtype=dtype,
                                     backend=backend)
-        self.initiation = InitiationClassifier(num_runs, num_options, abstraction, dtype=dtype, backend=backend,
-                                               **dataclasses.asdict(config.initiation))
+        self.initiation = InitiationClassifier(num_runs, num_options, abstraction, config.initiation, dtype=dtype,
+                                               backend=backend)
 
     def features(self, obs: Tensor) -> Tensor:
         return abstract_features(self.abstraction, self.basis, obs, self.q.weight.dtype)
@@ -504,8 +484,8 @@ class OptionSet(KernelModule):
 
     @property
     def learning(self) -> bool:
-        """Whether the option policies learn (some group's ``alpha > 0``); with none, :meth:`learn`
-        does nothing (no draws either)."""
+        """Whether the option policies learn (some group's ``alpha > 0``); with none, :meth:`step`
+        only terminates (no draws either)."""
         return any(grp.q.alpha > 0 for grp in self.groups)
 
     @torch.no_grad()
@@ -525,38 +505,53 @@ class OptionSet(KernelModule):
             grp.q.large_margin_update(grp.demo_phi[i], grp.demo_action[i], self.large_margin, r, loc)
 
     @torch.no_grad()
-    def learn(self, t: Transition, generator: Optional[torch.Generator] = None) -> None:
-        """The executing options' learning from one step of every env row (:class:`Transition`):
-        the ``executing`` rows that :meth:`learns_at` get :meth:`q_update` (``target``: the target
-        reached or the episode terminated), then :meth:`margin_update`; on one group's CPU tensors
-        in two kernels (:func:`~cst_torchrl._kernels.options.option_q_learning`,
+    def step(self, t: Transition, generator: Optional[torch.Generator] = None) -> tuple[Tensor, Tensor]:
+        """The options' termination at ``s'`` and their learning from the step (:class:`Transition`):
+        returns :meth:`terminates` at ``t.next``, ``(ended, success) [B]``; the rows whose option
+        ran (in an active row) and that :meth:`learns_at` get :meth:`q_update` (terminal where
+        the target holds or the episode terminated), then :meth:`margin_update`. On one group's CPU
+        tensors in one kernel (:func:`~cst_torchrl._kernels.options.option_step`, then
         :func:`~cst_torchrl._kernels.options.option_margin`), with the same draws."""
-        if not self.learning or not t.any_executing:
-            return
         if self._kernels(t.reward):
-            self._learn_kernels(t, generator)
-            return
-        u = (t.executing & self.learns_at(t.s, t.option)).nonzero().squeeze(-1)
-        self._q_update(t.s, t.next, u, t.action, t.reward, t.target[u], t.option[u])
-        self.margin_update(t.s.run[u], t.option[u], generator)
+            return self._step_kernels(t, generator)
+        ended, success = self.terminates(t.next, t.option, t.steps, t.goal)
+        if self.learning:
+            executing, target = (t.option >= 0) & t.active, success | t.goal
+            u = (executing & self.learns_at(t.s, t.option)).nonzero().squeeze(-1)
+            self._q_update(t.s, t.next, u, t.action, t.reward, target[u], t.option[u])
+            self.margin_update(t.s.run[u], t.option[u], generator)
+        return ended, success
 
-    def _learn_kernels(self, t: Transition, generator: Optional[torch.Generator]) -> None:
-        """:meth:`learn` on the CPU, one abstraction group."""
-        q = self.groups[0].q
+    def _step_work(self, B: int) -> tuple:
+        """:meth:`step`'s outputs ``ended, success [B]`` (new) and work arrays ``executing, target, block [B]``."""
+        work = self.__dict__.get("_work")
+        if work is None or work[0].shape[0] != B:
+            work = self.__dict__["_work"] = (np.empty(B, dtype=np.bool_), np.empty(B, dtype=np.bool_),
+                                             np.empty(B, dtype=np.int64))
+        return (torch.empty(B, dtype=torch.bool), torch.empty(B, dtype=torch.bool), *work)
+
+    def _step_kernels(self, t: Transition, generator: Optional[torch.Generator]) -> tuple[Tensor, Tensor]:
+        """:meth:`step` on the CPU, one abstraction group."""
+        grp = self.groups[0]
+        q = grp.q
         R, O, A, m = q.weight.shape
-        W, grp = q.np("weight", (R * O, A, m)), self.groups[0]
-        inside = self.contains(t.s) if self.update_inside_only else torch.zeros(0, 0, dtype=torch.bool)
-        block = torch.empty(t.option.shape[0], dtype=torch.long)
-        n = kernels.option_q_learning(
-            W, q.np("step_scales"), t.s.np(self.features(t.s)), t.next.np(self.features(t.next)), O, t.s.run_np,
-            self.np("local"), self.np("parent"), view(t.option), view(t.executing), view(inside),
-            self.update_inside_only, view(t.action), view(t.reward), view(t.target), self.termination_reward,
-            q.gamma, q.alpha, view(block))
+        W = q.np("weight", (R * O, A, m))
+        ended, success, executing, target, block = self._step_work(t.option.shape[0])
+        learning = self.learning
+        inside = self.contains(t.s) if learning and self.update_inside_only else torch.zeros(0, 0, dtype=torch.bool)
+        phi, next_phi = (s.np(self.features(s)) if learning else np.empty((0, 0), dtype=W.dtype) for s in (t.s, t.next))
+        n = kernels.option_step(
+            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), view(t.option),
+            view(t.steps), self.np("step_cap"), view(ended), view(success), view(t.active), learning, W,
+            q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"), self.np("parent"), view(inside),
+            self.update_inside_only, view(t.action), view(t.reward), self.termination_reward, q.gamma, q.alpha,
+            executing, target, block)
         if self.large_margin and n:
             u = torch.rand(n, generator=generator, dtype=torch.float64)
             kernels.option_margin(W, q.np("step_scales"), grp.np("demo_phi"), grp.np("demo_action"),
-                                  grp.np("demo_first"), grp.np("demo_count"), view(block[:n]), O, view(u),
+                                  grp.np("demo_first"), grp.np("demo_count"), block[:n], O, view(u),
                                   self.large_margin, q.alpha)
+        return ended, success
 
     @torch.no_grad()
     def refine(self, start_obs: Tensor, success: Tensor, run: Tensor, option: Tensor) -> None:
