@@ -30,7 +30,10 @@ train:
       initial_value: -200.0    # every return here is negative: untried choices start at a failed episode's
     options:
       order: 9                 # energy pumping switches at velocity 0: a sharper imitation (benchmarks/RESULTS.md)
+      termination_reward: 10000.0   # the measured values (the library's default, the demonstrations' reward
+      large_margin: 10000.0         #   scale, is 1 here: -1 a step)
       init:
         - _target_: cst_torchrl.skills.option_init.LeastSquares
         - _target_: cst_torchrl.skills.option_init.Imitation
           ridge: 1.0e-4        # the logistic imitation's penalty (the library's; benchmarks/RESULTS.md)
+          margin: 10000.0

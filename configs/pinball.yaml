@@ -47,6 +47,8 @@ fig4:
   prelearn_episodes: 10       # skill-chaining episodes of each pre-learned run (the paper's 250), cached:
   cache_dir: outputs/prelearned   #   by config hash, reused by reruns
   replay_passes: 10           # replay + skill chaining: passes over its pair's demonstrations
+  skill_chaining:
+    termination_reward: 10000.0   # PinBall's goal reward, on reaching an option's target (the library's: 0)
 
 # Where independent runs execute (figure4's shards): local (spawned processes) or ray (the [ray]
 # extra: pip install -e '.[ray]'; a local instance of `workers` CPUs, or the cluster at ray_address)

@@ -130,9 +130,19 @@ def test_the_default_cst_agent_is_the_measured_one():
     # it greedily (epsilon 0), 100 passes of manager replay; for options that learn, inside their sets
     # and with the large margin
     c = CSTConfig()
-    assert c.options.init == [LeastSquares(), Imitation(margin=10000.0, ridge=1e-4, scope="children")]
-    assert c.options.update_inside_only and c.manager.replay == 100 and c.options.large_margin == 10000.0
+    assert c.options.init == [LeastSquares(), Imitation(margin=None, ridge=1e-4, scope="children")]
+    assert c.options.update_inside_only and c.manager.replay == 100
     assert (c.manager.order, c.options.order, c.options.alpha, c.options.epsilon) == (5, 3, 0.0, 0.0)
+    # the termination reward, the large margin and the imitation margin follow the demonstrations'
+    # reward scale (PinBall: its goal reward, 10,000): unit-free, no domain number in the library
+    tree, _, rews = small_tree()
+    assert c.options.termination_reward is None and c.options.large_margin is None
+    scale = float(rews.abs().max())
+    assert scale == 5.0 and c.options.for_tree(tree).termination_reward == scale == c.options.for_tree(tree).large_margin
+    tree.rewards[0] = tree.rewards[0] * 2000.0  # a goal reward of 10,000 at the PinBall scale
+    assert c.options.for_tree(tree).large_margin == 10000.0
+    explicit = OptionConfig(termination_reward=3.0, large_margin=0.0)
+    assert explicit.for_tree(tree) is explicit
     assert (c.manager.alpha, c.manager.epsilon) == (0.0005, 0.01)
     assert c.options.initiation.negative_ratio == 0.25  # first fits wide enough for the segments' ends
     sc = SkillChainingConfig()

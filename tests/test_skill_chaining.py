@@ -194,7 +194,7 @@ def tiny_agent(**kw):
     """Small bases, a short step cap and gestation, a pure chain (one option an event), and an
     exploring manager, so that a chain of three grows within seconds."""
     cfg = dict(manager=ManagerConfig(order=2, replay=0, epsilon=0.5), order=2, gestation=2, step_cap=60,
-               max_options=6, max_children=1) | kw
+               max_options=6, max_children=1, termination_reward=10000.0) | kw
     return SkillChainingAgent(FULL, SkillChainingConfig(**cfg))
 
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
 
 from cst_torchrl.actions import discrete_actions
+from cst_torchrl.agents.loop import NO_CAP
 from cst_torchrl.agents.rows import flat_rows
 from cst_torchrl.manager import OptionManager
 
@@ -40,7 +41,7 @@ class EvalResult(NamedTuple):
 
 
 @torch.no_grad()
-def evaluate(agent, env, episodes: int, max_episode_steps: int = 10000, observation_key="observation",
+def evaluate(agent, env, episodes: int, max_episode_steps: Optional[int] = None, observation_key="observation",
              seed: int = 0) -> EvalResult:
     """Run ``episodes`` greedy episodes of ``agent`` in every row of ``env``, learning nothing.
 
@@ -61,7 +62,8 @@ def evaluate(agent, env, episodes: int, max_episode_steps: int = 10000, observat
                               torch.Generator().manual_seed(int(seed)))
     rng = manager.generator.get_state()
     try:
-        return _greedy_episodes(manager, env, episodes, max_episode_steps, observation_key)
+        return _greedy_episodes(manager, env, episodes, NO_CAP if max_episode_steps is None else max_episode_steps,
+                                observation_key)
     finally:
         manager.generator.set_state(rng)
 

@@ -66,6 +66,7 @@ __all__ = ["TrainResult", "Trainer", "train", "CHECKPOINT_FORMAT", "TrainingInte
 
 CHECKPOINT_FORMAT = "cst-torchrl/training-checkpoint"
 CHECKPOINT_VERSION = 3
+NO_CAP = 2**62  # the episode cap of a loop without one (max_episode_steps=None)
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -95,7 +96,7 @@ class Trainer:
     ``backend``: set on every learner (``"auto"``, ``"torch"``, ``"numba"``; ``None``: as built)."""
 
     def __init__(self, agent, env, episodes: int, runs: int, seed: int = 0, envs_per_run: int = 1,
-                 max_episode_steps: int = 10000, observation_key="observation", device=None,
+                 max_episode_steps: Optional[int] = None, observation_key="observation", device=None,
                  backend: Optional[str] = None):
         self.agent, self.env, self.key = agent, env, observation_key
         self.R, self.E, self.episodes, self.seed = int(runs), int(envs_per_run), int(episodes), int(seed)
@@ -105,7 +106,7 @@ class Trainer:
             raise ValueError(f"env batch size {bs}: the loop needs ({self.B},) = runs x envs per run"
                              + (" (or an unbatched env for one run of one env)" if self.B == 1 else ""))
         self.actions = discrete_actions(env.action_spec)
-        self.max_episode_steps = int(max_episode_steps)
+        self.max_episode_steps = NO_CAP if max_episode_steps is None else int(max_episode_steps)
         self.device = torch.device(device if device is not None else (env.device or "cpu"))
         # the learners are built on the CPU (their first fits draw from a CPU generator), then moved;
         # on another device the exploration draws come from a generator there, seeded alike
@@ -258,7 +259,7 @@ class Trainer:
 
 @torch.no_grad()
 def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: int = 1,
-          max_episode_steps: int = 10000, checkpoint_path=None, resume: bool = False, checkpoint_every: int = 20000,
+          max_episode_steps: Optional[int] = None, checkpoint_path=None, resume: bool = False, checkpoint_every: int = 20000,
           stop_after_steps: Optional[int] = None, progress: bool = True, logger=None, log_path=None,
           observation_key="observation", device=None, backend: Optional[str] = None) -> TrainResult:
     """Train ``runs`` independent agents for ``episodes`` episodes each (module docstring); returns
@@ -273,7 +274,8 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
             run of one env; discrete actions (``Categorical`` or ``OneHot``).
         episodes: per run.
         seed: seeds the agent's generator (initiation pseudo-negatives, exploration).
-        max_episode_steps: episode cap (paper: 10,000 actions).
+        max_episode_steps: the loop's episode cap (``None``: none, the env's own truncation only;
+            the paper's PinBall: 10,000 actions, ``configs/pinball.yaml``'s ``train.max_actions``).
         checkpoint_path: written every ``checkpoint_every`` steps, at the end and on Ctrl-C
             (:class:`TrainingInterrupted`); ``None``: none.
         resume: continue from ``checkpoint_path`` if it exists (a truncated, corrupted or

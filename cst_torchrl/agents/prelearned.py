@@ -16,6 +16,7 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import torch
 
@@ -32,7 +33,7 @@ PRELEARN_VERSION = 3  # 3: the options learn off-policy (skills.growing.GrowingO
 
 
 def prelearn_key(agent: SkillChainingAgent, env_id: str, runs: int, episodes: int, seed: int,
-                 max_episode_steps: int, envs_per_run: int) -> str:
+                 max_episode_steps: Optional[int], envs_per_run: int) -> str:
     """The cache key (hex sha256, 16 digits) of a :func:`prelearn` call."""
     ab = agent.abstraction
     demos = hashlib.sha256()
@@ -46,7 +47,7 @@ def prelearn_key(agent: SkillChainingAgent, env_id: str, runs: int, episodes: in
 
 
 def prelearn(agent: SkillChainingAgent, env, runs: int, episodes: int = 250, seed: int = 0, *, cache_dir,
-             env_id: str, max_episode_steps: int = 10000, envs_per_run: int = 1, progress: bool = False,
+             env_id: str, max_episode_steps: Optional[int] = None, envs_per_run: int = 1, progress: bool = False,
              logger=None) -> Path:
     """``runs`` skill-chaining agents trained for ``episodes`` episodes each on ``env`` (batch
     ``runs * envs_per_run``, seeded here with ``seed``), saved as

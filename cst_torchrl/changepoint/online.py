@@ -23,7 +23,8 @@ import torch
 from torch import Tensor
 
 from cst_torchrl.basis import Abstraction, Model
-from cst_torchrl.changepoint._backend import BACKENDS, choose_backend
+from cst_torchrl._kernels import check_backend
+from cst_torchrl.changepoint._backend import choose_backend
 from cst_torchrl.changepoint.alignment import AlignmentBias
 from cst_torchrl.changepoint.blocks import BlockRecursion
 from cst_torchrl.changepoint.compiled import CompiledRecursion
@@ -111,8 +112,7 @@ class ChangepointDetector:
             raise ValueError("expected_length must exceed 1")
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError("gamma must be in [0, 1]")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        check_backend(self.backend)
 
     # ------------------------------------------------------------------ public API
     def prior_for(self, rewards: Sequence[Tensor], direct: bool = False) -> EvidencePrior:

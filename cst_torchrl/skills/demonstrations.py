@@ -1,5 +1,6 @@
-"""The demonstrated ``(state, action)`` pairs of the options of a skill tree (what the imitation
-and the large-margin step read)."""
+"""What the options read from a skill tree's demonstrations: their ``(state, action)`` pairs (the
+imitation and the large-margin step) and their reward scale (the settings that follow the
+domain's rewards)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from typing import Sequence
 
 import torch
 
-__all__ = ["demonstrated_pairs"]
+__all__ = ["demonstrated_pairs", "reward_scale"]
 
 
 def demonstrated_pairs(tree, options: Sequence, scope: str = "children") -> tuple[list, list]:
@@ -27,3 +28,18 @@ def demonstrated_pairs(tree, options: Sequence, scope: str = "children") -> tupl
         states.append(torch.cat([tree.observations[k][st:en + 1] for k, st, en in segs]).double())
         actions.append(torch.cat([torch.as_tensor(tree.actions[k]).reshape(-1)[st:en + 1] for k, st, en in segs]).long())
     return states, actions
+
+
+def reward_scale(tree) -> float:
+    """The demonstrations' reward scale: the largest ``|r|`` of a demonstrated step (PinBall: its
+    goal reward, 10,000). The CST options' termination reward, imitation margin and large margin
+    default to it, so that they follow the domain's units (``OptionConfig``, ``Imitation``)."""
+    if not tree.rewards:
+        raise ValueError("the options' reward scale needs the demonstrations' rewards in the tree "
+                         "(SkillTree.from_chains(..., rewards=) or CSTTransform), or set termination_reward, "
+                         "large_margin and the Imitation margin")
+    scale = max(float(torch.as_tensor(r).abs().max()) for r in tree.rewards if torch.as_tensor(r).numel())
+    if not scale > 0:
+        raise ValueError("the demonstrations' rewards are all zero: set termination_reward, large_margin and the "
+                         "Imitation margin")
+    return scale

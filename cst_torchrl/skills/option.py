@@ -22,8 +22,9 @@ Every tree node becomes an option ``o``:
   start from nothing, learn at 0.0005), and act greedily, ``OptionConfig.epsilon = 0`` (37: a
   policy that does not learn gains nothing from exploring, and a random PinBall action knocks the
   ball off the demonstrated path). Option reward = the domain reward, plus
-  ``termination_reward`` on reaching the target for a non-root option (default 10,000, the
-  PinBall goal reward: the paper, section 7, "each option reward can be obtained from [the domain
+  ``termination_reward`` on reaching the target for a non-root option (CST's default: the
+  demonstrations' reward scale, :func:`~cst_torchrl.skills.demonstrations.reward_scale`, PinBall's
+  goal reward of 10,000; the paper, section 7, "each option reward can be obtained from [the domain
   reward] by adding in a termination reward"; without it a non-root option's demonstrated actions
   would be the only ones pushed *below* the untried actions' zero initial values by replay). A
   root's target is the goal, whose reward the domain already pays, so it gets nothing extra.
@@ -35,7 +36,7 @@ Every tree node becomes an option ``o``:
   (measured, ``benchmarks/RESULTS.md``, PinBall learning).
 * **Initialisation**: :class:`OptionConfig` ``init``, a list of steps applied in order
   (:mod:`cst_torchrl.skills.option_init`: least squares, imitation, replay).
-* **The demonstrations stay in the objective** (``large_margin``, a deviation, default 10,000):
+* **The demonstrations stay in the objective** (``large_margin``, a deviation, default the reward scale):
   after every TD update of an option, one of its demonstrated ``(s, a_E)`` pairs (own and
   children's segments, :func:`demonstrated_pairs`), drawn uniformly, gets DQfD's large-margin
   step (Hester et al. 2018; :meth:`OptionSet.margin_update`,
@@ -64,7 +65,7 @@ from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
 from cst_torchrl._kernels import options as kernels
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import InitiationClassifier, InitiationConfig, LinearQ, Observed, TDConfig, epsilon_greedy
-from cst_torchrl.skills.demonstrations import demonstrated_pairs
+from cst_torchrl.skills.demonstrations import demonstrated_pairs, reward_scale
 
 __all__ = ["Option", "OptionSet", "OptionConfig", "OptionLearning", "InitiationConfig", "Transition",
            "demonstrated_pairs", "observed"]
@@ -106,13 +107,14 @@ class OptionLearning(TDConfig):
     """The options' learners, as CST's options and skill chaining's share them: Q-learning over
     an order-``order`` Fourier basis (paper: 3) with ``alpha`` (0.0005, scaled per feature),
     ``epsilon`` (0.01), ``gamma`` (1); ``termination_reward`` on reaching the target, for non-root
-    options (10,000: PinBall's goal reward); ``update_inside_only``: learn only from steps inside the
+    options (0: reaching it ends the execution, nothing more; a domain sets its own, e.g. PinBall's
+    goal reward, 10,000, in ``configs/pinball.yaml``); ``update_inside_only``: learn only from steps inside the
     option's own initiation set (a deviation); ``large_margin``: the large-margin step on
     demonstrated pairs after every TD update (0: none); the initiation classifiers' ``initiation``
     settings."""
 
     order: int = 3
-    termination_reward: float = 10000.0
+    termination_reward: Optional[float] = 0.0
     update_inside_only: bool = True
     large_margin: float = 0.0
     initiation: InitiationConfig = field(default_factory=InitiationConfig)
@@ -126,8 +128,8 @@ class OptionConfig(OptionLearning):
 
     Args:
         init: initialisation steps applied in order (:mod:`cst_torchrl.skills.option_init`;
-            default least squares, then imitation over own and children's segments, margin
-            10,000; the paper: ``[Replay()]``). A mapping with a Hydra ``_target_`` is
+            default least squares, then imitation over own and children's segments at the
+            reward scale's margin; the paper: ``[Replay()]``). A mapping with a Hydra ``_target_`` is
             instantiated.
         order: Fourier order of the option policies (paper: 3).
         alpha: the options' Q-learning step size, scaled per feature (**0: the policies keep their
@@ -137,11 +139,13 @@ class OptionConfig(OptionLearning):
         epsilon: the options' exploration rate (**0: greedy**, a deviation, docs/deviations.md, 37;
             the paper: 0.01; set it with ``alpha > 0``).
         gamma: Q-learning's discount (paper: 1).
-        termination_reward: added on reaching the target, non-root options (10,000: PinBall's goal reward).
+        termination_reward: added on reaching the target, non-root options (``None``: the
+            demonstrations' reward scale, :func:`~cst_torchrl.skills.demonstrations.reward_scale`;
+            PinBall's 10,000, its goal reward).
         update_inside_only: learn only from steps inside the option's own initiation set (a deviation).
         large_margin: ``l`` of the large-margin step on demonstrated pairs after every TD update
-            (:meth:`OptionSet.margin_update`; a deviation; 10,000, the imitation margin; 0: none,
-            the paper); it acts only where ``alpha > 0``.
+            (:meth:`OptionSet.margin_update`; a deviation; ``None``: the reward scale, as the
+            imitation margin; 0: none, the paper); it acts only where ``alpha > 0``.
         step_cap_factor: an execution's step cap, in lengths of the option's longest demonstrated
             segment (2: skill chaining's window, a guess the paper leaves open).
         min_step_cap, max_step_cap: bounds of the step cap.
@@ -154,11 +158,21 @@ class OptionConfig(OptionLearning):
     init: List[Any] = field(default_factory=_default_init)
     alpha: float = 0.0
     epsilon: float = 0.0
-    large_margin: float = 10000.0
+    termination_reward: Optional[float] = None
+    large_margin: Optional[float] = None
     step_cap_factor: float = 2.0
     min_step_cap: int = 50
     max_step_cap: int = 500
     initiation: InitiationConfig = field(default_factory=lambda: InitiationConfig(negative_ratio=0.25))
+
+    def for_tree(self, tree) -> "OptionConfig":
+        """These settings with ``termination_reward`` and ``large_margin`` that are ``None`` set to
+        the demonstrations' reward scale (:func:`~cst_torchrl.skills.demonstrations.reward_scale`)."""
+        unset = [k for k in ("termination_reward", "large_margin") if getattr(self, k) is None]
+        if not unset:
+            return self
+        scale = reward_scale(tree)
+        return dataclasses.replace(self, **{k: scale for k in unset})
 
     def __post_init__(self):
         from cst_torchrl.skills.option_init import INIT_STEPS, InitStep
@@ -247,6 +261,9 @@ class OptionSet(KernelModule):
             raise ValueError("OptionSet: groups, parents and step_caps need one entry per option (at least one)")
         if any(p >= O or p < -1 for p in parents):
             raise ValueError("OptionSet: a parent must be -1 or an option index")
+        if config.termination_reward is None or config.large_margin is None:
+            raise ValueError("OptionSet: termination_reward and large_margin must be numbers "
+                             "(OptionConfig.for_tree resolves them from the demonstrations)")
         if config.large_margin < 0:
             raise ValueError(f"OptionSet: large_margin must be >= 0, got {config.large_margin}")
         self.config, self.backend = config, check_backend(backend)
@@ -280,7 +297,7 @@ class OptionSet(KernelModule):
         initiation sets first fit on the nodes' member states (pseudo-negatives from
         ``generator``), then the ``config.init`` steps applied in order
         (:mod:`cst_torchrl.skills.option_init`); ``initialise=False``: neither (weights to be loaded)."""
-        c = OptionConfig() if config is None else config
+        c = (OptionConfig() if config is None else config).for_tree(tree)
         used = sorted({n.model for n in tree.nodes})
         group_of_model = {m: k for k, m in enumerate(used)}
         opts = []

@@ -30,11 +30,12 @@ The library default is ``[LeastSquares(), Imitation()]`` (:class:`~cst_torchrl.a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 
 from cst_torchrl.basis import abstract_features
-from cst_torchrl.skills.demonstrations import demonstrated_pairs
+from cst_torchrl.skills.demonstrations import demonstrated_pairs, reward_scale
 
 __all__ = ["InitStep", "LeastSquares", "Imitation", "Replay", "INIT_STEPS"]
 
@@ -76,12 +77,13 @@ class Imitation(InitStep):
     """``Q_o += margin * P_o(a | s)``, a logistic fit of the demonstrated actions (module docstring).
 
     Args:
-        margin: scale of the added values (PinBall: 10,000, the goal reward's scale).
+        margin: scale of the added values (``None``: the demonstrations' reward scale,
+            :func:`~cst_torchrl.skills.demonstrations.reward_scale`; PinBall: 10,000).
         ridge: penalty, relative to the mean squared feature norm.
         scope: ``"own"`` (the option's segments) or ``"children"`` (and its children's).
     """
 
-    margin: float = 10000.0
+    margin: Optional[float] = None
     ridge: float = 1e-4
     scope: str = "children"
 
@@ -91,14 +93,14 @@ class Imitation(InitStep):
 
     @torch.no_grad()
     def apply(self, options, tree) -> None:
-
         _demonstrations(tree, "Imitation")
+        margin = reward_scale(tree) if self.margin is None else float(self.margin)
         for o, x, a in zip(options.options, *demonstrated_pairs(tree, options.options, self.scope)):
             grp = options.groups[o.group]
             phi = abstract_features(grp.abstraction, grp.basis, x)
             lam = float(self.ridge) * float((phi * phi).sum(-1).mean())
             w = _softmax_fit(phi, a, options.num_actions, lam)  # [m, A]
-            grp.q.weight[:, o.local] += float(self.margin) * w.T.to(grp.q.weight)
+            grp.q.weight[:, o.local] += margin * w.T.to(grp.q.weight)
 
 
 def _softmax_fit(phi, a, num_actions: int, lam: float):
