@@ -9,7 +9,7 @@ shared); the floor is
 the same env stepped alone (``env.step`` + ``env.step_mdp``, as the loop steps it, random actions) in the same process. Needs
 a skill tree: built from one planner demonstration pair (about 20 s) unless ``--tree DIR`` holds
 ``skill_tree.pt`` (as `cst-torchrl pinball` writes it). ``--reference`` also times both agents
-on the learners' plain torch path (``kernels.torch_reference``: no compiled kernels), in the same
+on the learners' plain torch path (``backend="torch"``: no compiled kernels), in the same
 process. Each figure is given as wall time and as the process's CPU time (the median block of
 each; the CPU time is the less disturbed by other jobs on a shared machine). ``--profile`` prints
 cProfile's top functions of the CST agent's steps.
@@ -18,7 +18,6 @@ cProfile's top functions of the CST agent's steps.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import cProfile
 import platform
 import pstats
@@ -44,7 +43,6 @@ def main():
     from cst_torchrl.basis import Abstraction
     from cst_torchrl.experiments.compose import load_config
     from cst_torchrl.experiments.pinball import build_tree, demonstrations
-    from cst_torchrl.learners.kernels import torch_reference
     from cst_torchrl.skills.tree import SkillTree
     from envs.pinball import PINBALL_ABSTRACTIONS, PinBallEnv
 
@@ -55,7 +53,7 @@ def main():
         build_tree(cfg, demonstrations(cfg).trajectories).save(out / "skill_tree.pt")
     ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
     agents = {"flat": FlatAgent(ab), "cst": CSTAgent(SkillTree.load(out / "skill_tree.pt"), abstraction=ab)}
-    paths = [("", contextlib.nullcontext)] + ([(" (torch reference)", torch_reference)] if a.reference else [])
+    paths = [("", None)] + ([(" (torch reference)", "torch")] if a.reference else [])
 
     def env():
         return PinBallEnv("pinball_hard_multi", batch_size=(a.runs,), dtype=torch.float64, seed=0)
@@ -75,25 +73,24 @@ def main():
     print(f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, "
           f"{time.strftime('%Y-%m-%d')}, B = {a.runs}")
     print(f"PinBallEnv step + step_mdp alone: {floor:.3f} ms/step (CPU {cpu_floor:.3f} ms)")
-    for suffix, path in paths:
+    for suffix, backend in paths:
         for name, agent in agents.items():
-            with path():
-                t = time.perf_counter()
-                tr = Trainer(agent, env(), 10**6, a.runs, seed=0)  # builds the learners (not timed per step)
-                build = time.perf_counter() - t
-                prof = cProfile.Profile() if a.profile and name == "cst" and not suffix else None
-                if prof is not None:
-                    prof.enable()
-                walls, cpus = [], []
-                for _ in range(a.repeat):
-                    t, c = time.perf_counter(), time.process_time()
-                    for _ in range(a.steps):
-                        tr.step()
-                    walls.append((time.perf_counter() - t) / a.steps * 1e3)
-                    cpus.append((time.process_time() - c) / a.steps * 1e3)
-                ms, cpu = statistics.median(walls), statistics.median(cpus)
-                if prof is not None:
-                    prof.disable()
+            t = time.perf_counter()
+            tr = Trainer(agent, env(), 10**6, a.runs, seed=0, backend=backend)  # the build is not timed per step
+            build = time.perf_counter() - t
+            prof = cProfile.Profile() if a.profile and name == "cst" and not suffix else None
+            if prof is not None:
+                prof.enable()
+            walls, cpus = [], []
+            for _ in range(a.repeat):
+                t, c = time.perf_counter(), time.process_time()
+                for _ in range(a.steps):
+                    tr.step()
+                walls.append((time.perf_counter() - t) / a.steps * 1e3)
+                cpus.append((time.process_time() - c) / a.steps * 1e3)
+            ms, cpu = statistics.median(walls), statistics.median(cpus)
+            if prof is not None:
+                prof.disable()
             print(f"{name}{suffix}: {ms:.3f} ms/step in all, {ms - floor:.3f} ms beyond the env step (CPU {cpu:.3f} / "
                   f"{cpu - cpu_floor:.3f} ms); build {build:.1f} s")
             if prof is not None:

@@ -33,12 +33,13 @@ FULL = dict(name="full", columns=(0, 1, 2, 3), low=(0.0, 0.0, -1.0, -1.0), high=
 
 def run_agent(kind: str, layout: str, runs: int, episodes: int, cap: int, seed: int, out: str) -> dict:
     torch.set_num_threads(1)
-    from cst_torchrl.agents import FlatAgent, SkillChainingAgent, save_agent, train
+    from cst_torchrl.agents import FlatAgent, SkillChainingAgent, SkillChainingConfig, save_agent, train
     from cst_torchrl.basis import Abstraction
-    from envs.pinball import PinBallEnv
+    from envs.pinball import GOAL_REWARD, PinBallEnv
 
     ab = Abstraction(**FULL)
-    agent = SkillChainingAgent(ab) if kind == "skill_chaining" else FlatAgent(ab)
+    sc = SkillChainingConfig(termination_reward=GOAL_REWARD)  # PinBall's goal reward, as configs/pinball.yaml sets it
+    agent = SkillChainingAgent(ab, sc) if kind == "skill_chaining" else FlatAgent(ab)
     env = PinBallEnv(layout, batch_size=(runs,), seed=seed, dtype=torch.float64)
     t0 = time.perf_counter()
     res = train(agent, env, episodes, runs, seed, max_episode_steps=cap, progress=False,

@@ -33,14 +33,14 @@ SECTION = "## The training step"
 WORKER = r'''
 import sys, time, torch
 torch.set_num_threads(1)
-from cst_torchrl.agents import CSTAgent, FlatAgent, PrelearnedAgent, SkillChainingAgent, Trainer
+from cst_torchrl.agents import CSTAgent, FlatAgent, PrelearnedAgent, SkillChainingAgent, SkillChainingConfig, Trainer
 from cst_torchrl.basis import Abstraction
 from cst_torchrl.skills.tree import SkillTree
 from envs.pinball import PINBALL_ABSTRACTIONS, PinBallEnv
 kind, runs, source = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 ab = Abstraction.from_dict(PINBALL_ABSTRACTIONS[0])
 agent = {"flat": lambda: FlatAgent(ab), "cst": lambda: CSTAgent(SkillTree.load(source), abstraction=ab),
-         "skill chaining": lambda: SkillChainingAgent(ab),
+         "skill chaining": lambda: SkillChainingAgent(ab, SkillChainingConfig(termination_reward=10000.0)),
          "skill chaining, pre-learned": lambda: PrelearnedAgent.from_file(source)}[kind]()
 tr = Trainer(agent, PinBallEnv("pinball_hard_multi", batch_size=(runs,), dtype=torch.float64, seed=0), 10**6, runs,
              seed=0)

@@ -12,12 +12,14 @@ from .demonstrator import CEMPlanner, demonstrate, replay
 from .env import PINBALL_ABSTRACTIONS, PinBallEnv
 from .gym_env import PinBallGymEnv
 from .io import DemonstrationSet, trajectory_to_npz
+from .kernel import GOAL_REWARD
 from .layout import Layout, LayoutError, layout_names, load_layout, parse_layout
 from .physics import Geometry, pinball_rollout, pinball_step
 from .render import episode_frames, render_frame, save_gif
 
 
 __all__ = [
+    "GOAL_REWARD",
     "CEMPlanner",
     "DemonstrationSet",
     "GYM_IDS",
