@@ -130,3 +130,38 @@ def test_evaluate_takes_the_agent_and_runs_greedy_episodes():
     # an untrained agent is built for one run a row: zero values, ties broken at random, no goal in 20 steps
     fresh = evaluate(FlatAgent(X, FlatConfig(order=1)), Chain(4), episodes=1, max_episode_steps=20)
     assert (fresh.steps == 20).all() and not fresh.reached.any()
+
+
+def test_a_resume_after_a_crash_logs_no_episode_twice(tmp_path, monkeypatch):
+    """With a checkpoint, the logger gets the episodes at each checkpoint: a run that dies between
+    two checkpoints (here a RuntimeError in a step) and is resumed repeats the episodes after the
+    last one, and logs each of them once."""
+    from torchrl.record.loggers import CSVLogger
+
+    from cst_torchrl.agents import Trainer
+    from test_agents import FULL, pinball
+
+    def run(**kw):
+        logger = CSVLogger(exp_name="run", log_dir=str(tmp_path / "logs"))
+        return train(FlatAgent(FULL, FlatConfig(order=1)), pinball("pinball_empty", 2), episodes=6, runs=2, seed=0,
+                     max_episode_steps=40, logger=logger, checkpoint_path=tmp_path / "run.ckpt", checkpoint_every=50,
+                     progress=False, **kw)
+
+    step, calls = Trainer.step, [0]
+
+    def dies(self):
+        calls[0] += 1
+        if calls[0] == 150:  # after some episodes and checkpoints, before the run's end (240 steps)
+            raise RuntimeError("the machine went down")
+        step(self)
+
+    monkeypatch.setattr(Trainer, "step", dies)
+    with pytest.raises(RuntimeError, match="went down"):
+        run()
+    monkeypatch.setattr(Trainer, "step", step)
+    logged = list(csv.reader(open(tmp_path / "logs" / "run" / "scalars" / "flat" / "return.csv")))
+    assert 0 < len(logged) < 12  # the episodes up to the last checkpoint
+    run(resume=True)
+    rows = list(csv.reader(open(tmp_path / "logs" / "run" / "scalars" / "flat" / "return.csv")))
+    steps = [int(r[0]) for r in rows]
+    assert sorted(steps) == list(range(12))  # every (run, episode) once: 2 runs x 6 episodes
