@@ -117,6 +117,7 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=300)
     p.add_argument("--prelearned", help="a prelearn file: also skill chaining after its pre-learning")
     p.add_argument("--tree", default="outputs/bench_step/skill_tree.pt", help="the CST tree (built if missing)")
+    p.add_argument("--agents", nargs="+", help="only these agents (flat, cst, skill chaining, ...)")
     p.add_argument("--no-write", action="store_true")
     a = p.parse_args()
     sys.path.insert(0, str(ROOT))
@@ -132,6 +133,7 @@ def main() -> None:
     kinds = [("flat", ""), ("cst", str(tree.resolve())), ("skill chaining", "")]
     if a.prelearned:
         kinds.append(("skill chaining, pre-learned", str(Path(a.prelearned).resolve())))
+    kinds = [k for k in kinds if not a.agents or k[0] in a.agents]
     head = "| agent | rows | this checkout (ms/step) |" + (" against (ms/step) | ratio |" if a.against else "")
     lines = [head, "|---|---:|---:|" + ("---:|---:|" if a.against else "")]
     for kind, source in kinds:

@@ -49,6 +49,7 @@ from cst_torchrl._kernels import manager as kernels
 from cst_torchrl.actions import DiscreteActions
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import LinearQ, Observed, TDConfig, epsilon_greedy
+from cst_torchrl.learners.observed import key
 
 __all__ = ["ChoiceReturns", "OptionManager", "OptionState", "SarsaConfig", "greedy_now"]
 
@@ -65,11 +66,16 @@ class SarsaConfig(TDConfig):
     initial_value: float = 0.0
 
 
+_EXPLORATION: list = []  # torchrl's exploration_type and its greedy types, imported on first use
+
+
 def greedy_now() -> bool:
     """Whether TorchRL's current exploration type asks for greedy actions (``DETERMINISTIC`` or ``MODE``)."""
-    from torchrl.envs.utils import ExplorationType, exploration_type
+    if not _EXPLORATION:
+        from torchrl.envs.utils import ExplorationType, exploration_type
 
-    return exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
+        _EXPLORATION.extend((exploration_type, (ExplorationType.DETERMINISTIC, ExplorationType.MODE)))
+    return _EXPLORATION[0]() in _EXPLORATION[1]
 
 
 class OptionState:
@@ -163,6 +169,7 @@ class OptionManager(TensorDictModuleBase, KernelModule):
         self.q = LinearQ.from_basis(self.basis, num_runs, self.num_actions + self.num_options, 1, config, dtype=dtype,
                                     backend=backend)
         self.q.weight[..., 0] = config.initial_value  # the constant feature: Q = initial_value everywhere
+        self._features_key = key("features", abstraction, self.basis, dtype)
         self.generator = generator if generator is not None else torch.Generator()
         self.observation_key = observation_key
         self._runs: dict = {}
@@ -174,7 +181,8 @@ class OptionManager(TensorDictModuleBase, KernelModule):
     def features(self, s) -> Tensor:
         """The manager's features ``[B, m]`` at ``s`` (an :class:`Observed`, which keeps them, or observations ``[B, D]``)."""
         if isinstance(s, Observed):
-            return s.features(self.abstraction, self.basis, self.q.weight.dtype, self.backend)
+            v = s.kept.get(self._features_key)
+            return s.features(self.abstraction, self.basis, self.q.weight.dtype, self.backend) if v is None else v
         return abstract_features(self.abstraction, self.basis, s, self.q.weight.dtype)
 
     def run_index(self, batch: int, device=None) -> Tensor:

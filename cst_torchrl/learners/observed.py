@@ -23,9 +23,10 @@ __all__ = ["Observed"]
 _BY_ID: dict = {}     # (kind, id(a), id(b), dtype) -> key: the fast lookup
 _BY_VALUE: dict = {}  # (kind, a, b, dtype) -> key: equal abstractions and bases share one
 _KEPT: list = []      # the objects behind the ids, so that no id is reused while it is a key
+_BOUNDS: dict = {}    # (unit key, D) -> numpy views of the abstraction's columns, low, span
 
 
-def _key(kind: str, a, b, dtype) -> int:
+def key(kind: str, a, b, dtype) -> int:
     """A small int naming what ``kind`` of ``a`` (an abstraction) and ``b`` (a basis or ``None``) in ``dtype``."""
     ident = (kind, id(a), id(b), dtype)
     k = _BY_ID.get(ident)
@@ -36,13 +37,13 @@ def _key(kind: str, a, b, dtype) -> int:
 
 
 class Observed:
-    """Observations ``obs [B, D]`` of env rows of runs ``run [B]`` (long) and a memo of what was
-    computed at them."""
+    """Observations ``obs [B, D]`` of env rows of runs ``run [B]`` (long) and ``kept``, what was
+    computed at them: a dict from a key (:func:`key`, or an owner's own) to a tensor."""
 
-    __slots__ = ("obs", "run", "_memo", "_run_np", "_views")
+    __slots__ = ("obs", "run", "kept", "_run_np", "_views")
 
     def __init__(self, obs: Tensor, run: Tensor):
-        self.obs, self.run, self._memo, self._run_np, self._views = obs, run, {}, None, {}
+        self.obs, self.run, self.kept, self._run_np, self._views = obs, run, {}, None, {}
 
     def np(self, t: Tensor):
         """The numpy view of ``t`` (a CPU tensor, e.g. the features this state keeps), made once."""
@@ -60,31 +61,38 @@ class Observed:
 
     def memo(self, key, make: Callable[[], Tensor]) -> Tensor:
         """The value kept under ``key``, made by ``make()`` the first time."""
-        v = self._memo.get(key)
+        v = self.kept.get(key)
         if v is None:
-            v = self._memo[key] = make()
+            v = self.kept[key] = make()
         return v
 
     def forget(self, key) -> None:
-        self._memo.pop(key, None)
+        self.kept.pop(key, None)
 
     def unit(self, abstraction, dtype: torch.dtype, backend: str = "auto") -> Tensor:
         """``abstraction(obs)`` in ``dtype`` (the observations cast first): ``[B, d]`` in ``[0, 1]``."""
-        def make():
-            if not uses_kernels(backend, self.obs):
-                return abstraction(self.obs.to(dtype))
-            columns, low, span = abstraction.bounds(dtype, columns_of=self.obs.shape[-1])
-            u = torch.empty(self.obs.shape[0], abstraction.dim, dtype=dtype)
-            abstract(view(self.obs.contiguous()), view(columns), view(low), view(span), view(u))
-            return u
+        k = key("unit", abstraction, None, dtype)
+        u = self.kept.get(k)
+        if u is None:
+            u = self.kept[k] = self._unit(k, abstraction, dtype, backend)
+        return u
 
-        return self.memo(_key("unit", abstraction, None, dtype), make)
+    def _unit(self, k: int, abstraction, dtype: torch.dtype, backend: str) -> Tensor:
+        if not uses_kernels(backend, self.obs):
+            return abstraction(self.obs.to(dtype))
+        D = self.obs.shape[-1]
+        bounds = _BOUNDS.get((k, D))
+        if bounds is None:
+            bounds = _BOUNDS[(k, D)] = tuple(view(t) for t in abstraction.bounds(dtype, columns_of=D))
+        u = torch.empty(self.obs.shape[0], abstraction.dim, dtype=dtype)
+        abstract(view(self.obs.contiguous()), *bounds, view(u))
+        return u
 
     def features(self, abstraction, basis, dtype: torch.dtype, backend: str = "auto") -> Tensor:
         """``basis(abstraction(obs))`` in ``dtype``: ``[B, m]``
         (:func:`~cst_torchrl.basis.abstract_features`, the same numbers)."""
-        k = _key("features", abstraction, basis, dtype)
-        v = self._memo.get(k)
+        k = key("features", abstraction, basis, dtype)
+        v = self.kept.get(k)
         if v is None:
-            v = self._memo[k] = basis(self.unit(abstraction, dtype, backend))
+            v = self.kept[k] = basis(self.unit(abstraction, dtype, backend))
         return v

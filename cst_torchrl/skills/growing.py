@@ -102,11 +102,11 @@ class GrowingOptionSet(OptionSet):
     # ------------------------------------------------------------------ per-step queries
     def _contains(self, s: Observed) -> Tensor:
         """Initiation sets ``[B, O]``: an option's classifier, nowhere for an unused slot."""
-        return super()._contains(s) & s.memo((id(self), "slots"), lambda: self.active[s.run])
-
-    def forget(self, s: Observed) -> None:
-        super().forget(s)
-        s.forget((id(self), "slots"))
+        k = self._keys["slots"]
+        slots = s.kept.get(k)
+        if slots is None:
+            slots = s.kept[k] = self.active[s.run]
+        return super()._contains(s) & slots
 
     def targets(self, run: Tensor) -> Tensor:
         """Each row's options' targets ``[B, O]``: its run's own (``run_parent``)."""
@@ -132,7 +132,7 @@ class GrowingOptionSet(OptionSet):
                     hold = self.target_holds(t.next, goal=t.goal)[b, o] | t.goal[b]
                     self._q_update(t.s, t.next, b, t.action, t.reward, hold, o)
             return ended, success
-        q = self.groups[0].q
+        q = self._first.q
         R, O, A, m = q.weight.shape
         ended, success = self._step_work(t.option.shape[0])[:2]
         learning = self.learning

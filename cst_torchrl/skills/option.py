@@ -65,6 +65,7 @@ from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
 from cst_torchrl._kernels import options as kernels
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import InitiationClassifier, InitiationConfig, LinearQ, Observed, TDConfig, epsilon_greedy
+from cst_torchrl.learners.observed import key
 from cst_torchrl.skills.demonstrations import demonstrated_pairs, reward_scale
 
 __all__ = ["Option", "OptionSet", "OptionConfig", "OptionLearning", "InitiationConfig", "Transition",
@@ -286,6 +287,12 @@ class OptionSet(KernelModule):
         self.groups = nn.ModuleList(_Group(ab, num_runs, int((g == k).sum()), num_actions, config, dtype, backend)
                                     for k, ab in enumerate(abstractions))
         self._members = [(g == k).nonzero().squeeze(-1) for k in range(len(abstractions))]
+        # the hot path's lookups, made once: the first group (not a second registration of it),
+        # whether it is the only one, and the keys of what a state keeps for this set
+        object.__setattr__(self, "_first", self.groups[0])
+        self._one = len(self.groups) == 1
+        self._keys = {"inside": (id(self), "inside"), "targets": (id(self), "targets"), "slots": (id(self), "slots"),
+                      "features": [key("features", grp.abstraction, grp.basis, grp.q.weight.dtype) for grp in self.groups]}
 
     # ------------------------------------------------------------------ building from a tree
     @classmethod
@@ -361,17 +368,22 @@ class OptionSet(KernelModule):
 
     def _kernels(self, t: Tensor) -> bool:
         """Whether the per-step rules run as kernels: one abstraction group, CPU tensors, the backend's say."""
-        return len(self.groups) == 1 and uses_kernels(self.backend, t)
+        return self._one and uses_kernels(self.backend, t)
 
     def contains(self, s, run: Optional[Tensor] = None) -> Tensor:
         """Initiation sets ``[B, O]`` bool at ``s`` (an :class:`Observed`, which keeps them, or
         observations ``[B, D]`` of runs ``run [B]``)."""
-        s = observed(s, run)
-        return s.memo((id(self), "inside"), lambda: self._contains(s))
+        if not isinstance(s, Observed):
+            s = observed(s, run)
+        k = self._keys["inside"]
+        v = s.kept.get(k)
+        if v is None:
+            v = s.kept[k] = self._contains(s)
+        return v
 
     def _contains(self, s: Observed) -> Tensor:
-        if len(self.groups) == 1:
-            return torch.sigmoid(self.groups[0].initiation.logits_at(s)) >= 0.5
+        if self._one:
+            return torch.sigmoid(self._first.initiation.logits_at(s)) >= 0.5
         out = torch.zeros(s.obs.shape[0], self.num_options, dtype=torch.bool, device=s.obs.device)
         for k, grp in enumerate(self.groups):
             out[:, self._members[k]] = torch.sigmoid(grp.initiation.logits_at(s)) >= 0.5
@@ -379,12 +391,16 @@ class OptionSet(KernelModule):
 
     def forget(self, s: Observed) -> None:
         """Drop the initiation sets and targets ``s`` keeps (they changed: a refinement, a new option)."""
-        s.forget((id(self), "inside"))
-        s.forget((id(self), "targets"))
+        for name in ("inside", "targets", "slots"):
+            s.forget(self._keys[name])
 
     def targets_at(self, s: Observed) -> Tensor:
         """:meth:`targets` of the rows of ``s`` (which keeps them), contiguous."""
-        return s.memo((id(self), "targets"), lambda: self.targets(s.run).contiguous())
+        k = self._keys["targets"]
+        v = s.kept.get(k)
+        if v is None:
+            v = s.kept[k] = self.targets(s.run).contiguous()
+        return v
 
     def targets(self, run: Tensor) -> Tensor:
         """Each row's options' targets ``[B, O]`` (long; -1: the goal) for runs ``run [B]``: ``parent``
@@ -433,8 +449,11 @@ class OptionSet(KernelModule):
 
     def features(self, s: Observed, group: int = 0) -> Tensor:
         """Group ``group``'s policy features at ``s``: ``[B, m_g]``."""
-        grp = self.groups[group]
-        return s.features(grp.abstraction, grp.basis, grp.q.weight.dtype, self.backend)
+        v = s.kept.get(self._keys["features"][group])
+        if v is None:
+            grp = self.groups[group]
+            v = s.features(grp.abstraction, grp.basis, grp.q.weight.dtype, self.backend)
+        return v
 
     def q_values(self, s: Observed, option: Tensor) -> Tensor:
         """``Q_o(s, .)`` of each row's option: ``[B, A]``."""
@@ -450,9 +469,9 @@ class OptionSet(KernelModule):
             greedy: bool = False) -> Tensor:
         """The rows' primitive actions ``[B]`` long: the executing ``option``'s epsilon-greedy
         action (``greedy``: epsilon 0) where ``option >= 0``, else the primitive ``choice``."""
-        eps = 0.0 if greedy else self.groups[0].q.epsilon
+        eps = 0.0 if greedy else self._first.q.epsilon
         if self._kernels(option):
-            grp = self.groups[0]
+            grp = self._first
             W = grp.q.weight
             u = torch.rand(option.shape[0] * (2 * self.num_actions + 1), generator=generator)
             action = torch.empty(option.shape[0], dtype=torch.long)
@@ -503,7 +522,7 @@ class OptionSet(KernelModule):
     def learning(self) -> bool:
         """Whether the option policies learn (some group's ``alpha > 0``); with none, :meth:`step`
         only terminates (no draws either)."""
-        return any(grp.q.alpha > 0 for grp in self.groups)
+        return self._first.q.alpha > 0 if self._one else any(grp.q.alpha > 0 for grp in self.groups)
 
     @torch.no_grad()
     def margin_update(self, run: Tensor, option: Tensor, generator: Optional[torch.Generator] = None) -> None:
@@ -549,7 +568,7 @@ class OptionSet(KernelModule):
 
     def _step_kernels(self, t: Transition, generator: Optional[torch.Generator]) -> tuple[Tensor, Tensor]:
         """:meth:`step` on the CPU, one abstraction group."""
-        grp = self.groups[0]
+        grp = self._first
         q = grp.q
         R, O, A, m = q.weight.shape
         W = q.np("weight", (R * O, A, m))
