@@ -12,7 +12,7 @@ ratio. Both start from the same seeds and take the same steps, so their learners
 the script checks it (every learner tensor, the log, the generator). Skill chaining is measured from
 scratch (few options: most steps a primitive choice) and, with ``--prelearned`` (a file of
 ``cst_torchrl.agents.prelearn``, as the Figure-4 experiment caches it), after its pre-learning
-(options execute most steps). The CST tree is built once (the PinBall defaults) into ``--tree``.
+(options execute most steps), at the file's number of runs. The CST tree is built once (the PinBall defaults) into ``--tree``.
 Writes the section "The training step" of ``benchmarks/RESULTS.md``.
 """
 
@@ -88,6 +88,13 @@ def same(a: Path, b: Path) -> bool:
     return x.keys() == y.keys() and all(eq(x[k], y[k]) for k in x)
 
 
+def prelearned_runs(path: str) -> int:
+    """The runs a prelearn file holds (its agents are measured at that many rows only)."""
+    from cst_torchrl.agents import load_agent
+
+    return load_agent(path)[1].num_runs
+
+
 def measure(roots: list[Path], kind: str, runs: int, source: str, a) -> list[float]:
     """Median CPU ms per step of each checkout (alternating blocks); checks the learners end equal."""
     workers = [Worker(r, kind, runs, source) for r in roots]
@@ -137,7 +144,7 @@ def main() -> None:
     head = "| agent | rows | this checkout (ms/step) |" + (" against (ms/step) | ratio |" if a.against else "")
     lines = [head, "|---|---:|---:|" + ("---:|---:|" if a.against else "")]
     for kind, source in kinds:
-        for runs in a.runs:
+        for runs in a.runs if kind != "skill chaining, pre-learned" else [prelearned_runs(source)]:
             t = measure(roots, kind, runs, source, a)
             row = f"| {kind} | {runs} | {t[0]:.3f} |" + (f" {t[1]:.3f} | {t[0] / t[1]:.2f} |" if a.against else "")
             print(row, flush=True)
