@@ -9,9 +9,10 @@ against and the path on other devices. Compiled on first use (``cache=True``).
 from __future__ import annotations
 
 import numpy as np
+import torch
 from torch import Tensor, nn
 
-__all__ = ["BACKENDS", "KernelModule", "view", "uses_kernels", "check_backend", "set_backend"]
+__all__ = ["BACKENDS", "KernelModule", "view", "flat", "uses_kernels", "check_backend", "set_backend"]
 
 #: ``"auto"``: the kernels on CPU tensors, torch elsewhere; ``"torch"``: torch everywhere;
 #: ``"numba"``: the kernels (CPU tensors only).
@@ -42,6 +43,13 @@ def set_backend(module: nn.Module, backend: str) -> nn.Module:
         if hasattr(m, "backend"):
             m.backend = backend
     return module
+
+
+def flat(t: Tensor, dtype: torch.dtype) -> Tensor:
+    """``t`` as a contiguous 1-D tensor of ``dtype`` (itself when it already is one)."""
+    if t.dtype == dtype and t.dim() == 1 and t.is_contiguous():
+        return t
+    return t.reshape(-1).to(dtype).contiguous()
 
 
 def view(t: Tensor) -> np.ndarray:

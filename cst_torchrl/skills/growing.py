@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from cst_torchrl._kernels import options as kernels
-from cst_torchrl._kernels import uses_kernels, view
+from cst_torchrl._kernels import flat, uses_kernels, view
 from cst_torchrl.basis import Abstraction
 from cst_torchrl.learners import Observed
 from cst_torchrl.skills.option import OptionLearning, OptionSet, Transition, observed
@@ -190,8 +190,8 @@ class GrowingOptionSet(OptionSet):
         ``s`` and ``nxt`` keep are dropped)."""
         s, nxt = observed(s, run), observed(nxt, run)
         B, O = s.obs.shape[0], self.num_options
-        goal = goal.reshape(-1).bool().contiguous()
-        rows = torch.ones(B, dtype=torch.bool) if rows is None else rows.reshape(-1).bool().contiguous()
+        goal = flat(goal, torch.bool)
+        rows = torch.ones(B, dtype=torch.bool) if rows is None else flat(rows, torch.bool)
         if uses_kernels(self.backend, self.active) and s.obs.shape[0] == self.recent.shape[0]:
             events = torch.empty(B, 1 + O, dtype=torch.bool)
             hit = kernels.growth_step(view(s.obs), view(nxt.obs), *self._cast_work(), self.np("recent"),

@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
+from cst_torchrl._kernels import KernelModule, check_backend, flat, uses_kernels, view
 from cst_torchrl._kernels import options as kernels
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import InitiationClassifier, InitiationConfig, LinearQ, Observed, TDConfig, epsilon_greedy
@@ -429,10 +429,10 @@ class OptionSet(KernelModule):
         ``(ended, success)`` with ``success`` = target reached, ``ended`` = success or time-out."""
         inside = self.contains(s)
         B = option.shape[0]
-        g = torch.zeros(B, dtype=torch.bool, device=option.device) if goal is None else goal.reshape(-1).bool()
+        g = torch.zeros(B, dtype=torch.bool, device=option.device) if goal is None else flat(goal, torch.bool)
         if uses_kernels(self.backend, inside):
             ended, success = torch.empty(B, dtype=torch.bool), torch.empty(B, dtype=torch.bool)
-            kernels.option_termination(s.np(inside), s.np(self.targets_at(s)), view(g.contiguous()), view(option),
+            kernels.option_termination(s.np(inside), s.np(self.targets_at(s)), view(g), view(option),
                                        view(steps), self.np("step_cap"), view(ended), view(success))
             return ended, success
         opt = option.clamp(min=0)
