@@ -214,7 +214,7 @@ def test_the_loops_row_bookkeeping_equals_the_torch_path():
         state = OptionState(option.clone(), torch.zeros(B, dtype=torch.long), choice.clone(), torch.zeros(B, 2))
         st = rows.advance(decision, reward, goal, env_done, state, active, 10, log, 3)
         counts = (log.row_choices.clone(), log.row_primitives.clone(), log.row_starts.clone())
-        return (rows.G, rows.k, rows.ep_ret, rows.ep_steps, *(t.clone() for t in st[:5]), *counts), st[5:]
+        return (rows.G, rows.k, rows.ep_ret, rows.ep_steps, *(t.clone() for t in st[:3]), *counts), st[3:]
 
     (out, flags), (ref, ref_flags) = _both(advance)
     assert flags == ref_flags and all(flags)

@@ -8,19 +8,19 @@ from numba import njit
 
 @njit(cache=True)
 def loop_rows(decision, reward, goal, env_done, option, active, ended, success, max_steps, G, k, ep_ret, ep_steps, done,
-              executing, target, labelled, finished, choice, num_actions, row_choices, row_primitives, row_starts):
+              labelled, finished, choice, num_actions, row_choices, row_primitives, row_starts):
     """The training loop's per-row bookkeeping of one step (:meth:`Trainer.step
     <cst_torchrl.agents.loop.Trainer.step>`, steps 2-4) on rows ``[B]``, in place on the running
     choice's return ``G`` (float64) and length ``k`` (restarted where ``decision``) and the
     episode's return ``ep_ret`` and steps ``ep_steps``, which add the step's ``reward``; writes
-    ``done`` (``goal``, the env's ``env_done`` or ``max_steps`` reached), ``executing`` (an option
-    runs in an ``active`` row), ``target`` (``success`` or ``goal``: the option's step is terminal),
-    ``labelled`` (an execution ended, not by the episode's goal short of its target) and
+    ``done`` (``goal``, the env's ``env_done`` or ``max_steps`` reached), ``labelled`` (an option
+    ran in an ``active`` row and its execution ended, not by the episode's goal short of its target) and
     ``finished`` (``done`` in an ``active`` row); ``ended, success`` are the options' termination
     at the new state; the new choices ``choice [B]`` of ``active`` rows are counted per row
     (:meth:`EpisodeLog.count_choices <cst_torchrl.agents.episodes.EpisodeLog.count_choices>`: choices,
-    primitive choices below ``num_actions``, option starts ``row_starts [B, O]``). Returns whether any row is executing, labelled, finished, done."""
-    any_e, any_l, any_f, any_d = False, False, False, False
+    primitive choices below ``num_actions``, option starts ``row_starts [B, O]``). Returns whether
+    any row is labelled, finished, done."""
+    any_l, any_f, any_d = False, False, False
     for b in range(G.shape[0]):
         r = np.float64(reward[b])
         G[b] = (0.0 if decision[b] else G[b]) + r
@@ -28,9 +28,7 @@ def loop_rows(decision, reward, goal, env_done, option, active, ended, success, 
         ep_ret[b] += r
         ep_steps[b] += 1
         done[b] = goal[b] or ep_steps[b] >= max_steps or env_done[b]
-        executing[b] = option[b] >= 0 and active[b]
-        target[b] = success[b] or goal[b]
-        labelled[b] = executing[b] and ended[b] and not (goal[b] and not success[b])
+        labelled[b] = option[b] >= 0 and active[b] and ended[b] and not (goal[b] and not success[b])
         finished[b] = done[b] and active[b]
         if decision[b] and active[b]:  # the episode log's counts of the new choices
             row_choices[b] += 1
@@ -38,6 +36,5 @@ def loop_rows(decision, reward, goal, env_done, option, active, ended, success, 
                 row_primitives[b] += 1
             else:
                 row_starts[b, choice[b] - num_actions] += 1
-        any_e, any_l = any_e or executing[b], any_l or labelled[b]
-        any_f, any_d = any_f or finished[b], any_d or done[b]
-    return any_e, any_l, any_f, any_d
+        any_l, any_f, any_d = any_l or labelled[b], any_f or finished[b], any_d or done[b]
+    return any_l, any_f, any_d

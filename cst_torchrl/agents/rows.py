@@ -19,12 +19,9 @@ __all__ = ["Flags", "Rows", "flat_rows"]
 class Flags(NamedTuple):
     """The rows' flags after one env step ``[B]`` bool (:meth:`Rows.advance`) and whether any holds."""
 
-    done: Tensor       # the episode ended (goal, the env's end or the step cap)
-    executing: Tensor  # an option ran this step (in an active row)
-    target: Tensor     # the option reached its target or the episode its goal: its step is terminal
-    labelled: Tensor   # the execution ended with a label for its initiation set
-    finished: Tensor   # an episode of an active row ended
-    any_executing: bool
+    done: Tensor      # the episode ended (goal, the env's end or the step cap)
+    labelled: Tensor  # an option ran (in an active row) and its execution ended with a label for its set
+    finished: Tensor  # an episode of an active row ended
     any_labelled: bool
     any_finished: bool
     any_done: bool
@@ -44,7 +41,7 @@ class Rows:
         self.k, self.ep_steps = (torch.zeros(B, dtype=z, device=device) for _ in range(2))
         self.ended, self.success = (torch.zeros(B, dtype=b, device=device) for _ in range(2))
         self.phi_start: Optional[Tensor] = None
-        self.flags = [torch.zeros(B, dtype=b, device=device) for _ in range(5)]  # Flags' tensors, reused
+        self.flags = [torch.zeros(B, dtype=b, device=device) for _ in range(3)]  # Flags' tensors, reused
         self._np: Optional[tuple] = None
 
     def load(self, d: dict) -> None:
@@ -73,10 +70,9 @@ class Rows:
         self.k = self.k.masked_fill(decision, 0) + 1
         self.ep_ret, self.ep_steps = self.ep_ret + reward, self.ep_steps + 1
         done = goal | (self.ep_steps >= max_steps) | env_done
-        executing = (state.option >= 0) & active
-        labelled = executing & self.ended & ~(goal & ~self.success)
-        out = (done, executing, self.success | goal, labelled, done & active)
-        return Flags(*out, *(bool(t.any()) for t in (executing, labelled, out[4], done)))
+        labelled = (state.option >= 0) & active & self.ended & ~(goal & ~self.success)
+        out = (done, labelled, done & active)
+        return Flags(*out, *(bool(t.any()) for t in (labelled, out[2], done)))
 
     def clear(self, rows: Tensor) -> None:
         for name in self.FIELDS:
