@@ -4,7 +4,7 @@
 env has batch size ``(R * E,)`` (``R`` runs x ``E`` envs per run; env row ``b`` belongs to run
 ``b // E``) or is unbatched (``()``, one run, one env). Its ``action_spec`` must be ``Categorical``
 or ``OneHot`` (:func:`~cst_torchrl.actions.discrete_actions`); its ``"terminated"`` marks the goal,
-its ``"truncated"`` and the loop's ``max_episode_steps`` cap a truncation. Seed the env yourself
+its ``"truncated"`` and the loop's ``max_episode_steps`` cap (none by default) a truncation. Seed the env yourself
 (``env.set_seed``) for reproducible starts; ``seed`` seeds the one ``torch.Generator`` of the
 agent's draws. Every env row runs its run's episodes one after another, unsynchronised, until every
 run has ``episodes`` episodes.
@@ -30,7 +30,7 @@ The manager's per-row state (:class:`~cst_torchrl.manager.OptionState`) lives in
 each state is one :class:`~cst_torchrl.learners.Observed`, so the abstraction and features that the
 manager, the options and their initiation sets share are computed once. The learners run their
 rules as compiled kernels on the CPU or in torch (their ``backend``; ``Trainer(..., backend=)``
-sets it on all of them): the same numbers, bit for bit.
+sets it on all of them), which agree up to the kernels' float64 sums (docs/deviations.md, item 33).
 
 Why not a ``Collector`` and a loss module: learning here is online and per step (the SMDP update of
 a choice needs the choice made at the next state, and options' initiation sets change what the
