@@ -142,6 +142,8 @@ def load_trajectories(path: str | Path) -> list[dict[str, torch.Tensor]]:
         raise InputError(f"{path}: missing array 'observation' [T, d]")
     if "reward" not in arrays and "target" not in arrays:
         raise InputError(f"{path}: missing array 'reward' [T] (or 'target' [T] for direct regression)")
+    if "reward" in arrays and "target" in arrays:
+        raise InputError(f"{path}: both 'reward' and 'target': keep one (the reward's returns, or a target to regress)")
     t = {k: _as_tensor(v, k, str(path)) for k, v in arrays.items() if k in _DATA}
     obs = t["observation"]
     if obs.ndim != 2:
@@ -151,6 +153,10 @@ def load_trajectories(path: str | Path) -> list[dict[str, torch.Tensor]]:
             t[k] = t[k].reshape(t[k].shape[0], -1)[:, 0] if t[k].ndim == 2 and t[k].shape[-1] == 1 else t[k]
             if t[k].shape != obs.shape[:1]:
                 raise InputError(f"{path}: '{k}' must be [T] = [{obs.shape[0]}], got shape {tuple(t[k].shape)}")
+    if "motor" in t and not bool((t["motor"] == t["motor"].round()).all()):
+        step = int(torch.nonzero(t["motor"] != t["motor"].round())[0][0])
+        raise InputError(f"{path}: 'motor' must hold integer motor abstractions, step {step} has "
+                         f"{float(t['motor'][step])}")
     starts = _trajectory_starts({k: arrays[k] for k in _BOUNDARIES if k in arrays}, obs.shape[0], str(path))
     out = []
     for k, (a, b) in enumerate(zip(starts, [*starts[1:], obs.shape[0]])):
