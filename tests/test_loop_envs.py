@@ -6,7 +6,7 @@ import csv
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -26,8 +26,8 @@ class Chain(EnvBase):
     def __init__(self, batch=4, spec="categorical"):
         super().__init__(batch_size=torch.Size([batch]))
         self.observation_spec = Composite(observation=Bounded(0.0, 1.0, (batch, 1), dtype=torch.float64), shape=(batch,))
-        self.action_spec = (Categorical(4, shape=(batch,)) if spec == "categorical"
-                            else Bounded(-1.0, 1.0, (batch, 1)))
+        self.action_spec = {"categorical": Categorical(4, shape=(batch,)), "one-hot": OneHot(4, shape=(batch, 4)),
+                            "continuous": Bounded(-1.0, 1.0, (batch, 1))}[spec]
         self.reward_spec = Unbounded((batch, 1), dtype=torch.float64)
         self.sent = []
 
@@ -36,6 +36,10 @@ class Chain(EnvBase):
 
     def _step(self, td):
         a = td.get("action")
+        if isinstance(self.action_spec, OneHot):
+            if a.shape != (*self.batch_size, 4):
+                raise TypeError(f"a one-hot walk takes one-hot actions, got shape {tuple(a.shape)}")
+            a = a.long().argmax(-1)
         self.sent.append(a.clone())
         x = (td.get("observation") + torch.where(a == 3, 0.1, -0.05).unsqueeze(-1)).clamp(0.0, 1.0)
         goal = x >= 1.0 - 1e-9
@@ -165,3 +169,22 @@ def test_a_resume_after_a_crash_logs_no_episode_twice(tmp_path, monkeypatch):
     rows = list(csv.reader(open(tmp_path / "logs" / "run" / "scalars" / "flat" / "return.csv")))
     steps = [int(r[0]) for r in rows]
     assert sorted(steps) == list(range(12))  # every (run, episode) once: 2 runs x 6 episodes
+
+
+def test_an_agent_acts_in_the_envs_encoding_whatever_it_was_built_on():
+    """Trained on the Categorical walk, evaluated on the OneHot one of the same 4 actions: the same
+    greedy episodes (the action goes in the env's encoding); another number of actions is refused."""
+    trained = train(FlatAgent(X, FlatConfig(order=3, alpha=0.1)), Chain(4), episodes=30, runs=4, max_episode_steps=200,
+                    progress=False).agent
+    cat, hot = Chain(4), Chain(4, spec="one-hot")
+    a, b = (evaluate(trained, env, episodes=2, max_episode_steps=100) for env in (cat, hot))
+    assert torch.equal(a.returns, b.returns) and (a.returns > -100).all()  # it walks to the goal
+    assert torch.equal(torch.cat(cat.sent), torch.cat(hot.sent))
+    with pytest.raises(ValueError, match="chooses among 4 primitive actions, the env's action_spec has 5"):
+        evaluate(trained, ChainOf5(), episodes=1)
+
+
+class ChainOf5(Chain):
+    def __init__(self):
+        super().__init__(4)
+        self.action_spec = Categorical(5, shape=(4,))

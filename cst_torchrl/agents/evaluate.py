@@ -76,7 +76,10 @@ def _greedy_episodes(manager: OptionManager, env, episodes: int, max_episode_ste
     if tuple(env.batch_size) not in ((B,),) and not (tuple(env.batch_size) == () and B == 1):
         raise ValueError(f"env batch size {tuple(env.batch_size)}: this agent acts in {B} rows "
                          f"({manager.num_runs} runs x {manager.envs_per_run} envs per run)")
-    discrete_actions(env.action_spec)  # refuse a continuous env before any step
+    actions = discrete_actions(env.action_spec)  # refuse a continuous env before any step
+    if actions.n != manager.num_actions:
+        raise ValueError(f"this agent chooses among {manager.num_actions} primitive actions, the env's action_spec "
+                         f"has {actions.n}")
     dev = manager.q.weight.device
     returns = torch.full((B, episodes), float("nan"), dtype=torch.float64)
     steps = torch.zeros(B, episodes, dtype=torch.long)
@@ -86,7 +89,10 @@ def _greedy_episodes(manager: OptionManager, env, episodes: int, max_episode_ste
     td = env.reset()
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         while bool((count < episodes).any()):
-            td = env.step(manager(td.to(dev)).to(env.device))
+            td = manager(td.to(dev)).to(env.device)
+            act = actions.encode(td.get(("cst", "action")))  # in the env's encoding, whatever the agent was built on
+            td.set("action", act.reshape(tuple(env.batch_size) + tuple(act.shape[td.get(("cst", "action")).dim():])))
+            td = env.step(td)
             nxt = td.get("next")
             ret += flat_rows(nxt, "reward", B).cpu().double()
             length += 1
