@@ -110,11 +110,16 @@ class _Basis:
         return hash(tuple(self.spec().items()))
 
 
+#: The most features a basis may have (a full Fourier basis grows as (order + 1)^d): beyond it the
+#: basis is refused in one line before anything is allocated (8-D order 3 has 65,536).
+MAX_FEATURES = 2**20
+
+
 class FourierBasis(_Basis):
     """Full Fourier cosine basis of order ``n`` (Konidaris, Osentoski, Thomas 2011).
 
     Features ``cos(pi c . x)`` for every integer vector ``c`` in ``{0..n}^d``: ``(n+1)^d`` of them
-    (order 1 in 4-D: 16; order 3: 256; order 5: 1296).
+    (order 1 in 4-D: 16; order 3: 256; order 5: 1296); more than :data:`MAX_FEATURES` is refused.
     """
 
     kind = "fourier"
@@ -122,6 +127,9 @@ class FourierBasis(_Basis):
     def __init__(self, dim: int, order: int):
         if dim < 1 or order < 0:
             raise ValueError(f"FourierBasis needs dim >= 1 and order >= 0, got {dim}, {order}")
+        if (order + 1) ** dim > MAX_FEATURES:
+            raise ValueError(f"FourierBasis(dim={dim}, order={order}) has {(order + 1) ** dim:,} features, more than "
+                             f"the {MAX_FEATURES:,} a basis may have: lower the order or the abstraction's dimension")
         self.dim, self.order = int(dim), int(order)
         self.coefficients = torch.tensor(
             list(itertools.product(range(order + 1), repeat=dim)), dtype=torch.float64

@@ -56,3 +56,18 @@ def test_model_features_and_dims():
     assert m.features(torch.zeros(5, 3)).shape == (5, 4)
     with pytest.raises(ValueError, match="basis is 1-D"):
         Model(a, FourierBasis(1, 1))
+
+
+def test_a_basis_or_a_learner_too_large_is_refused_in_one_line_before_any_allocation():
+    import os
+
+    from cst_torchrl.basis import MAX_FEATURES
+    from cst_torchrl.learners import LinearQ
+
+    with pytest.raises(ValueError, match=r"FourierBasis\(dim=8, order=9\) has 100,000,000 features, more than the "):
+        FourierBasis(8, 9)  # would enumerate 10^8 coefficient vectors
+    assert FourierBasis(8, 3).num_features == 65536 <= MAX_FEATURES
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    runs = memory // (4 * 5 * 65536 * 4) + 1  # float32 weights of more than the machine's memory
+    with pytest.raises(ValueError, match=r"LinearQ weights .* GiB, more than half of this machine's"):
+        LinearQ(runs, 5, 65536, 4)

@@ -109,6 +109,23 @@ def discounted_sum(rewards: Tensor, gamma: float, lengths: Optional[Tensor] = No
     return (rewards * disc).sum(-1)
 
 
+def _check_fits(name: str, shape: tuple, dtype: torch.dtype) -> None:
+    """Refuse, in one line naming it, a learner whose weights would take more than half of this
+    machine's memory (before they are allocated)."""
+    import os
+
+    size = torch.empty(0, dtype=dtype).element_size()
+    for n in shape:
+        size *= int(n)
+    try:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # no sysconf: no check
+        return
+    if size > memory // 2:
+        raise ValueError(f"{name} weights {list(shape)} ({dtype}) take {size / 2**30:.1f} GiB, more than half of this "
+                         f"machine's {memory / 2**30:.1f} GiB: lower the basis's order, the options or the runs")
+
+
 class LinearQ(KernelModule):
     """``R`` runs x ``O`` options of linear Q-functions over ``m`` features and ``A`` actions.
 
@@ -158,6 +175,7 @@ class LinearQ(KernelModule):
                                                                     self.config.epsilon))
         self.backend = check_backend(backend)
         self.dense_limit = int(dense_limit)
+        _check_fits("LinearQ", (num_runs, num_options, num_actions, num_features), dtype)
         self.register_buffer(
             "weight", torch.zeros(num_runs, num_options, num_actions, num_features, dtype=dtype, device=device)
         )
