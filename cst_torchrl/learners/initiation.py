@@ -49,7 +49,7 @@ from typing import Optional
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
 from cst_torchrl._kernels import initiation as kernels

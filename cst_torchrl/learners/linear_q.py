@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
 from cst_torchrl._kernels import linear_q as kernels
