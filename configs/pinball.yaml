@@ -38,7 +38,7 @@ train:                # the default is a short run (minutes); the paper's experi
 # every agent of fig4.agents for train.runs runs x train.episodes episodes over the same seeds, the
 # runs spread over fig4.pairs demonstration pairs (seeds seed..seed+pairs-1). The default is a short
 # run; the paper's experiment (20 runs per agent, 50 episodes, 250 pre-learning episodes; measured
-# 27 min on 2 cores, 11 min with the pre-learning cache warm: benchmarks/RESULTS.md, "Figure 4"):
+# 28 min on 2 cores, 11 min with the pre-learning cache warm: benchmarks/RESULTS.md, "Figure 4"):
 #   cst-torchrl pinball figure4=true train.runs=20 train.episodes=50 fig4.prelearn_episodes=250
 figure4: false
 fig4:
