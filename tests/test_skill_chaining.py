@@ -368,6 +368,24 @@ RUN_DIGESTS = {
 }
 
 
+def _machine() -> tuple:
+    """What the digests' float arithmetic depends on beyond the code: the CPU's architecture and
+    vector width (numba and torch vectorise to it), torch and numba."""
+    import platform
+
+    import numba
+
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        flags = ""
+    return platform.machine(), " avx512f" in flags, torch.__version__, numba.__version__
+
+
+#: The machine the digests are of (this project's CI and development machines).
+DIGEST_MACHINE = ("x86_64", True, "2.13.0+cpu", "0.68.1")
+
+
 def _digest(st):
     import hashlib
 
@@ -381,6 +399,7 @@ def _digest(st):
 
 @pytest.mark.parametrize("backend", ["numba", "torch"])
 @pytest.mark.parametrize("variant", ["one env a run", "two envs a run", "options frozen", "greedy", "pre-learned"])
+@pytest.mark.skipif(_machine() != DIGEST_MACHINE, reason="the digests are of another machine's float arithmetic")
 def test_whole_runs_keep_their_numbers_on_both_backends(variant, backend, tmp_path):
     """Whole skill-chaining runs end with every number as before (:data:`RUN_DIGESTS`). The first
     two go through option creation, gestation, maturity, executions and episode ends; the others:
