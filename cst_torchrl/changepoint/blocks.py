@@ -31,7 +31,7 @@ from torch import Tensor
 
 from cst_torchrl.changepoint.sor import counter_uniform, stratified_optimal_resample
 
-__all__ = ["BlockRecursion"]
+__all__ = ["BlockRecursion", "Recursion"]
 
 # columns of the per-particle float state: logMAP_j, S, c, e
 _PREV, _S, _C, _E = range(4)
@@ -44,8 +44,10 @@ def _take(x: Tensor, idx: Tensor) -> Tensor:
 
 
 @dataclass
-class BlockRecursion:
-    """One run of the recursion over ``B`` trajectories (sorted longest first, zero-padded).
+class Recursion:
+    """The inputs of one run of the recursion over ``B`` trajectories (sorted longest first,
+    zero-padded), as both of its implementations take them (:class:`BlockRecursion`, torch;
+    :class:`~cst_torchrl.changepoint.compiled.CompiledRecursion`, the kernel).
 
     Args:
         feats: callable ``[nb, W, D] -> [nb, W, Q, m]`` (every model's features, zero-padded).
@@ -72,6 +74,12 @@ class BlockRecursion:
     weight_var: float
     u: float
     v: float
+
+
+@dataclass
+class BlockRecursion(Recursion):
+    """The recursion in torch, ``max_block`` steps of all particles at a time."""
+
     max_block: int = 24
 
     def run(self, seeds: Tensor) -> tuple[Tensor, list[float]]:

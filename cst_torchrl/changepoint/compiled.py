@@ -18,32 +18,17 @@ import torch
 from torch import Tensor
 
 from cst_torchrl.changepoint import _filter_kernel
+from cst_torchrl.changepoint.blocks import Recursion
 from cst_torchrl.changepoint.sor import counter_uniform
 
 __all__ = ["CompiledRecursion"]
 
 
 @dataclass
-class CompiledRecursion:
-    """One run of the recursion over ``B`` trajectories on the CPU in float64 (arguments as
-    :class:`~cst_torchrl.changepoint.blocks.BlockRecursion`'s; ``chunk_rows`` bounds the
-    trajectory-steps whose features are held at once)."""
+class CompiledRecursion(Recursion):
+    """The recursion on the CPU in float64 (the inputs of :class:`~cst_torchrl.changepoint.blocks.Recursion`;
+    ``chunk_rows`` bounds the trajectory-steps whose features are held at once)."""
 
-    feats: object
-    obs: Tensor
-    y: Tensor
-    lengths: list
-    allowed: Tensor
-    switch: Tensor
-    log_bias: Tensor | None
-    logpi: Tensor
-    gamma: float
-    expected_length: float
-    num_kept: int
-    max_particles: int
-    weight_var: float
-    u: float
-    v: float
     chunk_rows: int = 1 << 14
 
     def run(self, seeds: Tensor) -> tuple[Tensor, list[float]]:
