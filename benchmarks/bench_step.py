@@ -105,7 +105,7 @@ def measure(roots: list[Path], kind: str, runs: int, source: str, a) -> list[flo
         for w, t in zip(workers, times):
             t.append(float(w.ask("steps", a.steps)) / a.steps * 1e3)
     if len(workers) == 2:
-        files = [Path(a.tree).parent / f"state-{i}.pt" for i in range(2)]
+        files = [Path(a.tree).resolve().parent / f"state-{i}.pt" for i in range(2)]
         for w, f in zip(workers, files):
             w.ask("save", f)
         if not same(*files):

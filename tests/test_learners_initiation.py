@@ -180,3 +180,30 @@ def test_first_fit_holds_where_the_density_exceeds_ratio_times_uniform(ratio):
     inside = grid[clf.contains(grid, torch.zeros(2001, dtype=torch.long), torch.zeros(2001, dtype=torch.long))]
     assert inside.min().item() == pytest.approx(mu - half, abs=0.01)
     assert inside.max().item() == pytest.approx(mu + half, abs=0.01)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_sets_decide_sigmoid_at_one_half_as_torch_does(dtype):
+    """At logits within a few units in the last place of 0, where ``torch.sigmoid`` rounds to 0.5,
+    the kernel's sets (:meth:`InitiationClassifier.inside_at`) equal ``sigmoid(logits) >= 0.5``
+    computed by torch, and an unused slot holds nowhere."""
+    from cst_torchrl.learners import Observed
+    from cst_torchrl.learners.initiation import half_logit
+
+    ab = Abstraction("x", (0,), (0.0,), (1.0,))
+    ints = {torch.float32: torch.int32, torch.float64: torch.int64}[dtype]
+    h = int(torch.tensor(half_logit(dtype)).view(ints))
+    z = torch.cat([torch.arange(h - 40, h + 40, dtype=ints).view(dtype), torch.tensor([0.0, -0.0, 1e-30, -1e-30],
+                                                                                      dtype=dtype)])
+    O = z.numel()
+    clf = InitiationClassifier(1, O, ab, dtype=dtype, backend="numba")
+    clf.weight.zero_()
+    clf.weight[0, :, 0] = z  # the constant monomial: every state's logit is exactly z
+    s = Observed(torch.rand(5, 1, dtype=torch.float64), torch.zeros(5, dtype=torch.long))
+    want = torch.sigmoid(z.expand(5, O)) >= 0.5
+    assert want.any() and not want.all()  # the tie zone is inside the sample
+    assert torch.equal(clf.inside_at(s), want)
+    slots = torch.rand(1, O) < 0.5
+    assert torch.equal(clf.inside_at(Observed(s.obs, s.run), slots), want & slots)
+    clf.backend = "torch"
+    assert torch.equal(clf.inside_at(Observed(s.obs, s.run), slots), want & slots)

@@ -38,26 +38,56 @@ def logistic_descent(w, feats, labels, size, step, sweeps, l2):
 
 
 @njit(cache=True, fastmath=True)
+def _monomials(u, b, exponents, phi):
+    """``phi[f] = prod_j (2 u[b, j] - 1)^exponents[f, j]``: the initiation classifiers' features of row ``b``."""
+    for f in range(exponents.shape[0]):
+        v = 1.0
+        for j in range(u.shape[1]):
+            x = 2.0 * u[b, j] - 1.0
+            for _ in range(exponents[f, j]):
+                v *= x
+        phi[f] = v
+
+
+@njit(cache=True, fastmath=True)
+def _logit(W, r, o, phi):
+    """``W[r, o] . phi``, summed in float64."""
+    s = 0.0
+    for f in range(phi.shape[0]):
+        s += W[r, o, f] * phi[f]
+    return s
+
+
+@njit(cache=True, fastmath=True)
 def polynomial_logits(u, exponents, W, run, out):
     """``out[b, o] = W[run[b], o] . phi(u[b])`` for every option ``o``, ``phi`` the monomials
     ``prod_j (2 u_j - 1)^exponents[f, j]`` (the initiation classifiers' features): ``u [B, d]`` in
     ``[0, 1]``, ``exponents [F, d]`` int64, ``W [R, O, F]``, ``run [B]`` int64, ``out [B, O]``."""
-    B, d = u.shape
-    F = exponents.shape[0]
-    phi = np.empty(F)
-    for b in range(B):
-        for f in range(F):
-            v = 1.0
-            for j in range(d):
-                x = 2.0 * u[b, j] - 1.0
-                for _ in range(exponents[f, j]):
-                    v *= x
-            phi[f] = v
+    phi = np.empty(exponents.shape[0])
+    for b in range(u.shape[0]):
+        _monomials(u, b, exponents, phi)
         for o in range(W.shape[1]):
-            s = 0.0
-            for f in range(F):
-                s += W[run[b], o, f] * phi[f]
-            out[b, o] = s
+            out[b, o] = _logit(W, run[b], o, phi)
+
+
+@njit(cache=True, fastmath=True)
+def polynomial_inside(u, exponents, W, run, slots, half, out):
+    """The initiation sets at ``u [B, d]``: ``out[b, o]`` (bool) = ``slots[run[b], o]`` and the
+    logit of :func:`polynomial_logits`, rounded to ``half``'s dtype, is at least ``half[0]``, the
+    least logit whose ``torch.sigmoid`` is at least 0.5
+    (:func:`~cst_torchrl.learners.initiation.half_logit`): ``sigmoid(logit) >= 0.5`` as torch
+    decides it, in one pass. ``slots [R, O]`` bool."""
+    phi = np.empty(exponents.shape[0])
+    z = np.empty(1, dtype=half.dtype)
+    for b in range(u.shape[0]):
+        r = run[b]
+        _monomials(u, b, exponents, phi)
+        for o in range(W.shape[1]):
+            if slots[r, o]:
+                z[0] = _logit(W, r, o, phi)
+                out[b, o] = z[0] >= half[0]
+            else:
+                out[b, o] = False
 
 
 @njit(cache=True)

@@ -216,6 +216,23 @@ class InitiationClassifier(KernelModule):
             return out
         return torch.einsum("bf,bof->bo", self.features_of_unit(u), self.weight[s.run])
 
+    def inside_at(self, s, slots: Optional[Tensor] = None) -> Tensor:
+        """Every option's set at an :class:`~cst_torchrl.learners.Observed` ``s``: ``sigmoid(logits)
+        >= 0.5`` (:meth:`logits_at`) ``[B, O]`` bool, and ``slots [R, O]`` (bool) of the row's run
+        where given. On the CPU in one kernel (:func:`~cst_torchrl._kernels.initiation.polynomial_inside`)."""
+        if self.abstraction is None or not uses_kernels(self.backend, self.weight):
+            inside = torch.sigmoid(self.logits_at(s)) >= 0.5
+            return inside if slots is None else inside & slots[s.run]
+        u = s.unit(self.abstraction, self.weight.dtype, self.backend)
+        out = torch.empty(u.shape[0], self.num_options, dtype=torch.bool)
+        if slots is None:
+            slots = self.__dict__.get("_all_slots")
+            if slots is None or slots.shape != self.weight.shape[:2]:
+                slots = self.__dict__["_all_slots"] = torch.ones(self.weight.shape[:2], dtype=torch.bool)
+        kernels.polynomial_inside(view(u), self.np("_exponents"), self.np("weight"), s.run_np, view(slots),
+                                  half_logit(self.weight.dtype), view(out))
+        return out
+
     def prob(self, x: Tensor, run_idx: Optional[Tensor] = None, option_idx: Optional[Tensor] = None) -> Tensor:
         """Probability that ``x`` lies in the initiation set (layouts as :meth:`logits`)."""
         return torch.sigmoid(self.logits(x, run_idx, option_idx))
@@ -345,3 +362,25 @@ class InitiationClassifier(KernelModule):
         return (f"R={self.num_runs}, O={self.num_options}, d={self.dim}, F={self.num_features}, "
                 f"lr={self.lr}, sweeps_per_point={self.sweeps_per_point}, max_sweeps={self.max_sweeps}, "
                 f"capacity={self.capacity}")
+
+
+_HALF: dict = {}
+
+
+def half_logit(dtype: torch.dtype) -> np.ndarray:
+    """The least logit ``z`` of ``dtype`` with ``torch.sigmoid(z) >= 0.5``, as a 1-element array
+    (:func:`~cst_torchrl._kernels.initiation.polynomial_inside` compares with it; ``z <= 0``, a
+    few units in the last place below 0 where sigmoid rounds to 0.5). Found once per dtype by
+    bisection on the bit patterns of ``-|z|`` (sigmoid is monotone), evaluated as the per-step
+    sets are, on a vector."""
+    h = _HALF.get(dtype)
+    if h is None:
+        ints = {torch.float32: torch.int32, torch.float64: torch.int64}[dtype]
+        one = int(torch.tensor([1.0], dtype=dtype).view(ints))
+        lo, hi = 0, one  # sigmoid(-bits(lo)) >= 0.5 holds, sigmoid(-bits(hi)) does not
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            z = -torch.tensor([mid] * 64, dtype=ints).view(dtype)
+            lo, hi = (mid, hi) if bool((torch.sigmoid(z) >= 0.5).all()) else (lo, mid)
+        h = _HALF[dtype] = (-torch.tensor([lo], dtype=ints).view(dtype)).numpy()
+    return h

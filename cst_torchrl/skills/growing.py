@@ -102,15 +102,16 @@ class GrowingOptionSet(OptionSet):
     # ------------------------------------------------------------------ per-step queries
     def _contains(self, s: Observed) -> Tensor:
         """Initiation sets ``[B, O]``: an option's classifier, nowhere for an unused slot."""
-        k = self._keys["slots"]
-        slots = s.kept.get(k)
-        if slots is None:
-            slots = s.kept[k] = self.active[s.run]
-        return super()._contains(s) & slots
+        return super()._contains(s, self.active)
 
     def targets(self, run: Tensor) -> Tensor:
-        """Each row's options' targets ``[B, O]``: its run's own (``run_parent``)."""
-        return self.run_parent[run]
+        """Each row's options' targets ``[B, O]``: its run's own (``run_parent``), made again only
+        when ``run_parent`` or ``run`` changed (the last result is kept, keyed by their identity
+        and ``run_parent``'s version counter)."""
+        rp, last = self.run_parent, self.__dict__.get("_targets")
+        if last is None or last[0] is not run or last[1] is not rp or last[2] != rp._version:
+            last = self.__dict__["_targets"] = (run, rp, rp._version, rp[run])
+        return last[3]
 
     def _bonus(self, run: Tensor, option: Tensor) -> Tensor:
         return self.run_parent[run, option] >= 0
@@ -134,12 +135,13 @@ class GrowingOptionSet(OptionSet):
             return ended, success
         q = self._first.q
         R, O, A, m = q.weight.shape
-        ended, success = self._step_work(t.option.shape[0])[:2]
+        ended, success, ended_np, success_np = self._step_work(t.option.shape[0])[:4]
         learning = self.learning
         phi, next_phi = (s.np(self.features(s)) if learning else np.empty((0, 0), dtype=np.float32) for s in (t.s, t.next))
+        v = self._views
         kernels.growing_step(
-            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), view(t.option),
-            view(t.steps), self.np("step_cap"), view(ended), view(success), view(t.active), learning,
+            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), v(t.option),
+            v(t.steps), self.np("step_cap"), ended_np, success_np, v(t.active), learning,
             q.np("weight", (R * O, A, m)), q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"),
             self.np("run_parent"), t.s.np(self.contains(t.s)), view(t.action), view(t.reward), self.termination_reward,
             q.gamma, q.alpha)
@@ -193,10 +195,10 @@ class GrowingOptionSet(OptionSet):
         goal = flat(goal, torch.bool)
         rows = torch.ones(B, dtype=torch.bool) if rows is None else flat(rows, torch.bool)
         if uses_kernels(self.backend, self.active) and s.obs.shape[0] == self.recent.shape[0]:
-            events = torch.empty(B, 1 + O, dtype=torch.bool)
-            hit = kernels.growth_step(view(s.obs), view(nxt.obs), *self._cast_work(), self.np("recent"),
+            cast, cast_next, events = self._grow_work(B)
+            hit = kernels.growth_step(s.np(s.obs), nxt.np(nxt.obs), cast, cast_next, self.np("recent"),
                                       self.np("recent_count"), self.np("last"), view(goal), nxt.np(self.contains(nxt)),
-                                      s.np(self.contains(s)), view(rows), s.run_np, self.np("active"),
+                                      s.np(self.contains(s)), self._views(rows), s.run_np, self.np("active"),
                                       self.np("gestating"), self.np("run_parent"), self.max_children, view(events))
         else:
             self.record(s.obs, nxt.obs)
@@ -208,11 +210,13 @@ class GrowingOptionSet(OptionSet):
             self.forget(nxt)
         return made
 
-    def _cast_work(self) -> tuple:
-        """Two work arrays ``[rows, D]`` of the record's dtype (:func:`~cst_torchrl._kernels.options.growth_step`)."""
-        work = self.__dict__.get("_cast_arrays")
+    def _grow_work(self, B: int) -> tuple:
+        """:func:`~cst_torchrl._kernels.options.growth_step`'s work arrays ``[rows, D]`` of the
+        record's dtype and its events ``[B, 1 + O]`` (a tensor, as :meth:`create` takes them)."""
+        work = self.__dict__.get("_grow_arrays")
         if work is None:
-            work = self.__dict__["_cast_arrays"] = (np.empty_like(self.np("last")), np.empty_like(self.np("last")))
+            work = self.__dict__["_grow_arrays"] = (np.empty_like(self.np("last")), np.empty_like(self.np("last")),
+                                                    torch.empty(B, 1 + self.num_options, dtype=torch.bool))
         return work
 
     def _events(self, s: Observed, nxt: Observed, goal: Tensor, rows: Tensor) -> Tensor:

@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from cst_torchrl._kernels import KernelModule, check_backend, flat, uses_kernels, view
+from cst_torchrl._kernels import KernelModule, Views, check_backend, flat, uses_kernels, view
 from cst_torchrl._kernels import options as kernels
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import InitiationClassifier, InitiationConfig, LinearQ, Observed, TDConfig, epsilon_greedy
@@ -291,7 +291,8 @@ class OptionSet(KernelModule):
         # whether it is the only one, and the keys of what a state keeps for this set
         object.__setattr__(self, "_first", self.groups[0])
         self._one = len(self.groups) == 1
-        self._keys = {"inside": (id(self), "inside"), "targets": (id(self), "targets"), "slots": (id(self), "slots"),
+        self._views = Views()  # of the loop's state tensors the step kernels take
+        self._keys = {"inside": (id(self), "inside"), "targets": (id(self), "targets"),
                       "features": [key("features", grp.abstraction, grp.basis, grp.q.weight.dtype) for grp in self.groups]}
 
     # ------------------------------------------------------------------ building from a tree
@@ -381,17 +382,18 @@ class OptionSet(KernelModule):
             v = s.kept[k] = self._contains(s)
         return v
 
-    def _contains(self, s: Observed) -> Tensor:
+    def _contains(self, s: Observed, slots: Optional[Tensor] = None) -> Tensor:
+        """The sets at ``s``, and ``slots [R, O]`` (one group) where given."""
         if self._one:
-            return torch.sigmoid(self._first.initiation.logits_at(s)) >= 0.5
+            return self._first.initiation.inside_at(s, slots)
         out = torch.zeros(s.obs.shape[0], self.num_options, dtype=torch.bool, device=s.obs.device)
         for k, grp in enumerate(self.groups):
-            out[:, self._members[k]] = torch.sigmoid(grp.initiation.logits_at(s)) >= 0.5
+            out[:, self._members[k]] = grp.initiation.inside_at(s)
         return out
 
     def forget(self, s: Observed) -> None:
         """Drop the initiation sets and targets ``s`` keeps (they changed: a refinement, a new option)."""
-        for name in ("inside", "targets", "slots"):
+        for name in ("inside", "targets"):
             s.forget(self._keys[name])
 
     def targets_at(self, s: Observed) -> Tensor:
@@ -543,7 +545,8 @@ class OptionSet(KernelModule):
     @torch.no_grad()
     def step(self, t: Transition, generator: Optional[torch.Generator] = None) -> tuple[Tensor, Tensor]:
         """The options' termination at ``s'`` and their learning from the step (:class:`Transition`):
-        returns :meth:`terminates` at ``t.next``, ``(ended, success) [B]``; the rows whose option
+        returns :meth:`terminates` at ``t.next``, ``(ended, success) [B]`` (on the kernels' path buffers
+        that the next step overwrites); the rows whose option
         ran (in an active row) and that :meth:`learns_at` get :meth:`q_update` (terminal where
         the target holds or the episode terminated), then :meth:`margin_update`. On one group's CPU
         tensors in one kernel (:func:`~cst_torchrl._kernels.options.option_step`, then
@@ -559,12 +562,14 @@ class OptionSet(KernelModule):
         return ended, success
 
     def _step_work(self, B: int) -> tuple:
-        """:meth:`step`'s outputs ``ended, success [B]`` (new) and work arrays ``executing, target, block [B]``."""
+        """:meth:`step`'s outputs ``ended, success [B]`` (reused: each step overwrites the last
+        step's), their numpy views, and work arrays ``executing, target, block [B]``."""
         work = self.__dict__.get("_work")
         if work is None or work[0].shape[0] != B:
-            work = self.__dict__["_work"] = (np.empty(B, dtype=np.bool_), np.empty(B, dtype=np.bool_),
-                                             np.empty(B, dtype=np.int64))
-        return (torch.empty(B, dtype=torch.bool), torch.empty(B, dtype=torch.bool), *work)
+            out = torch.empty(B, dtype=torch.bool), torch.empty(B, dtype=torch.bool)
+            work = self.__dict__["_work"] = (*out, *(view(t) for t in out), np.empty(B, dtype=np.bool_),
+                                             np.empty(B, dtype=np.bool_), np.empty(B, dtype=np.int64))
+        return work
 
     def _step_kernels(self, t: Transition, generator: Optional[torch.Generator]) -> tuple[Tensor, Tensor]:
         """:meth:`step` on the CPU, one abstraction group."""
@@ -572,13 +577,13 @@ class OptionSet(KernelModule):
         q = grp.q
         R, O, A, m = q.weight.shape
         W = q.np("weight", (R * O, A, m))
-        ended, success, executing, target, block = self._step_work(t.option.shape[0])
+        ended, success, ended_np, success_np, executing, target, block = self._step_work(t.option.shape[0])
         learning = self.learning
         inside = self.contains(t.s) if learning and self.update_inside_only else torch.zeros(0, 0, dtype=torch.bool)
         phi, next_phi = (s.np(self.features(s)) if learning else np.empty((0, 0), dtype=W.dtype) for s in (t.s, t.next))
         n = kernels.option_step(
-            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), view(t.option),
-            view(t.steps), self.np("step_cap"), view(ended), view(success), view(t.active), learning, W,
+            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), self._views(t.option),
+            self._views(t.steps), self.np("step_cap"), ended_np, success_np, self._views(t.active), learning, W,
             q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"), self.np("parent"), view(inside),
             self.update_inside_only, view(t.action), view(t.reward), self.termination_reward, q.gamma, q.alpha,
             executing, target, block)
