@@ -44,7 +44,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
-from cst_torchrl._kernels import KernelModule, Views, check_backend, uses_kernels, view
+from cst_torchrl._kernels import KernelModule, check_backend, uses_kernels, view
 from cst_torchrl._kernels import manager as kernels
 from cst_torchrl.actions import DiscreteActions
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
@@ -245,19 +245,19 @@ class OptionManager(TensorDictModuleBase, KernelModule):
             inside, parent = torch.zeros(B, 0, dtype=torch.bool), torch.zeros(B, 0, dtype=torch.long)
         else:
             inside, parent = opts.contains(s), opts.targets_at(s)
-        q, mask, new, prev, u, need, v = self._work(B, A + O)
+        q, mask, new, prev, u, need, u_np, need_np = self._work(B, A + O)
         torch.rand(u.shape, generator=self.generator, out=u)
         option, steps, choice, start = state.np
         phi, W = self.features(s), self.q.np("weight", (self.num_runs, A + O, -1))
-        args = (s.np(phi), W, s.run_np, s.np(inside), s.np(parent), option, steps, choice, v(ended), v(u),
-                0.0 if greedy else self.q.epsilon, A, q, mask, new, v(need), s.np(s.obs.to(state.start.dtype)),
+        args = (s.np(phi), W, s.run_np, s.np(inside), s.np(parent), option, steps, choice, view(ended), u_np,
+                0.0 if greedy else self.q.epsilon, A, q, mask, new, need_np, view(s.obs.to(state.start.dtype)),
                 start)
         if returns is None:
             executing = kernels.manager_decide(*args, start)
         else:
             executing = kernels.decide_and_complete(
-                *args, prev, bool(returns.completes), self.q.np("step_scales"), v(returns.start_features),
-                v(returns.reward), v(returns.duration), v(returns.active), self.q.gamma, self.q.alpha)
+                *args, prev, bool(returns.completes), self.q.np("step_scales"), view(returns.start_features),
+                view(returns.reward), view(returns.duration), view(returns.active), self.q.gamma, self.q.alpha)
         if opts is not None and executing:
             return opts.act(s, state.option, state.choice, self.generator, greedy), need
         return state.choice.clone(), need
@@ -265,13 +265,14 @@ class OptionManager(TensorDictModuleBase, KernelModule):
     def _work(self, B: int, n: int) -> tuple:
         """The decision kernel's work arrays ``q, mask [B, n]``, ``new, prev [B]``, its uniforms
         ``u [B (2 n + 1)]`` and decisions ``need [B]`` (tensors: :meth:`decide` returns ``need``,
-        valid until the next call), and the views of the tensors it is given (:class:`Views`)."""
+        valid until the next call) and their numpy views."""
         work = self.__dict__.setdefault("_work_arrays", {})
         if B not in work:
             dt = view(self.q.weight[:0]).dtype
             work[B] = (np.empty((B, n), dtype=dt), np.empty((B, n), dtype=np.bool_), np.empty(B, dtype=np.int64),
-                       np.empty(B, dtype=np.int64), torch.empty(B * (2 * n + 1)), torch.empty(B, dtype=torch.bool),
-                       Views())
+                       np.empty(B, dtype=np.int64))
+            u, need = torch.empty(B * (2 * n + 1)), torch.empty(B, dtype=torch.bool)
+            work[B] += (u, need, view(u), view(need))
         return work[B]
 
     @torch.no_grad()

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["BACKENDS", "KernelModule", "Views", "view", "flat", "uses_kernels", "check_backend", "set_backend"]
+__all__ = ["BACKENDS", "KernelModule", "view", "flat", "uses_kernels", "check_backend", "set_backend"]
 
 #: ``"auto"``: the kernels on CPU tensors, torch elsewhere; ``"torch"``: torch everywhere;
 #: ``"numba"``: the kernels (CPU tensors only).
@@ -55,25 +55,6 @@ def flat(t: Tensor, dtype: torch.dtype) -> Tensor:
 #: ``view(t)``: a zero-copy numpy view of a CPU tensor that needs no gradient (writes go through
 #: to ``t``); ``Tensor.numpy`` itself, called per step on the per-step tensors (no wrapper's frame).
 view = Tensor.numpy
-
-
-class Views:
-    """Numpy views of tensors an owner passes to its kernels step after step (buffers updated in
-    place, reused outputs), each made once: ``views(t)`` is ``view(t)``, kept while ``t`` lives
-    (the view holds ``t``); at most ``size`` are kept, the oldest dropped first."""
-
-    __slots__ = ("_kept", "size")
-
-    def __init__(self, size: int = 32):
-        self._kept, self.size = {}, int(size)
-
-    def __call__(self, t: Tensor) -> np.ndarray:
-        v = self._kept.get(id(t))
-        if v is None or v[1] is not t:
-            if len(self._kept) >= self.size:
-                del self._kept[next(iter(self._kept))]
-            v = self._kept[id(t)] = (t.numpy(), t)
-        return v[0]
 
 
 class KernelModule(nn.Module):

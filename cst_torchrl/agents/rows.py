@@ -8,7 +8,7 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from cst_torchrl._kernels import Views, uses_kernels, view
+from cst_torchrl._kernels import uses_kernels, view
 from cst_torchrl._kernels.rows import loop_rows
 from cst_torchrl.agents.episodes import EpisodeLog
 from cst_torchrl.manager import OptionState
@@ -43,7 +43,6 @@ class Rows:
         self.phi_start: Optional[Tensor] = None
         self.flags = [torch.zeros(B, dtype=b, device=device) for _ in range(3)]  # Flags' tensors, reused
         self._np: Optional[tuple] = None
-        self._views = Views()  # of the manager's decisions, the active rows, the options' ended / success
 
     def load(self, d: dict) -> None:
         for name in self.FIELDS:
@@ -61,9 +60,8 @@ class Rows:
             if self._np is None:  # the persistent tensors' views (the log's are replaced only by a load)
                 self._np = tuple(view(t) for t in (self.G, self.k, self.ep_ret, self.ep_steps, *self.flags))
             option, _, choice, _ = state.np
-            v = self._views
-            any_flags = loop_rows(v(decision), view(reward), view(goal), view(env_done), option, v(active),
-                                  v(self.ended), v(self.success), int(max_steps), *self._np, choice,
+            any_flags = loop_rows(view(decision), view(reward), view(goal), view(env_done), option, view(active),
+                                  view(self.ended), view(self.success), int(max_steps), *self._np, choice,
                                   num_actions, *log.np)
             return Flags(*self.flags, *any_flags)
         new = (decision & active).nonzero().squeeze(-1)

@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from cst_torchrl._kernels import Views, uses_kernels, view
+from cst_torchrl._kernels import uses_kernels, view
 from cst_torchrl._kernels.initiation import abstract
 
 __all__ = ["Observed"]
@@ -43,11 +43,14 @@ class Observed:
     __slots__ = ("obs", "run", "kept", "_run_np", "_views")
 
     def __init__(self, obs: Tensor, run: Tensor):
-        self.obs, self.run, self.kept, self._run_np, self._views = obs, run, {}, None, Views(64)
+        self.obs, self.run, self.kept, self._run_np, self._views = obs, run, {}, None, {}
 
     def np(self, t: Tensor):
         """The numpy view of ``t`` (a CPU tensor, e.g. the features this state keeps), made once."""
-        return self._views(t)
+        v = self._views.get(id(t))
+        if v is None or v[1] is not t:
+            v = self._views[id(t)] = (view(t), t)
+        return v[0]
 
     @property
     def run_np(self):

@@ -138,10 +138,9 @@ class GrowingOptionSet(OptionSet):
         ended, success, ended_np, success_np = self._step_work(t.option.shape[0])[:4]
         learning = self.learning
         phi, next_phi = (s.np(self.features(s)) if learning else np.empty((0, 0), dtype=np.float32) for s in (t.s, t.next))
-        v = self._views
         kernels.growing_step(
-            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), v(t.option),
-            v(t.steps), self.np("step_cap"), ended_np, success_np, v(t.active), learning,
+            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), view(t.option),
+            view(t.steps), self.np("step_cap"), ended_np, success_np, view(t.active), learning,
             q.np("weight", (R * O, A, m)), q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"),
             self.np("run_parent"), t.s.np(self.contains(t.s)), view(t.action), view(t.reward), self.termination_reward,
             q.gamma, q.alpha)
@@ -198,7 +197,7 @@ class GrowingOptionSet(OptionSet):
             cast, cast_next, events = self._grow_work(B)
             hit = kernels.growth_step(s.np(s.obs), nxt.np(nxt.obs), cast, cast_next, self.np("recent"),
                                       self.np("recent_count"), self.np("last"), view(goal), nxt.np(self.contains(nxt)),
-                                      s.np(self.contains(s)), self._views(rows), s.run_np, self.np("active"),
+                                      s.np(self.contains(s)), view(rows), s.run_np, self.np("active"),
                                       self.np("gestating"), self.np("run_parent"), self.max_children, view(events))
         else:
             self.record(s.obs, nxt.obs)

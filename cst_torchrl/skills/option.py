@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from cst_torchrl._kernels import KernelModule, Views, check_backend, flat, uses_kernels, view
+from cst_torchrl._kernels import KernelModule, check_backend, flat, uses_kernels, view
 from cst_torchrl._kernels import options as kernels
 from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners import InitiationClassifier, InitiationConfig, LinearQ, Observed, TDConfig, epsilon_greedy
@@ -291,7 +291,6 @@ class OptionSet(KernelModule):
         # whether it is the only one, and the keys of what a state keeps for this set
         object.__setattr__(self, "_first", self.groups[0])
         self._one = len(self.groups) == 1
-        self._views = Views()  # of the loop's state tensors the step kernels take
         self._keys = {"inside": (id(self), "inside"), "targets": (id(self), "targets"),
                       "features": [key("features", grp.abstraction, grp.basis, grp.q.weight.dtype) for grp in self.groups]}
 
@@ -582,8 +581,8 @@ class OptionSet(KernelModule):
         inside = self.contains(t.s) if learning and self.update_inside_only else torch.zeros(0, 0, dtype=torch.bool)
         phi, next_phi = (s.np(self.features(s)) if learning else np.empty((0, 0), dtype=W.dtype) for s in (t.s, t.next))
         n = kernels.option_step(
-            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), self._views(t.option),
-            self._views(t.steps), self.np("step_cap"), ended_np, success_np, self._views(t.active), learning, W,
+            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), view(t.option),
+            view(t.steps), self.np("step_cap"), ended_np, success_np, view(t.active), learning, W,
             q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"), self.np("parent"), view(inside),
             self.update_inside_only, view(t.action), view(t.reward), self.termination_reward, q.gamma, q.alpha,
             executing, target, block)
