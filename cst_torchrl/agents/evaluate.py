@@ -7,7 +7,7 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from cst_torchrl.actions import discrete_actions
+from cst_torchrl.actions import env_actions
 from cst_torchrl.agents.loop import NO_CAP
 from cst_torchrl.agents.rows import flat_rows
 from cst_torchrl.manager import OptionManager
@@ -50,7 +50,9 @@ def evaluate(agent, env, episodes: int, max_episode_steps: Optional[int] = None,
     not (then built for one run per env row with the generator seeded by ``seed``: a CST agent's
     options as initialised from the demonstrations). The episodes run under TorchRL's
     ``set_exploration_type(DETERMINISTIC)`` (epsilon 0 at both levels); the agent's generator is
-    left as it was. The env's batch is the learners' ``num_runs * envs_per_run`` rows (or
+    left as it was. The actions go in the env's encoding (``Categorical`` or ``OneHot``), whichever
+    the agent was built on; another number of actions is refused (:func:`~cst_torchrl.actions.env_actions`).
+    The env's batch is the learners' ``num_runs * envs_per_run`` rows (or
     unbatched for one); seed it for reproducible starts."""
     if isinstance(agent, OptionManager):
         raise TypeError("evaluate takes the agent (a CSTAgent or FlatAgent; train(...).agent holds its trained "
@@ -58,7 +60,7 @@ def evaluate(agent, env, episodes: int, max_episode_steps: Optional[int] = None,
     manager = getattr(agent, "manager", None)
     if manager is None:
         rows = tuple(env.batch_size)
-        manager = agent.build(rows[0] if rows else 1, discrete_actions(env.action_spec),
+        manager = agent.build(rows[0] if rows else 1, env_actions(env.action_spec),
                               torch.Generator().manual_seed(int(seed)))
     rng = manager.generator.get_state()
     try:
@@ -76,10 +78,7 @@ def _greedy_episodes(manager: OptionManager, env, episodes: int, max_episode_ste
     if tuple(env.batch_size) not in ((B,),) and not (tuple(env.batch_size) == () and B == 1):
         raise ValueError(f"env batch size {tuple(env.batch_size)}: this agent acts in {B} rows "
                          f"({manager.num_runs} runs x {manager.envs_per_run} envs per run)")
-    actions = discrete_actions(env.action_spec)  # refuse a continuous env before any step
-    if actions.n != manager.num_actions:
-        raise ValueError(f"this agent chooses among {manager.num_actions} primitive actions, the env's action_spec "
-                         f"has {actions.n}")
+    actions = env_actions(env.action_spec, manager)  # another count or a continuous env: refused before any step
     dev = manager.q.weight.device
     returns = torch.full((B, episodes), float("nan"), dtype=torch.float64)
     steps = torch.zeros(B, episodes, dtype=torch.long)

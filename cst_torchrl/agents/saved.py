@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from cst_torchrl.actions import DiscreteActions
+from cst_torchrl.actions import DiscreteActions, env_actions
 from cst_torchrl.agents.config import (CSTConfig, FlatConfig, InitiationConfig, ManagerConfig, OptionConfig,
                                        SkillChainingConfig)
 from cst_torchrl.agents.cst_agent import CSTAgent
@@ -71,8 +71,7 @@ def save_agent(path: str | Path, agent, manager: OptionManager | None = None) ->
             "abstraction": {"name": ab.name, "columns": list(ab.columns), "low": list(ab.low), "high": list(ab.high),
                             "motor": ab.motor},
             "runs": manager.num_runs, "envs_per_run": manager.envs_per_run,
-            "actions": {"n": manager.actions.n, "one_hot": manager.actions.one_hot,
-                        "dtype": str(manager.actions.dtype).removeprefix("torch.")}}
+            "actions": manager.actions.to_dict()}
     tensors = {f"manager.{k}": v for k, v in manager.state_dict().items()}
     if kind == "cst":
         meta["tree"], tree_tensors = agent.tree.to_payload()
@@ -80,10 +79,14 @@ def save_agent(path: str | Path, agent, manager: OptionManager | None = None) ->
     return write_sealed(path, AGENT_FORMAT, AGENT_VERSION, meta, tensors)
 
 
-def load_agent(path: str | Path, device=None) -> tuple[CSTAgent | FlatAgent | SkillChainingAgent, OptionManager]:
+def load_agent(path: str | Path, device=None, action_spec=None) -> tuple[CSTAgent | FlatAgent | SkillChainingAgent,
+                                                                         OptionManager]:
     """``(agent, manager)`` from a file written by :func:`save_agent`, the manager's learners on
     ``device`` (default: CPU), ready to act (``manager(td)``, :func:`evaluate(agent, ...)
-    <cst_torchrl.agents.evaluate>`) or to go on learning; ``agent.manager`` is the manager."""
+    <cst_torchrl.agents.evaluate>`) or to go on learning; ``agent.manager`` is the manager.
+    ``manager.actions`` are those the agent was built for; given the env's ``action_spec``, they are
+    checked against it (:func:`~cst_torchrl.actions.env_actions`: another number of actions is a
+    ``ValueError``) and ``manager(td)`` writes ``"action"`` in the env's encoding."""
     meta, t = read_sealed(path, AGENT_FORMAT, AGENT_VERSION, "cst-torchrl agent")
     try:
         from cst_torchrl.skills.tree import SkillTree
@@ -97,11 +100,15 @@ def load_agent(path: str | Path, device=None) -> tuple[CSTAgent | FlatAgent | Sk
             agent = SkillChainingAgent(ab, config, name=meta["name"])
         else:
             agent = FlatAgent(ab, config, name=meta["name"])
-        a = meta["actions"]
-        actions = DiscreteActions(int(a["n"]), bool(a["one_hot"]), getattr(torch, a["dtype"]))
+        actions = DiscreteActions.from_dict(meta["actions"])
         manager = agent.build(meta["runs"], actions, torch.Generator(), meta["envs_per_run"], initialise=False)
         manager.load_state_dict({k[8:]: v for k, v in t.items() if k.startswith("manager.")})
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ValueError(f"{path}: corrupt cst-torchrl agent ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+    if action_spec is not None:
+        try:
+            manager.actions = env_actions(action_spec, manager)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
     agent.manager = manager.to(device) if device is not None else manager
     return agent, agent.manager
