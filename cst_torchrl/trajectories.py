@@ -1,4 +1,5 @@
-"""Trajectories from disk for segmentation and ``cst-torchrl train``: :func:`load_trajectories`.
+"""Trajectories from disk for segmentation and ``cst-torchrl train``: :func:`load_trajectories`
+(files) and :func:`load_minari` (a Minari dataset).
 
 A trajectory file is
 
@@ -12,6 +13,9 @@ A trajectory file is
   row a trajectory (split further at ``is_init`` / ``("next", "done")``), or a folder of such
   directories (a ``DemonstrationSet.save`` folder).
 
+A Minari dataset (the optional ``minari`` package, ``pip install 'cst-torchrl[minari]'``) is read
+from ``MINARI_DATASETS_PATH`` (default ``~/.minari/datasets``) by its id, never downloaded.
+
 Anything else is an :class:`InputError` of one line naming the file and the problem.
 """
 
@@ -22,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["InputError", "load_trajectories"]
+__all__ = ["InputError", "load_trajectories", "load_minari"]
 
 
 class InputError(ValueError):
@@ -169,4 +173,46 @@ def load_trajectories(path: str | Path) -> list[dict[str, torch.Tensor]]:
                 step = int(torch.nonzero(bad)[0][0])
                 raise InputError(f"{path}: '{key}' has a NaN or infinite value (trajectory {k}, step {step})")
         out.append(traj)
+    return out
+
+
+def load_minari(dataset_id: str) -> list:
+    """The episodes of the local Minari dataset ``dataset_id`` as TensorDicts ``[T]``, as an env
+    rollout holds them (for ``CSTTransform.segment_batch``, a replay buffer, or ``cst-torchrl train``'s
+    ``demos.minari``): ``observation [T, d]`` and ``("next", "observation")`` (float64),
+    ``action [T]`` (long), ``("next", "reward")`` (float64), ``("next", "terminated")``,
+    ``("next", "truncated")`` and ``("next", "done")`` (bool), each ``[T, 1]``. The dataset needs a
+    flat ``Box`` observation space and a ``Discrete`` action space."""
+    from tensordict import TensorDict
+
+    try:
+        import minari
+        from gymnasium import spaces
+    except ImportError:
+        raise InputError(f"Minari dataset {dataset_id!r}: reading it needs the minari package "
+                         f"(pip install 'cst-torchrl[minari]')") from None
+    try:
+        ds = minari.load_dataset(dataset_id)
+    except FileNotFoundError:
+        raise InputError(f"Minari dataset {dataset_id!r}: not found under {minari.storage.get_dataset_path()} "
+                         f"(MINARI_DATASETS_PATH); nothing is downloaded (`minari download` fetches one)") from None
+    except Exception as e:  # noqa: BLE001 - any failure to read is the user's input problem
+        raise InputError(f"Minari dataset {dataset_id!r}: not readable ({type(e).__name__}: {e})") from None
+    obs_space, act_space = ds.observation_space, ds.action_space
+    if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
+        raise InputError(f"Minari dataset {dataset_id!r}: CST reads flat Box observations, this one's are {obs_space}")
+    if not isinstance(act_space, spaces.Discrete):
+        raise InputError(f"Minari dataset {dataset_id!r}: CST agents take Discrete actions, this one's are {act_space}")
+    out = []
+    for ep in ds.iterate_episodes():
+        obs = torch.as_tensor(np.asarray(ep.observations, dtype=np.float64))
+        T = len(ep.rewards)
+        flags = {k: torch.as_tensor(np.asarray(v, dtype=bool)).reshape(T, 1)
+                 for k, v in (("terminated", ep.terminations), ("truncated", ep.truncations))}
+        reward = torch.as_tensor(np.asarray(ep.rewards, dtype=np.float64)).reshape(T, 1)
+        if T == 0 or not (torch.isfinite(obs).all() and torch.isfinite(reward).all()):
+            raise InputError(f"Minari dataset {dataset_id!r}: episode {ep.id} is empty or has a NaN or infinite value")
+        nxt = {"observation": obs[1:], "reward": reward, "done": flags["terminated"] | flags["truncated"]} | flags
+        out.append(TensorDict({"observation": obs[:-1], "action": torch.as_tensor(ep.actions).long().reshape(T),
+                               "next": nxt}, [T]))
     return out

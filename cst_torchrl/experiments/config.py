@@ -160,14 +160,17 @@ class EnvConfig:
 
 @dataclass
 class DemoSourceConfig:
-    """The demonstrations of ``cst-torchrl train``: a ``path`` (a saved TensorDict directory or an
-    ``.npz`` set, as ``cst-torchrl segment`` reads them, with ``action``) or a ``demonstrator``
-    (``"module:function"`` returning TensorDicts ``[T]`` with ``observation``, ``action``,
-    ``("next", "reward")``), called with ``kwargs``."""
+    """The demonstrations of ``cst-torchrl train``, exactly one of: a ``path`` (a saved TensorDict
+    directory or an ``.npz`` set, as ``cst-torchrl segment`` reads them, with ``action``), a
+    ``demonstrator`` (``"module:function"`` returning TensorDicts ``[T]`` with ``observation``,
+    ``action``, ``("next", "reward")``), called with ``kwargs``, or ``minari``: the id of a local
+    Minari dataset (every episode; ``MINARI_DATASETS_PATH``, nothing downloaded;
+    :func:`~cst_torchrl.trajectories.load_minari`)."""
 
     path: Optional[str] = None
     demonstrator: Optional[str] = None
     kwargs: Dict[str, Any] = field(default_factory=dict)
+    minari: Optional[str] = None
 
 
 @dataclass

@@ -28,7 +28,7 @@ import torch
 
 from cst_torchrl.agents import TrainingInterrupted
 from cst_torchrl.experiments.config import TrainCommandConfig, logger_kind
-from cst_torchrl.trajectories import load_trajectories
+from cst_torchrl.trajectories import load_minari, load_trajectories
 
 __all__ = ["run", "demonstrations", "build_tree", "make_env", "learn", "train_agent", "train_agents", "RunInterrupted"]
 
@@ -57,15 +57,17 @@ def demonstrations(cfg: TrainCommandConfig) -> list[dict]:
     """The demonstrations as ``[{"observation" [T, D], "action" [T], "reward" [T]}, ...]`` (float64
     observations and rewards, long action indices; a one-hot action is read by its argmax)."""
     d = cfg.demos
-    if (d.path is None) == (d.demonstrator is None):
-        raise ValueError("demos: give exactly one of path (a saved TensorDict directory or .npz) and demonstrator")
+    if sum(x is not None for x in (d.path, d.demonstrator, d.minari)) != 1:
+        raise ValueError("demos: give exactly one of path (a saved TensorDict directory or .npz), demonstrator "
+                         "and minari (a local Minari dataset's id)")
     if d.path is not None:
         trajs = load_trajectories(d.path)
         if any("action" not in t for t in trajs):
             raise ValueError(f"{d.path}: the demonstrations need their actions ('action')")
     else:
+        tds = load_minari(d.minari) if d.minari is not None else _import(d.demonstrator)(**d.kwargs)
         trajs = [{"observation": td["observation"], "action": td["action"], "reward": td["next", "reward"]}
-                 for td in _import(d.demonstrator)(**d.kwargs)]
+                 for td in tds]
     out = []
     for t in trajs:
         a = torch.as_tensor(t["action"])
