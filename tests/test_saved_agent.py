@@ -72,3 +72,24 @@ def test_a_tree_built_by_the_transform_becomes_an_agent_in_one_call():
     agent = CSTAgent(t.tree)  # the default settings: least squares + imitation + manager replay
     manager = agent.build(1, 5, torch.Generator().manual_seed(0))
     assert manager.num_options == len(t.tree) and manager.q.weight.abs().sum() > 0  # replayed
+
+
+@pytest.mark.parametrize("record, message", [
+    ({"n": 5, "one_hot": False, "dtype": "nonsense"}, "bad action record"),
+    ({"n": 0, "one_hot": False, "dtype": "int64"}, "bad action record"),
+    (None, "KeyError"),  # no record at all
+])
+def test_a_saved_agent_restores_its_action_spec_or_a_bad_record_is_one_line(tmp_path, record, message):
+    from cst_torchrl.actions import DiscreteActions
+    from cst_torchrl.agents.saved import AGENT_FORMAT, AGENT_VERSION
+    from cst_torchrl.sealed import read_sealed, write_sealed
+
+    agent, manager = trained("flat")
+    path = save_agent(tmp_path / "agent.pt", agent, manager)
+    assert load_agent(path)[1].actions == manager.actions == DiscreteActions(5, False, torch.long)  # PinBallEnv's
+    meta, tensors = read_sealed(path, AGENT_FORMAT, AGENT_VERSION, "agent")
+    meta = {k: v for k, v in meta.items() if k != "actions"} | ({} if record is None else {"actions": record})
+    write_sealed(tmp_path / "bad.pt", AGENT_FORMAT, AGENT_VERSION, meta, tensors)  # sealed anew: only the record is bad
+    with pytest.raises(ValueError, match=f"corrupt cst-torchrl agent .*{message}") as e:
+        load_agent(tmp_path / "bad.pt")
+    assert len(str(e.value).splitlines()) == 1
