@@ -176,11 +176,11 @@ def load_trajectories(path: str | Path) -> list[dict[str, torch.Tensor]]:
     return out
 
 
-def load_minari(dataset_id: str) -> list:
+def load_minari(dataset_id: str) -> list["TensorDict"]:
     """The episodes of the local Minari dataset ``dataset_id`` as TensorDicts ``[T]``, as an env
     rollout holds them (for ``CSTTransform.segment_batch``, a replay buffer, or ``cst-torchrl train``'s
     ``demos.minari``): ``observation [T, d]`` and ``("next", "observation")`` (float64),
-    ``action [T]`` (long), ``("next", "reward")`` (float64), ``("next", "terminated")``,
+    ``action [T]`` (long indices from 0), ``("next", "reward")`` (float64), ``("next", "terminated")``,
     ``("next", "truncated")`` and ``("next", "done")`` (bool), each ``[T, 1]``. The dataset needs a
     flat ``Box`` observation space and a ``Discrete`` action space."""
     from tensordict import TensorDict
@@ -213,6 +213,6 @@ def load_minari(dataset_id: str) -> list:
         if T == 0 or not (torch.isfinite(obs).all() and torch.isfinite(reward).all()):
             raise InputError(f"Minari dataset {dataset_id!r}: episode {ep.id} is empty or has a NaN or infinite value")
         nxt = {"observation": obs[1:], "reward": reward, "done": flags["terminated"] | flags["truncated"]} | flags
-        out.append(TensorDict({"observation": obs[:-1], "action": torch.as_tensor(ep.actions).long().reshape(T),
+        out.append(TensorDict({"observation": obs[:-1], "action": torch.as_tensor(ep.actions).long().reshape(T) - int(act_space.start),
                                "next": nxt}, [T]))
     return out

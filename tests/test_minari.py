@@ -95,3 +95,18 @@ def test_a_missing_dataset_is_one_line_and_nothing_is_downloaded(tmp_path, monke
     with pytest.raises(InputError, match="'cst/none-v0': not found under .*nothing is downloaded") as e:
         load_minari("cst/none-v0")
     assert len(str(e.value).splitlines()) == 1
+
+
+def test_a_dataset_of_continuous_actions_is_refused_in_one_line(tmp_path, monkeypatch):
+    import gymnasium
+    from minari import DataCollector
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    env = DataCollector(gymnasium.make("Pendulum-v1", max_episode_steps=5))
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    env.create_dataset("cst/pendulum-v0", algorithm_name="random", author="cst-torchrl tests", author_email="-",
+                       description="five random torques", code_permalink="tests/test_minari.py", eval_env="Pendulum-v1")
+    with pytest.raises(InputError, match=r"'cst/pendulum-v0': CST agents take Discrete actions, this one's are Box"):
+        load_minari("cst/pendulum-v0")
