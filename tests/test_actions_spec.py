@@ -105,8 +105,6 @@ def test_another_spec_is_refused_in_one_line_naming_both(trained, tmp_path, spec
     assert env_actions(Categorical(4)) == discrete_actions(Categorical(4))  # an agent not built yet: any count
 
 
-@pytest.mark.xfail(strict=True, reason="Trainer.__init__ does not call env_actions(env.action_spec, agent) yet "
-                                       "(cst_torchrl/agents/loop.py); drop this mark once it does")
 def test_train_refuses_a_trained_agent_on_another_number_of_actions(trained):
     from test_loop_envs import Chain
 

@@ -54,7 +54,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from cst_torchrl._kernels import set_backend
-from cst_torchrl.actions import discrete_actions
+from cst_torchrl.actions import env_actions
 from cst_torchrl.agents.episodes import EpisodeLog
 from cst_torchrl.agents.rows import Flags, Rows, flat_rows
 from cst_torchrl.learners import Observed
@@ -105,7 +105,7 @@ class Trainer:
         if bs != (self.B,) and not (bs == () and self.B == 1):
             raise ValueError(f"env batch size {bs}: the loop needs ({self.B},) = runs x envs per run"
                              + (" (or an unbatched env for one run of one env)" if self.B == 1 else ""))
-        self.actions = discrete_actions(env.action_spec)
+        self.actions = env_actions(env.action_spec, agent)
         self.max_episode_steps = NO_CAP if max_episode_steps is None else int(max_episode_steps)
         self.device = torch.device(device if device is not None else (env.device or "cpu"))
         # the learners are built on the CPU (their first fits draw from a CPU generator), then moved;
