@@ -155,8 +155,9 @@ def test_large_margin_update_equals_the_torch_rule():
     torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-5)
 
 
-def _transition(g, B, run, option, action, reward, steps, goal, active):
-    return Transition(Observed(_obs(g, B), run), Observed(_obs(g, B), run), action, reward, goal, option, steps, active)
+def _transition(g, B, run, option, action, reward, steps, goal, active, reached=None):
+    return Transition(Observed(_obs(g, B), run), Observed(_obs(g, B), run), action, reward, goal, option, steps, active,
+                      reached)
 
 
 def _fresh(t):
@@ -168,16 +169,21 @@ def test_the_options_step_equals_the_torch_path():
     """The options' termination at ``s'`` and one step of intra-option Q-learning and the
     large-margin step on full-batch rows (executing or not, active or not, inside their option's
     initiation set or not, reaching their target, the goal or their step cap or not), draws
-    included: the kernels and the torch path agree; frozen options (alpha 0) neither learn nor draw."""
+    included: the kernels and the torch path agree; frozen options (alpha 0) neither learn nor draw.
+    With a goal of its own (``reached``, e.g. a landing where crashes terminate too), a root
+    option succeeds exactly where it is reached."""
     g = torch.Generator().manual_seed(6)
     B = 60
     run, option = torch.randint(0, 2, (B,), generator=g), torch.randint(-1, 3, (B,), generator=g)
     action = torch.randint(0, 3, (B,), generator=g)
     reward = torch.randn(B, generator=g, dtype=torch.float64)
     goal, active = torch.rand(B, generator=g) < 0.2, torch.rand(B, generator=g) < 0.8
-    t = _transition(g, B, run, option, action, reward, torch.randint(0, 8, (B,), generator=g), goal, active)
+    reached = torch.rand(B, generator=g) < 0.3
     demos = [torch.rand(n, 2, generator=g) for n in (4, 1, 7)], [torch.randint(0, 3, (n,), generator=g) for n in (4, 1, 7)]
-    for inside_only, alpha in ((True, 0.0005), (False, 0.0005), (True, 0.0)):
+    for inside_only, alpha, own_goal in ((True, 0.0005, False), (False, 0.0005, False), (True, 0.0, False),
+                                         (True, 0.0005, True)):
+        t = _transition(torch.Generator().manual_seed(8), B, run, option, action, reward,
+                        torch.randint(0, 8, (B,), generator=g), goal, active, reached if own_goal else None)
         def learn(backend, inside_only=inside_only, alpha=alpha):
             opts = _options(2, backend, update_inside_only=inside_only, large_margin=3.0, alpha=alpha)
             opts.set_demonstrations(*demos)
@@ -187,6 +193,8 @@ def test_the_options_step_equals_the_torch_path():
 
         (w, gen, *ends), (w_ref, gen_ref, *ends_ref) = _both(learn)
         assert all(torch.equal(a, b) for a, b in zip(ends, ends_ref)) and ends[1].any() and (ends[0] & ~ends[1]).any()
+        root = (option >= 0) & (_options(2, "torch").parent[option.clamp(min=0)] < 0)
+        assert root.any() and torch.equal(ends[1][root], t.success[root])  # a root succeeds where its goal is reached
         fresh = _options(2, "torch").groups[0].q.weight
         assert torch.equal(w, fresh) == (alpha == 0)  # some options learnt, or none (frozen)
         torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-4)

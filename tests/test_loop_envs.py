@@ -188,3 +188,51 @@ class ChainOf5(Chain):
     def __init__(self):
         super().__init__(4)
         self.action_spec = Categorical(5, shape=(4,))
+
+
+class TwoEnds(Chain):
+    """A walk on [-1, 1] from 0 (actions 2, 3: +0.25; 0, 1: -0.25) that terminates at either end: the
+    right end is the task's goal (``"landed"`` true, reward +10), the left a failure (reward -10);
+    -1 a step between."""
+
+    def __init__(self, batch=4):
+        super().__init__(batch)
+        self.observation_spec = Composite(observation=Bounded(-1.0, 1.0, (batch, 1), dtype=torch.float64),
+                                          landed=Categorical(2, (batch, 1), dtype=torch.bool), shape=(batch,))
+
+    def _reset(self, td):
+        z = torch.zeros(*self.batch_size, 1, dtype=torch.float64)
+        return TensorDict(observation=z, landed=torch.zeros_like(z, dtype=torch.bool), batch_size=self.batch_size)
+
+    def _step(self, td):
+        a = td.get("action")
+        x = (td.get("observation") + torch.where(a >= 2, 0.25, -0.25).unsqueeze(-1)).clamp(-1.0, 1.0)
+        right, left = x >= 1.0 - 1e-9, x <= -1.0 + 1e-9
+        r = torch.where(right, 10.0, torch.where(left, -10.0, -1.0)).double()
+        return TensorDict(observation=x, landed=right, reward=r, terminated=right | left, done=right | left,
+                          batch_size=self.batch_size)
+
+
+@pytest.mark.parametrize("agent", ["flat", "skill chaining"])
+def test_the_goal_is_the_success_key_where_failures_terminate_too(agent):
+    """With ``success_key``, an episode reached the goal exactly where it ended at the right end
+    (its last reward +10: the oracle is the return and length), in training and in evaluate;
+    without it every terminated episode counts."""
+    from cst_torchrl.agents import SkillChainingAgent, SkillChainingConfig, evaluate
+
+    walk = Abstraction("x", (0,), (-1.0,), (1.0,))
+    make = {"flat": lambda: FlatAgent(walk, FlatConfig(order=2)),
+            "skill chaining": lambda: SkillChainingAgent(walk, SkillChainingConfig(order=2, step_cap=20))}[agent]
+    for key in ("landed", None):
+        res = train(make(), TwoEnds(4), episodes=12, runs=4, max_episode_steps=60, progress=False, success_key=key)
+        ended_right = (res.returns + res.log.steps - 1) == 10  # -1 a step before the last, +10 or -10 at it
+        assert ended_right.any() and (~ended_right).any()  # both ends happen
+        assert torch.equal(res.log.reached, ended_right if key else torch.ones_like(ended_right))
+    ev = evaluate(res.agent, TwoEnds(4), episodes=3, max_episode_steps=30, success_key="landed")
+    done = ev.steps < 30
+    assert torch.equal(ev.reached[done], ((ev.returns + ev.steps - 1) == 10)[done])
+
+
+def test_a_success_key_the_env_does_not_have_is_refused_before_any_work():
+    with pytest.raises(ValueError, match="success_key 'landing' is not among the env's keys"):
+        train(FlatAgent(X), TwoEnds(2), episodes=1, runs=2, progress=False, success_key="landing")

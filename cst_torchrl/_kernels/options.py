@@ -225,14 +225,15 @@ def _executing(option, active, success, goal, executing, target):
 
 
 @njit(cache=True)
-def option_step(next_inside, parent, goal, option, steps, step_cap, ended, success, active, learning, W, scales, phi,
-                next_phi, num_options, run, local, option_parent, inside, inside_only, action, reward,
+def option_step(next_inside, parent, reached, goal, option, steps, step_cap, ended, success, active, learning, W,
+                scales, phi, next_phi, num_options, run, local, option_parent, inside, inside_only, action, reward,
                 termination_reward, gamma, alpha, executing, target, block):
     """The options' part of one step (:meth:`OptionSet.step <cst_torchrl.skills.option.OptionSet.step>`):
-    :func:`option_termination` at ``s'`` into ``ended, success [B]``, then where ``learning``
-    :func:`option_q_learning` of the executing rows (``executing``, ``target [B]``: work arrays).
-    Returns the number of updates (their blocks in ``block[:n]``)."""
-    option_termination(next_inside, parent, goal, option, steps, step_cap, ended, success)
+    :func:`option_termination` at ``s'`` into ``ended, success [B]`` (a root's target: ``reached
+    [B]``, the task's goal), then where ``learning`` :func:`option_q_learning` of the executing rows
+    (terminal where they succeed or the episode terminated, ``goal [B]``; ``executing``, ``target
+    [B]``: work arrays). Returns the number of updates (their blocks in ``block[:n]``)."""
+    option_termination(next_inside, parent, reached, option, steps, step_cap, ended, success)
     if not learning:
         return 0
     _executing(option, active, success, goal, executing, target)
@@ -241,13 +242,14 @@ def option_step(next_inside, parent, goal, option, steps, step_cap, ended, succe
 
 
 @njit(cache=True)
-def growing_step(next_inside, parent, goal, option, steps, step_cap, ended, success, active, learning, W, scales, phi,
-                 next_phi, num_options, run, local, run_parent, inside, action, reward, termination_reward, gamma,
-                 alpha):
+def growing_step(next_inside, parent, reached, goal, option, steps, step_cap, ended, success, active, learning, W,
+                 scales, phi, next_phi, num_options, run, local, run_parent, inside, action, reward,
+                 termination_reward, gamma, alpha):
     """Skill chaining's options' part of one step (:meth:`GrowingOptionSet.step
-    <cst_torchrl.skills.growing.GrowingOptionSet.step>`): :func:`option_termination` at ``s'``,
-    then where ``learning`` :func:`option_off_policy_q_learning`."""
-    option_termination(next_inside, parent, goal, option, steps, step_cap, ended, success)
+    <cst_torchrl.skills.growing.GrowingOptionSet.step>`): :func:`option_termination` at ``s'`` (a
+    root's target: ``reached [B]``), then where ``learning`` :func:`option_off_policy_q_learning`
+    (terminal where the episode terminated, ``goal [B]``)."""
+    option_termination(next_inside, parent, reached, option, steps, step_cap, ended, success)
     if learning:
         option_off_policy_q_learning(W, scales, phi, next_phi, num_options, run, local, run_parent, inside,
                                      next_inside, active, goal, action, reward, termination_reward, gamma, alpha)

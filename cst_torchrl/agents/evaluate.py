@@ -33,7 +33,8 @@ def _reset_rows(env, td, done: Tensor):
 
 class EvalResult(NamedTuple):
     """What :func:`evaluate` returns, per env row and episode ``[B, episodes]``: ``returns``
-    (float64), ``steps`` (long) and ``reached`` (bool: the episode ended at the goal)."""
+    (float64), ``steps`` (long) and ``reached`` (bool: the episode ended at the goal: it terminated,
+    or its last step's ``success_key`` holds)."""
 
     returns: Tensor
     steps: Tensor
@@ -42,7 +43,7 @@ class EvalResult(NamedTuple):
 
 @torch.no_grad()
 def evaluate(agent, env, episodes: int, max_episode_steps: Optional[int] = None, observation_key="observation",
-             seed: int = 0) -> EvalResult:
+             seed: int = 0, success_key=None) -> EvalResult:
     """Run ``episodes`` greedy episodes of ``agent`` in every row of ``env``, learning nothing.
 
     ``agent``: a :class:`~cst_torchrl.agents.CSTAgent` or :class:`~cst_torchrl.agents.FlatAgent`,
@@ -53,7 +54,8 @@ def evaluate(agent, env, episodes: int, max_episode_steps: Optional[int] = None,
     left as it was. The actions go in the env's encoding (``Categorical`` or ``OneHot``), whichever
     the agent was built on; another number of actions is refused (:func:`~cst_torchrl.actions.env_actions`).
     The env's batch is the learners' ``num_runs * envs_per_run`` rows (or
-    unbatched for one); seed it for reproducible starts."""
+    unbatched for one); seed it for reproducible starts. ``success_key``: the next tensordict's bool
+    key of the task's goal, as :func:`~cst_torchrl.agents.train` takes it (``None``: ``"terminated"``)."""
     if isinstance(agent, OptionManager):
         raise TypeError("evaluate takes the agent (a CSTAgent or FlatAgent; train(...).agent holds its trained "
                         "learners), not its OptionManager")
@@ -65,12 +67,13 @@ def evaluate(agent, env, episodes: int, max_episode_steps: Optional[int] = None,
     rng = manager.generator.get_state()
     try:
         return _greedy_episodes(manager, env, episodes, NO_CAP if max_episode_steps is None else max_episode_steps,
-                                observation_key)
+                                observation_key, success_key)
     finally:
         manager.generator.set_state(rng)
 
 
-def _greedy_episodes(manager: OptionManager, env, episodes: int, max_episode_steps: int, observation_key) -> EvalResult:
+def _greedy_episodes(manager: OptionManager, env, episodes: int, max_episode_steps: int, observation_key,
+                     success_key) -> EvalResult:
     """:func:`evaluate`'s episodes, acted by ``manager``."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -95,8 +98,9 @@ def _greedy_episodes(manager: OptionManager, env, episodes: int, max_episode_ste
             nxt = td.get("next")
             ret += flat_rows(nxt, "reward", B).cpu().double()
             length += 1
-            goal = flat_rows(nxt, "terminated", B).cpu().bool()
-            done = goal | flat_rows(nxt, "done", B).cpu().bool() | (length >= max_episode_steps)
+            goal = flat_rows(nxt, "terminated" if success_key is None else success_key, B).cpu().bool()
+            done = flat_rows(nxt, "terminated", B).cpu().bool() | flat_rows(nxt, "done", B).cpu().bool() \
+                | (length >= max_episode_steps)
             td = env.step_mdp(td)
             fin = done & (count < episodes)
             i = fin.nonzero().squeeze(-1)

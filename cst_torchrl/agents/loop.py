@@ -3,8 +3,11 @@
 ``train(agent, env, episodes, runs)`` drives an ``EnvBase`` through its tensordict interface. The
 env has batch size ``(R * E,)`` (``R`` runs x ``E`` envs per run; env row ``b`` belongs to run
 ``b // E``) or is unbatched (``()``, one run, one env). Its ``action_spec`` must be ``Categorical``
-or ``OneHot`` (:func:`~cst_torchrl.actions.discrete_actions`); its ``"terminated"`` marks the goal,
-its ``"truncated"`` and the loop's ``max_episode_steps`` cap (none by default) a truncation. Seed the env yourself
+or ``OneHot`` (:func:`~cst_torchrl.actions.discrete_actions`); its ``"terminated"`` marks a terminal
+state, its ``"truncated"`` and the loop's ``max_episode_steps`` cap (none by default) a truncation.
+The task's goal (the root options' target, the episodes' "reached" and the log's option
+successes) is where it terminated, or with ``success_key`` the steps whose next tensordict holds
+that key true (e.g. a landing where a crash terminates too). Seed the env yourself
 (``env.set_seed``) for reproducible starts; ``seed`` seeds the one ``torch.Generator`` of the
 agent's draws. Every env row runs its run's episodes one after another, unsynchronised, until every
 run has ``episodes`` episodes.
@@ -56,7 +59,7 @@ from torch import Tensor
 from cst_torchrl._kernels import set_backend
 from cst_torchrl.actions import env_actions
 from cst_torchrl.agents.episodes import EpisodeLog
-from cst_torchrl.agents.rows import Flags, Rows, flat_rows
+from cst_torchrl.agents.rows import Flags, Rows, flat_rows, step_keys
 from cst_torchrl.learners import Observed
 from cst_torchrl.manager import ChoiceReturns, OptionState, greedy_now
 from cst_torchrl.sealed import read_checkpoint, write_checkpoint
@@ -93,12 +96,15 @@ class TrainResult(NamedTuple):
 
 class Trainer:
     """One training run of ``agent`` on ``env`` (module docstring); :func:`train` drives it.
-    ``backend``: set on every learner (``"auto"``, ``"torch"``, ``"numba"``; ``None``: as built)."""
+    ``backend``: set on every learner (``"auto"``, ``"torch"``, ``"numba"``; ``None``: as built);
+    ``success_key``: the next tensordict's bool key of the task's goal (``None``: ``"terminated"``)."""
 
     def __init__(self, agent, env, episodes: int, runs: int, seed: int = 0, envs_per_run: int = 1,
                  max_episode_steps: Optional[int] = None, observation_key="observation", device=None,
-                 backend: Optional[str] = None):
-        self.agent, self.env, self.key = agent, env, observation_key
+                 backend: Optional[str] = None, success_key=None):
+        self.agent, self.env, self.key, self.success_key = agent, env, observation_key, success_key
+        if success_key is not None and success_key not in step_keys(env):
+            raise ValueError(f"success_key {success_key!r} is not among the env's keys {sorted(map(str, step_keys(env)))}")
         self.R, self.E, self.episodes, self.seed = int(runs), int(envs_per_run), int(episodes), int(seed)
         self.B = self.R * self.E
         bs = tuple(env.batch_size)
@@ -145,7 +151,7 @@ class Trainer:
         t, flags = self._env_step(s, action, decision)
         self._refine_and_grow(t, flags)
         if flags.any_finished:
-            self._end_episodes(t.next, t.goal, flags.finished)
+            self._end_episodes(t, flags.finished)
         self._next_state(t.next, flags)
 
     def _act(self, s: Observed) -> tuple[Tensor, Tensor]:
@@ -172,9 +178,11 @@ class Trainer:
         reward = flat_rows(n, "reward", B).to(self.device, torch.float64).contiguous()
         goal = flat_rows(n, "terminated", B).to(self.device).bool().contiguous()
         env_done = flat_rows(n, "done", B).to(self.device).bool().contiguous()
+        reached = None if self.success_key is None else \
+            flat_rows(n, self.success_key, B).to(self.device).bool().contiguous()
         self.total += 1
         t = Transition(s, Observed(self.obs(n), self.run), action, reward, goal, self.state.option, self.state.steps,
-                       self._active)
+                       self._active, reached)
         if self.options is not None:
             rows.ended, rows.success = self.options.step(t, self.generator)
         return t, rows.advance(decision, reward, goal, env_done, self.state, self._active, self.max_episode_steps,
@@ -193,13 +201,14 @@ class Trainer:
             opts.forget(t.next)
             self.log.count_outcomes(j, t.option[j], self.rows.success[j])
         if self.grows:
-            opts.grow(t.s, t.next, t.goal, self._active)
+            opts.grow(t.s, t.next, t.success, self._active)
 
-    def _end_episodes(self, nxt: Observed, goal: Tensor, finished: Tensor) -> None:
-        """Stage 4: the manager's update of the ended episodes' choices; their records."""
+    def _end_episodes(self, t: Transition, finished: Tensor) -> None:
+        """Stage 4: the manager's update of the ended episodes' choices (terminal where they
+        terminated); their records (reached: the task's goal)."""
         i, rows = finished.nonzero().squeeze(-1), self.rows
-        self.manager.finish(i, nxt, rows.phi_start, self.state.choice, rows.G, rows.k, goal)
-        self.log.record(i, rows.ep_ret[i], rows.ep_steps[i], goal[i])
+        self.manager.finish(i, t.next, rows.phi_start, self.state.choice, rows.G, rows.k, t.goal)
+        self.log.record(i, rows.ep_ret[i], rows.ep_steps[i], t.success[i])
         self._active = None
 
     def _next_state(self, nxt: Observed, flags: Flags) -> None:
@@ -261,7 +270,7 @@ class Trainer:
 def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: int = 1,
           max_episode_steps: Optional[int] = None, checkpoint_path=None, resume: bool = False, checkpoint_every: int = 20000,
           stop_after_steps: Optional[int] = None, progress: bool = True, logger=None, log_path=None,
-          observation_key="observation", device=None, backend: Optional[str] = None) -> TrainResult:
+          observation_key="observation", device=None, backend: Optional[str] = None, success_key=None) -> TrainResult:
     """Train ``runs`` independent agents for ``episodes`` episodes each (module docstring); returns
     the trained agent (a copy of ``agent`` holding the learners as ``manager``, for
     :func:`~cst_torchrl.agents.evaluate` and :func:`~cst_torchrl.agents.save_agent`), the returns and the log.
@@ -292,8 +301,11 @@ def train(agent, env, episodes: int, runs: int, seed: int = 0, *, envs_per_run: 
         observation_key: the observation's key.
         device: of the learners (default: the env's; built on the CPU, then moved).
         backend: the learners' kernels (``"auto"``, ``"torch"``, ``"numba"``; ``None``: as built).
+        success_key: the next tensordict's bool key that marks the task's goal (the root options'
+            target, the episodes' ``reached``); ``None``: ``"terminated"``.
     """
-    tr = Trainer(agent, env, episodes, runs, seed, envs_per_run, max_episode_steps, observation_key, device, backend)
+    tr = Trainer(agent, env, episodes, runs, seed, envs_per_run, max_episode_steps, observation_key, device, backend,
+                 success_key)
     ckpt = Path(checkpoint_path) if checkpoint_path is not None else None
     if resume and ckpt is not None and ckpt.exists():
         tr.load_state_dict(read_checkpoint(ckpt, CHECKPOINT_FORMAT, CHECKPOINT_VERSION),

@@ -13,7 +13,7 @@ from cst_torchrl._kernels.rows import loop_rows
 from cst_torchrl.agents.episodes import EpisodeLog
 from cst_torchrl.manager import OptionState
 
-__all__ = ["Flags", "Rows", "flat_rows"]
+__all__ = ["Flags", "Rows", "flat_rows", "step_keys"]
 
 
 class Flags(NamedTuple):
@@ -83,3 +83,9 @@ def flat_rows(td, key, B: int, *tail) -> Tensor:
     """``td[key]`` as ``[B, *tail]`` (the env's batch flattened)."""
     v = td.get(key)
     return v if v.dim() == 1 + len(tail) and v.shape[0] == B else v.reshape(B, *tail)
+
+
+def step_keys(env) -> set:
+    """The keys an env step's next tensordict holds: its observation, done and reward specs' (nested as tuples)."""
+    return {k for spec in (env.full_observation_spec, env.full_done_spec, env.full_reward_spec)
+            for k in spec.keys(True, True)}

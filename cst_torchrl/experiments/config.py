@@ -82,12 +82,15 @@ def logger_kind(kind) -> str:
 class TrainConfig:
     """Learning: ``runs`` agents per method for ``episodes`` episodes each, capped at
     ``max_actions`` actions; the CST agent's settings ``cst`` and the flat baseline's ``flat``;
-    ``logger`` the TorchRL logger (under ``out/logs``)."""
+    ``logger`` the TorchRL logger (under ``out/logs``); ``success_key`` the env step's bool key that
+    marks the task's goal (its "goal rate"; ``None``: ``terminated``, where every terminal state is
+    the goal)."""
 
     runs: int = 4
     episodes: int = 4
     max_actions: int = 10000
     flat_baseline: bool = True
+    success_key: Optional[str] = None
     resume: bool = False
     logger: Logger = Logger.csv
     cst: CSTConfig = field(default_factory=CSTConfig)

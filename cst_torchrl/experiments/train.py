@@ -158,7 +158,7 @@ def train_agent(cfg: TrainCommandConfig, name: str, out: str) -> dict:
     t0 = time.perf_counter()
     res = train(agent, make_env(cfg, t.runs), t.episodes, t.runs, seed=cfg.seed, max_episode_steps=t.max_actions,
                 log_path=out / f"{name}.csv", checkpoint_path=out / f"{name}.ckpt", resume=t.resume,
-                logger=make_logger(t.logger, out / "logs", name), progress=True)
+                logger=make_logger(t.logger, out / "logs", name), progress=True, success_key=t.success_key)
     save_agent(out / f"{name}_agent.pt", agent, res.manager)
     log = res.log
     return {"returns": res.returns.tolist(), "steps": log.steps.tolist(), "reached": log.reached.tolist(),

@@ -126,7 +126,7 @@ class GrowingOptionSet(OptionSet):
         where the episode terminated (``goal``). On the CPU in one kernel
         (:func:`~cst_torchrl._kernels.options.growing_step`); ``generator`` is unused."""
         if not uses_kernels(self.backend, t.reward):
-            ended, success = self.terminates(t.next, t.option, t.steps, t.goal)
+            ended, success = self.terminates(t.next, t.option, t.steps, t.success)
             if self.learning:
                 b, o = (self.contains(t.s) & t.active.reshape(-1, 1)).nonzero(as_tuple=True)
                 if b.numel():
@@ -139,7 +139,8 @@ class GrowingOptionSet(OptionSet):
         learning = self.learning
         phi, next_phi = (s.np(self.features(s)) if learning else np.empty((0, 0), dtype=np.float32) for s in (t.s, t.next))
         kernels.growing_step(
-            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), view(t.option),
+            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.success), view(t.goal),
+            view(t.option),
             view(t.steps), self.np("step_cap"), ended_np, success_np, view(t.active), learning,
             q.np("weight", (R * O, A, m)), q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"),
             self.np("run_parent"), t.s.np(self.contains(t.s)), view(t.action), view(t.reward), self.termination_reward,

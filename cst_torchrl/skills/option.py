@@ -75,8 +75,10 @@ __all__ = ["Option", "OptionSet", "OptionConfig", "OptionLearning", "InitiationC
 class Transition(NamedTuple):
     """One loop step of every env row ``[B]``, as the options see it: the states ``s`` and ``next``
     (:class:`~cst_torchrl.learners.Observed`), the primitive ``action`` (long), ``reward``
-    (float64), ``goal`` (bool: the episode terminated), the executing ``option`` (-1: none) after
-    ``steps`` steps (long), and the ``active`` rows (bool: the row's run is short of its episodes)."""
+    (float64), ``goal`` (bool: the episode terminated, a terminal state for learning), the
+    executing ``option`` (-1: none) after ``steps`` steps (long), the ``active`` rows (bool: the
+    row's run is short of its episodes) and ``reached`` (bool: the step reached the task's goal,
+    the root options' target; ``None``: where it terminated, ``goal``)."""
 
     s: Observed
     next: Observed
@@ -86,6 +88,12 @@ class Transition(NamedTuple):
     option: Tensor
     steps: Tensor
     active: Tensor
+    reached: Optional[Tensor] = None
+
+    @property
+    def success(self) -> Tensor:
+        """``reached``, or ``goal`` where the task's goal is its terminal states."""
+        return self.goal if self.reached is None else self.reached
 
 
 def observed(s, run: Optional[Tensor] = None) -> Observed:
@@ -552,7 +560,7 @@ class OptionSet(KernelModule):
         :func:`~cst_torchrl._kernels.options.option_margin`), with the same draws."""
         if self._kernels(t.reward):
             return self._step_kernels(t, generator)
-        ended, success = self.terminates(t.next, t.option, t.steps, t.goal)
+        ended, success = self.terminates(t.next, t.option, t.steps, t.success)
         if self.learning:
             executing, target = (t.option >= 0) & t.active, success | t.goal
             u = (executing & self.learns_at(t.s, t.option)).nonzero().squeeze(-1)
@@ -581,7 +589,8 @@ class OptionSet(KernelModule):
         inside = self.contains(t.s) if learning and self.update_inside_only else torch.zeros(0, 0, dtype=torch.bool)
         phi, next_phi = (s.np(self.features(s)) if learning else np.empty((0, 0), dtype=W.dtype) for s in (t.s, t.next))
         n = kernels.option_step(
-            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.goal), view(t.option),
+            t.next.np(self.contains(t.next)), t.next.np(self.targets_at(t.next)), view(t.success), view(t.goal),
+            view(t.option),
             view(t.steps), self.np("step_cap"), ended_np, success_np, view(t.active), learning, W,
             q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"), self.np("parent"), view(inside),
             self.update_inside_only, view(t.action), view(t.reward), self.termination_reward, q.gamma, q.alpha,
