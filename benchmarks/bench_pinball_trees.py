@@ -75,7 +75,7 @@ def main(argv=None) -> None:
         obs = [td["observation"] for td in demos.trajectories]
         rew = [td["next", "reward"].reshape(-1) for td in demos.trajectories]
         row = {"seed": seed, "lengths": [len(o) for o in obs]}
-        data_det = dataclasses.replace(det, prior=det.prior_for(rew))
+        data_det = dataclasses.replace(det, prior=det.prior_for(obs, rew))
         data_chains = segment_aligned(data_det, obs, rew, variance=BIAS_VARIANCE, generator=torch.Generator().manual_seed(seed))
         for aligned in (True, False):
             gen = torch.Generator().manual_seed(seed)

@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
 
-__all__ = ["EvidencePrior", "SufficientStats", "discounted_returns"]
+__all__ = ["EvidencePrior", "SufficientStats", "discounted_returns", "guarded_cholesky", "posterior_solve", "window_stats"]
 
 
 @dataclass(frozen=True)
@@ -49,38 +50,101 @@ class EvidencePrior:
             raise ValueError("EvidencePrior: weight_var, u and v must be positive")
 
     @classmethod
-    def from_rewards(cls, rewards, gamma: float = 1.0) -> "EvidencePrior":
-        """The data-set prior: scales set from the rewards being segmented (a sequence of ``[T_k]``
-        tensors, one per trajectory). With ``r`` the smallest nonzero absolute reward (the reward's
-        unit: PinBall's -1 of a step without thrust, not its -5 with) and ``R`` the largest
-        absolute return: ``u = (10 r)^2`` (a residual floor of ten steps' rewards) and
-        ``weight_var = max((R / r)^2, 1)`` (weights as large as the returns, in noise units),
-        ``v = 1``. Rewards scaled by ``c`` scale ``u`` by ``c^2`` and leave ``weight_var``, so the
-        segmentation does not depend on the rewards' unit (docs/deviations.md, "data-set prior")."""
-        rewards = [torch.as_tensor(r).reshape(-1).double() for r in rewards]
-        if not rewards or not sum(len(r) for r in rewards):
-            raise ValueError("EvidencePrior.from_rewards needs at least one reward")
-        r = torch.cat(rewards).abs()
-        scale = float(r[r > 0].min()) if (r > 0).any() else 0.0
-        if not scale > 0 or not math.isfinite(scale):
-            raise ValueError(f"EvidencePrior.from_rewards: the rewards' scale is {scale}; give a prior")
-        big = max(float(discounted_returns(x, gamma).abs().max()) for x in rewards if len(x))
-        return cls(max((big / scale) ** 2, 1.0), (10.0 * scale) ** 2, 1.0)
+    def fit(cls, stats: "SufficientStats", log_weights: Tensor, v: float = 1.0) -> "EvidencePrior":
+        """The data-set prior by empirical Bayes: the ``weight_var`` and ``u`` (``v`` fixed) that
+        maximise the marginal likelihood ``sum_w log sum_q exp(log_weights_q + log P(window_w | q))``
+        of windows ``stats`` (batch ``[W, Q]``: each window under each model, features zero-padded
+        to a common ``m``), on a log grid (:data:`FIT_GRID`) and a finer one around its best point.
+        ``u`` is fitted in units of the targets' mean square, so scaling the targets by ``c`` scales
+        ``u`` by ``c^2`` and leaves ``weight_var``: the same segmentation (docs/deviations.md, item 30)."""
+        if not all(bool(torch.isfinite(x).all()) for x in (stats.A, stats.b, stats.S)):
+            raise ValueError("EvidencePrior.fit: the data have a NaN or infinite value; give finite data")
+        n = stats.n.to(stats.S.dtype)
+        scale = float(stats.S[:, 0].sum() / n[:, 0].sum())  # the targets' mean square
+        if not (scale > 0 and math.isfinite(scale)):
+            raise ValueError(f"EvidencePrior.fit: the targets' mean square is {scale} (all zero or not finite); give a prior")
+        lam, vec = torch.linalg.eigh(stats.A.double())
+        lam = lam.clamp_min(0.0)
+        proj = (vec.transpose(-1, -2) @ stats.b.double().unsqueeze(-1)).squeeze(-1) ** 2 / scale  # [W, Q, m]
+        S = stats.S.double() / scale
+        lw = torch.as_tensor(log_weights, dtype=torch.float64)
+
+        def total(log_s2: Tensor, log_u: Tensor) -> Tensor:  # [G1], [G2] -> [G1, G2]
+            out = torch.empty(len(log_s2), len(log_u), dtype=torch.float64)
+            u = 10.0 ** log_u[:, None, None]
+            for i, ls in enumerate(log_s2.tolist()):
+                d = lam + 10.0 ** -ls  # eigenvalues of P = A + I / s2
+                logdet, resid = torch.log(d).sum(-1), S - (proj / d).sum(-1)
+                ev = _log_evidence(logdet, resid, n, lam.shape[-1], 10.0 ** ls, u, v)  # [G2, W, Q]
+                out[i] = torch.logsumexp(ev + lw, -1).sum(-1)
+            return out
+
+        (s_lo, s_hi), (u_lo, u_hi), step = FIT_GRID
+        grid_s2, grid_u = _arange(s_lo, s_hi, step), _arange(u_lo, u_hi, step)
+        for _ in range(2):  # the coarse grid, then a grid of a tenth of its step around its best point
+            k = int(total(grid_s2, grid_u).argmax())
+            ls, lu = float(grid_s2[k // len(grid_u)]), float(grid_u[k % len(grid_u)])
+            grid_s2 = _arange(max(s_lo, ls - step), min(s_hi, ls + step), step / 10)
+            grid_u = _arange(max(u_lo, lu - step), min(u_hi, lu + step), step / 10)
+        return cls(10.0 ** ls, 10.0 ** lu * scale, v)
 
     def log_evidence(self, logdet_p: Tensor, resid: Tensor, n: Tensor, m: int | Tensor) -> Tensor:
         """Eq. 3 in log form from ``log|P|``, ``Y`` and ``n`` (all broadcastable)."""
-        n = n.to(logdet_p.dtype)
-        m = torch.as_tensor(m, dtype=logdet_p.dtype, device=logdet_p.device)
-        half_nv = 0.5 * (n + self.v)
-        return (
-            -0.5 * n * math.log(math.pi)
-            - 0.5 * m * math.log(self.weight_var)
-            - 0.5 * logdet_p
-            + 0.5 * self.v * math.log(self.u)
-            - half_nv * torch.log(resid.clamp_min(0.0) + self.u)
-            + torch.lgamma(half_nv)
-            - math.lgamma(0.5 * self.v)
-        )
+        return _log_evidence(logdet_p, resid, n, m, self.weight_var, self.u, self.v)
+
+
+#: The data-set prior's grid (:meth:`EvidencePrior.fit`): log10 ``weight_var`` in ``[-2, 10]``, log10 of
+#: ``u`` over the targets' mean square in ``[-10, 2]``, step 0.5 (then 0.05 around the best point).
+#: The bounds keep the posterior solves well conditioned: ``weight_var <= 1e10`` bounds ``P^-1``, and
+#: ``u`` at least ``1e-10`` of the mean square stays above the rounding of the residual of long
+#: segments; a fit on a bound means noise-free targets (``u``) or a constant one (``weight_var``).
+FIT_GRID = ((-2.0, 10.0), (-10.0, 2.0), 0.5)
+
+
+def _arange(lo: float, hi: float, step: float) -> Tensor:
+    return torch.linspace(lo, hi, max(1, int(round((hi - lo) / step)) + 1), dtype=torch.float64)
+
+
+def _log_evidence(logdet_p: Tensor, resid: Tensor, n: Tensor, m, s2, u, v: float) -> Tensor:
+    """Eq. 3 (module docstring); ``s2``, ``u``: floats or tensors that broadcast with the rest."""
+    log_s2, log_u = (torch.log(x) if isinstance(x, Tensor) else math.log(x) for x in (s2, u))
+    n = n.to(logdet_p.dtype)
+    m = torch.as_tensor(m, dtype=logdet_p.dtype, device=logdet_p.device)
+    half_nv = 0.5 * (n + v)
+    return (
+        -0.5 * n * math.log(math.pi)
+        - 0.5 * m * log_s2
+        - 0.5 * logdet_p
+        + 0.5 * v * log_u
+        - half_nv * torch.log(resid.clamp_min(0.0) + u)
+        + torch.lgamma(half_nv)
+        - math.lgamma(0.5 * v)
+    )
+
+
+def window_stats(features: Callable[[Tensor], Tensor], observations: Sequence[Tensor], targets: Sequence[Tensor],
+                 gamma: float, length: int) -> "SufficientStats":
+    """The statistics of fixed-length windows under every model, batch ``[W, Q]``: each trajectory
+    (``observations[k] [T_k, D]``, ``targets[k] [T_k]``) cut into windows of ``length`` steps (its
+    last one shorter), a window's target its return to the window's end (discount ``gamma``; 0: the
+    targets themselves); ``features`` maps ``[T, D]`` to ``[T, Q, m]`` (the detector's)."""
+    A, b, S, n = [], [], [], []
+    for obs, r in zip(observations, targets):
+        T = r.shape[0]
+        L = max(1, min(int(length), T))
+        K, pad = -(-T // L), -(-T // L) * L - T
+        phi = features(obs)
+        phi = torch.nn.functional.pad(phi, (0, 0, 0, 0, 0, pad)).reshape(K, L, *phi.shape[1:])  # [K, L, Q, m]
+        y = discounted_returns(torch.nn.functional.pad(r.to(phi.dtype), (0, pad)).reshape(K, L), gamma)  # padding: 0
+        A.append(torch.einsum("klqi,klqj->kqij", phi, phi))
+        b.append(torch.einsum("klqi,kl->kqi", phi, y))
+        S.append((y * y).sum(-1)[:, None].expand(K, phi.shape[2]))
+        count = torch.full((K,), L, dtype=torch.long)
+        count[-1] = T - (K - 1) * L
+        n.append(count[:, None].expand(K, phi.shape[2]))
+    if not A:
+        raise ValueError("window_stats: no trajectory")
+    return SufficientStats(torch.cat(A), torch.cat(b), torch.cat(S), torch.cat(n))
 
 
 def discounted_returns(reward: Tensor, gamma: float, block: int = 256) -> Tensor:
@@ -144,25 +208,60 @@ class SufficientStats:
         )
 
     def log_evidence(self, prior: EvidencePrior) -> Tensor:
-        """Eq. 3 by a Cholesky factorisation of ``P = A + I / s2`` (batched over leading dims)."""
+        """Eq. 3 by a Cholesky factorisation of ``P = A + I / s2`` (batched over leading dims;
+        :func:`posterior_solve`)."""
         return prior.log_evidence(*self.terms(prior), self.n, self.num_features)
 
     def terms(self, prior: EvidencePrior) -> tuple[Tensor, Tensor]:
         """``(log|P|, resid)`` with ``P = A + I / s2`` and ``resid = S - b^T P^-1 b``: what eq. 3
         needs of the data. Two groups of features that are zero on each other's data (the
         block-diagonal model of :meth:`block_diag`) have the sums of their groups' terms."""
-        m = self.num_features
-        eye = torch.eye(m, dtype=self.A.dtype, device=self.A.device)
-        chol = torch.linalg.cholesky(self.A + eye / prior.weight_var)
-        logdet = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
-        sol = torch.cholesky_solve(self.b.unsqueeze(-1), chol).squeeze(-1)
+        logdet, sol = posterior_solve(self.A, self.b, prior.weight_var)
         return logdet, self.S - (self.b * sol).sum(-1)
 
     def weights(self, prior: EvidencePrior) -> Tensor:
         """Posterior mean weights ``P^{-1} b`` (a least-squares value fit of the segment), ``[..., m]``."""
-        m = self.num_features
-        eye = torch.eye(m, dtype=self.A.dtype, device=self.A.device)
-        return torch.linalg.solve(self.A + eye / prior.weight_var, self.b.unsqueeze(-1)).squeeze(-1)
+        return posterior_solve(self.A, self.b, prior.weight_var)[1]
 
     def to_dict(self) -> dict[str, Tensor]:
         return {"A": self.A, "b": self.b, "S": self.S, "n": self.n}
+
+
+def posterior_solve(A: Tensor, b: Tensor, weight_var: float) -> tuple[Tensor, Tensor]:
+    """``(log|P|, P^-1 b)`` with ``P = A + I / s2`` (``A [..., m, m]``, ``b [..., m]``) by a Cholesky
+    factor; where ``P`` is not positive definite in floating point (a near-singular ``A`` under a
+    broad prior), by the eigenvalues of ``A`` floored at 0, so ``P``'s at ``1 / s2``, their exact
+    lower bound. Never a factorisation failure on finite input."""
+    m = b.shape[-1]
+    P = A + torch.eye(m, dtype=A.dtype, device=A.device) / weight_var
+    chol, info = torch.linalg.cholesky_ex(P)
+    logdet = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+    sol = torch.cholesky_solve(b.unsqueeze(-1), chol).squeeze(-1)
+    bad = (info != 0).reshape(-1)
+    if bad.any():
+        logdet, sol = logdet.reshape(-1).clone(), sol.reshape(-1, m).clone()
+        lam, vec = torch.linalg.eigh(A.reshape(-1, m, m)[bad])
+        d = lam.clamp_min(0.0) + 1.0 / weight_var
+        proj = (vec.transpose(-1, -2) @ b.reshape(-1, m)[bad].unsqueeze(-1)).squeeze(-1)
+        logdet[bad] = torch.log(d).sum(-1)
+        sol[bad] = (vec @ (proj / d).unsqueeze(-1)).squeeze(-1)
+        logdet, sol = logdet.reshape(b.shape[:-1]), sol.reshape(b.shape)
+    return logdet, sol
+
+
+def guarded_cholesky(M: Tensor, floor: float) -> Tensor:
+    """The Cholesky factor of symmetric ``M [..., m, m]`` whose eigenvalues are at least ``floor`` in
+    exact arithmetic (``A + I / s2``: ``1 / s2``); where rounding makes it fail, of ``M`` with its
+    eigenvalues floored at ``floor`` (and at ``m`` ulps of its largest), so it never fails on
+    finite input."""
+    chol, info = torch.linalg.cholesky_ex(M)
+    bad = (info != 0).reshape(-1)
+    if bad.any():
+        m = M.shape[-1]
+        chol = chol.reshape(-1, m, m).clone()
+        lam, vec = torch.linalg.eigh(M.reshape(-1, m, m)[bad])
+        low = torch.clamp(lam.abs().amax(-1, keepdim=True) * m * torch.finfo(M.dtype).eps, min=floor)
+        fixed = (vec * torch.maximum(lam, low).unsqueeze(-2)) @ vec.transpose(-1, -2)
+        chol[bad] = torch.linalg.cholesky(0.5 * (fixed + fixed.transpose(-1, -2)))
+        chol = chol.reshape(M.shape)
+    return chol

@@ -85,7 +85,7 @@ class CSTTransform(Transform):
         detector: the :class:`ChangepointDetector`, or a preset (a shipped name such as
             ``"pinball"`` or a YAML path, :mod:`cst_torchrl.presets`) to build it from. One
             without a prior gets the data-set prior of the first write's rewards
-            (``EvidencePrior.from_rewards``), kept for every later write and the tree's merges.
+            (``EvidencePrior.fit``), kept for every later write and the tree's merges.
         observation_key: the observation per step (``[..., T, D]``).
         reward_key: the reward per step (``[..., T]`` or ``[..., T, 1]``); the regression target is
             the detector's discounted return.
@@ -230,14 +230,14 @@ class CSTTransform(Transform):
             index = (starts[:, None] + steps).clamp(max=n - 1)
             valid = steps < lengths[:, None]
             index = torch.where(valid, index, starts[:, None])
+            cut = [slice(s, s + l) for s, l in zip(starts.tolist(), lengths.tolist())]
             if self.detector.prior is None:  # the first write's data-set prior, kept for the tree's life
                 self.detector = dataclasses.replace(self.detector, prior=self.detector.prior_for(
-                    [reward[s : s + n] for s, n in zip(starts.tolist(), lengths.tolist())]))
+                    [obs[c] for c in cut], [reward[c] for c in cut]))
             chains = self.detector.segment(
                 obs[index], reward[index], lengths=lengths, motor=None if motor is None else motor[index],
                 alignment=self._alignment(), generator=self.generator,
             )
-            cut = [slice(s, s + l) for s, l in zip(starts.tolist(), lengths.tolist())]
             ids = self._merge(chains, [obs[c] for c in cut], [reward[c] for c in cut],
                               None if action is None else [action[c] for c in cut])
             at = index[valid]  # flat steps in trajectory order, matching the concatenated labels

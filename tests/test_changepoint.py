@@ -378,26 +378,3 @@ def test_resampling_detector_equals_the_plain_per_particle_reference(gamma, moto
     chain = det.segment(x, y, motor=mot, generator=torch.Generator().manual_seed(3))
     assert starts_models(chain) == path
     assert chain.log_prob == pytest.approx(lp, abs=1e-6)
-
-
-def test_data_set_prior_closed_form_and_unit_free_segmentation():
-    # from_rewards: unit r = the smallest nonzero |reward|, R = the largest |return|
-    rewards = [torch.tensor([-1.0, -5.0, 0.0, 10.0]), torch.tensor([-2.0, -1.0])]
-    p = EvidencePrior.from_rewards(rewards, gamma=1.0)
-    assert p == EvidencePrior((10.0 / 1.0) ** 2, 100.0, 1.0)  # returns 4, 5, 10, 10 and -3, -1
-    # segmenting rewards in another unit gives the same chain under the data-set prior (u scales with
-    # the unit squared, weight_var not), and the prior the detector used is the one from_rewards gives
-    g = torch.Generator().manual_seed(3)
-    T = 120
-    x = torch.linspace(0, 1, T, dtype=torch.float64)[:, None]
-    r = torch.where(x[:, 0] < 0.5, -1.0, -3.0) + 0.3 * torch.randn(T, generator=g, dtype=torch.float64)
-    det = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40, exact_below=1000)
-    for scale in (1.0, 1e-3, 1e4):
-        chain = det.segment(x, scale * r)
-        assert [(s.start, s.model) for s in chain] == [(s.start, s.model) for s in det.segment(x, r)]
-        fixed = ChangepointDetector([LINEAR, QUADRATIC], expected_length=40, exact_below=1000,
-                                    prior=EvidencePrior.from_rewards([scale * r]))
-        assert [s.log_evidence for s in fixed.segment(x, scale * r)] == [s.log_evidence for s in chain]
-    assert det.prior_for([r]) == EvidencePrior.from_rewards([r]) and len(det.segment(x, r)) >= 2
-    with pytest.raises(ValueError, match="scale"):
-        EvidencePrior.from_rewards([torch.zeros(5)])

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from cst_torchrl.changepoint.sor import counter_uniform, stratified_optimal_resample
+from cst_torchrl.regression import guarded_cholesky
 
 __all__ = ["BlockRecursion", "Recursion"]
 
@@ -192,7 +193,7 @@ class BlockRecursion(Recursion):
         fs0 = torch.cat([self.fs[:nb], self.fs.new_zeros(nb, Pn, 4)], 1)
         # a fresh factor of each P0 (no error carried over blocks), then Woodbury over the block
         # a fresh factor of each old P0 (no error carried over blocks); new ones have P0 = I / s2
-        L0 = torch.linalg.cholesky(self.P[:nb])
+        L0 = guarded_cholesky(self.P[:nb], 1.0 / self.weight_var)
         rhs = torch.cat([Phi.transpose(-1, -2), bz0.transpose(-1, -2)], -1)  # [Phi^T | b0 | z0]
         Hc = torch.cat([torch.linalg.solve_triangular(L0, rhs[:, :K], upper=False),
                         math.sqrt(self.weight_var) * rhs[:, K:]], 1)  # L0^-1 [Phi^T | b0 | z0]
@@ -200,7 +201,7 @@ class BlockRecursion(Recursion):
                              torch.full((nb, Pn), -m * math.log(self.weight_var), dtype=dt, device=dev)], 1)
         # Gram of [Phi^T | b0 | z0] under P0^-1: G = Phi P0^-1 Phi^T in its leading W x W block
         Mg = Hc.transpose(-1, -2) @ Hc  # [nb, P, W+2, W+2]
-        L = torch.linalg.cholesky(Mg[..., :W, :W] + torch.eye(W, dtype=dt, device=dev))
+        L = guarded_cholesky(Mg[..., :W, :W] + torch.eye(W, dtype=dt, device=dev), 1.0)
         logdet = logdet0[..., None] + 2.0 * torch.cumsum(torch.log(torch.diagonal(L, dim1=-2, dim2=-1)), -1)
         # the return target over the block: w[k, i] = return at row i after rows 0..k (i <= k), and
         # b_k = b0 + beta_k z0 + Phi^T w_k = [Phi^T | b0 | z0] omega_k with omega_k = [w_k, 1, beta_k]

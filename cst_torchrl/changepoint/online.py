@@ -15,6 +15,7 @@ feature counts share the slots by zero-padding features to the largest ``m``: a 
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 from typing import Sequence
@@ -29,7 +30,7 @@ from cst_torchrl.changepoint.alignment import AlignmentBias
 from cst_torchrl.changepoint.blocks import BlockRecursion
 from cst_torchrl.changepoint.compiled import CompiledRecursion
 from cst_torchrl.changepoint.oracle import exact_map_segmentation
-from cst_torchrl.regression import EvidencePrior, SufficientStats
+from cst_torchrl.regression import EvidencePrior, SufficientStats, window_stats
 from cst_torchrl.skills.chain import Segment, SkillChain
 
 __all__ = ["ChangepointDetector", "check_trajectories", "segment_aligned"]
@@ -74,7 +75,7 @@ class ChangepointDetector:
         gamma: discount of the return target; ``segment(..., target=y)`` uses ``y`` directly.
         prior: conjugate prior of the segment regression (:class:`EvidencePrior`); ``None`` (the
             default): the data-set prior of each ``segment`` call's rewards
-            (:meth:`EvidencePrior.from_rewards`, :meth:`prior_for`).
+            (:meth:`EvidencePrior.fit`, :meth:`prior_for`).
         dtype: float dtype of the computation (float64 keeps the rank-one updates exact).
         batch_chunk: trajectories advanced together (bounds the working set; results do not
             depend on it).
@@ -115,12 +116,17 @@ class ChangepointDetector:
         check_backend(self.backend)
 
     # ------------------------------------------------------------------ public API
-    def prior_for(self, rewards: Sequence[Tensor], direct: bool = False) -> EvidencePrior:
-        """The prior a ``segment`` call uses on ``rewards`` (one ``[T_k]`` tensor per trajectory):
-        :attr:`prior`, or the data-set prior of these rewards (``direct``: of these targets)."""
+    def prior_for(self, observations: Sequence[Tensor], rewards: Sequence[Tensor], direct: bool = False,
+                  window: int | None = None) -> EvidencePrior:
+        """The prior a ``segment`` call uses on these trajectories (``[T_k, D]`` and ``[T_k]`` each):
+        :attr:`prior`, or the data-set prior fitted to them (``direct``: the rewards are targets):
+        :meth:`EvidencePrior.fit` on windows of ``window`` steps (default: ``4 expected_length``, docs/deviations.md item 30)."""
         if self.prior is not None:
             return self.prior
-        return EvidencePrior.from_rewards(rewards, 0.0 if direct else self.gamma)
+        obs = [torch.as_tensor(o).to(self.dtype) for o in observations]
+        stats = window_stats(self.features, obs, [torch.as_tensor(r).reshape(-1) for r in rewards],
+                             0.0 if direct else self.gamma, window or math.ceil(4 * self.expected_length))
+        return EvidencePrior.fit(stats, self._log_priors(stats.A))
 
     def segment(
         self,
@@ -178,7 +184,8 @@ class ChangepointDetector:
         if not bool(valid.all()):  # padding is never read, but keep it finite (no copy without padding)
             obs, y = obs * valid[..., None], y * valid
         allowed, switch = self._motor_masks(motor, B, T, obs.device)
-        prior = self.prior_for([y[b, : lengths[b]] for b in range(B)], direct=target is not None)
+        prior = self.prior_for([obs[b, : lengths[b]] for b in range(B)], [y[b, : lengths[b]] for b in range(B)],
+                               direct=target is not None)
         # one seed per trajectory: its resampling draws do not depend on the rest of the batch
         seeds = torch.randint(0, 2**62, (B,), generator=generator).to(obs.device)
         chains = [None] * B

@@ -31,7 +31,7 @@ from torch import Tensor
 from cst_torchrl.basis import Model
 from cst_torchrl.changepoint import _oracle_kernel
 from cst_torchrl.changepoint._backend import choose_backend
-from cst_torchrl.regression import EvidencePrior, discounted_returns
+from cst_torchrl.regression import EvidencePrior, discounted_returns, guarded_cholesky
 
 __all__ = ["exact_map_segmentation", "map_path", "segment_log_evidence_table", "segment_terms"]
 
@@ -100,7 +100,7 @@ def segment_terms(
             chol, info = torch.linalg.cholesky_ex(A + eye)
             for r in torch.nonzero(info).flatten().tolist():  # rounding of the prefix sums, with a broad
                 x = phi[j[r] : t[r]]                           # prior on a near-singular A: sum directly
-                chol[r] = torch.linalg.cholesky(x.T @ x + eye)
+                chol[r] = guarded_cholesky(x.T @ x + eye, 1.0 / weight_var)
             logdet[lo : lo + chunk] = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
             resid[lo : lo + chunk] = c[k] - (b * torch.cholesky_solve(b.unsqueeze(-1), chol).squeeze(-1)).sum(-1)
         out.append((jj[idx], tt[idx], logdet, resid, n[idx]))

@@ -55,10 +55,10 @@ def run(data: str, models: str, *, out: str | None = None, plot: str | None = No
     detector = preset.detector(expected_length=expected_length, num_kept=num_kept, max_particles=max_particles,
                                gamma=gamma)
     gen = torch.Generator().manual_seed(seed)
-    if detector.prior is None:  # one data-set prior for the whole set (EvidencePrior.from_rewards)
+    if detector.prior is None:  # one data-set prior for the whole set (EvidencePrior.fit)
         direct = all("target" in t and "reward" not in t for t in trajs)
         detector = dataclasses.replace(detector, prior=detector.prior_for(
-            [t["target"] if direct else t["reward"] for t in trajs], direct=direct))
+            [t["observation"] for t in trajs], [t["target"] if direct else t["reward"] for t in trajs], direct=direct))
         print(f"prior: {detector.prior} (from the data)", file=sys.stderr)
     chains = []
     for traj in trajs:

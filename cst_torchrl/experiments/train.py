@@ -87,7 +87,7 @@ def build_tree(s, trajectories: list[dict], seed: int):
         expected_length=s.expected_length, num_kept=s.num_kept, max_particles=s.max_particles, gamma=s.gamma)
     obs = [t["observation"] for t in trajectories]
     rew = [t["reward"] for t in trajectories]
-    det = dataclasses.replace(det, prior=det.prior_for(rew))  # one prior for every demonstration and the tree
+    det = dataclasses.replace(det, prior=det.prior_for(obs, rew))  # one prior for every demonstration and the tree
     gen = torch.Generator().manual_seed(seed)
     if s.alignment_variance:
         chains = segment_aligned(det, obs, rew, variance=s.alignment_variance, generator=gen)
