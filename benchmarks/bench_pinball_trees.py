@@ -75,7 +75,7 @@ def main(argv=None) -> None:
         obs = [td["observation"] for td in demos.trajectories]
         rew = [td["next", "reward"].reshape(-1) for td in demos.trajectories]
         row = {"seed": seed, "lengths": [len(o) for o in obs]}
-        data_det = dataclasses.replace(det, prior=det.prior_for(obs, rew))
+        data_det = dataclasses.replace(det, prior=dataclasses.replace(det, prior=None).prior_for(obs, rew))
         data_chains = segment_aligned(data_det, obs, rew, variance=BIAS_VARIANCE, generator=torch.Generator().manual_seed(seed))
         for aligned in (True, False):
             gen = torch.Generator().manual_seed(seed)
@@ -131,7 +131,7 @@ def main(argv=None) -> None:
               f"{count('touching', True, paper)} and {count('touching', False, paper)}; paper: 5 and 3).",
               f"- Skills per tree, library test: median {skills[len(skills) // 2]}, range {skills[0]}-{skills[-1]}; "
               f"the trees that differ from the touching test's: seeds {changed or 'none'}.",
-              f"- The data-set prior (`EvidencePrior.from_rewards`, here {data_det.prior}) segments "
+              f"- The data-set prior (`EvidencePrior.fit`, here {data_det.prior}) segments "
               f"{sum(r['data_prior_same'] for r in rows)} of {len(rows)} pairs exactly as the preset's "
               f"{det.prior} does (with the bias).", ""]
     text = "\n".join(lines)

@@ -8,13 +8,15 @@ what the changepoint detector compares: an abstraction, a basis over it, and a p
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 from typing import Mapping
 
 import torch
 from torch import Tensor
 
-__all__ = ["Abstraction", "FourierBasis", "PolynomialBasis", "Model", "make_basis", "abstract_features"]
+__all__ = ["Abstraction", "FourierBasis", "PolynomialBasis", "Model", "make_basis", "abstract_features",
+           "FEATURE_BUDGET", "fourier_plan", "fourier_size"]
 
 
 @dataclass(frozen=True)
@@ -110,31 +112,81 @@ class _Basis:
         return hash(tuple(self.spec().items()))
 
 
-#: The most features a basis may have (a full Fourier basis grows as (order + 1)^d): beyond it the
-#: basis is refused in one line before anything is allocated (8-D order 3 has 65,536).
-MAX_FEATURES = 2**20
+#: The feature budget: the most features a Fourier basis has (:func:`fourier_plan`). 4,096 keeps every
+#: full basis of the shipped domains (PinBall 4-D order 3: 256, order 5: 1,296; uBot 3-D order 5: 216;
+#: a 6-D order-3 basis: 4,096) and bounds a learner's weights (10 runs x 100 options x 18 actions x
+#: 4,096 float64 features: 0.6 GB); an 8-D state at the library's orders (3, 5) gets 277 and 741.
+FEATURE_BUDGET = 4096
+
+
+def fourier_size(dim: int, order: int, coupling: int) -> int:
+    """Features of a Fourier basis whose vectors ``c in {0..order}^dim`` have at most ``coupling``
+    nonzero entries: ``sum_{j <= coupling} C(dim, j) order^j`` (``coupling = dim``: ``(order+1)^dim``)."""
+    return sum(math.comb(dim, j) * order**j for j in range(min(coupling, dim) + 1))
+
+
+def fourier_plan(dim: int, order: int, budget: int = FEATURE_BUDGET) -> tuple[int, int]:
+    """The feature-budget rule, ``(order, coupling)``: the full basis (coupling ``dim``) when its
+    ``(order+1)^dim`` features fit ``budget``; beyond it the limited coupling of Konidaris, Osentoski
+    and Thomas (2011): every single-variable and pairwise term up to the order (coupling 2); then
+    the highest order whose pairwise basis fits. Refused, in one line, when not even order 1 fits."""
+    if fourier_size(dim, order, dim) <= budget:
+        return order, dim
+    for n in range(order, 0, -1):
+        if fourier_size(dim, n, 2) <= budget:
+            return n, min(2, dim)
+    raise ValueError(f"FourierBasis(dim={dim}, order={order}): even its order-1 pairwise basis has "
+                     f"{fourier_size(dim, 1, 2):,} features, more than the budget of {budget:,}: lower the "
+                     f"abstraction's dimension or raise the budget")
+
+
+def fourier_coefficients(dim: int, order: int, coupling: int) -> Tensor:
+    """``[m, dim]``: the vectors of ``{0..order}^dim`` with at most ``coupling`` nonzero entries, in
+    the full product's (lexicographic) order, built without enumerating the full product."""
+    rows = []
+    for k in range(min(coupling, dim) + 1):
+        for cols in itertools.combinations(range(dim), k):
+            for values in itertools.product(range(1, order + 1), repeat=k):
+                c = [0] * dim
+                for col, v in zip(cols, values):
+                    c[col] = v
+                rows.append(tuple(c))
+    rows.sort()
+    return torch.tensor(rows, dtype=torch.float64).reshape(len(rows), dim)
 
 
 class FourierBasis(_Basis):
-    """Full Fourier cosine basis of order ``n`` (Konidaris, Osentoski, Thomas 2011).
+    """Fourier cosine basis of order ``n`` (Konidaris, Osentoski, Thomas 2011).
 
-    Features ``cos(pi c . x)`` for every integer vector ``c`` in ``{0..n}^d``: ``(n+1)^d`` of them
-    (order 1 in 4-D: 16; order 3: 256; order 5: 1296); more than :data:`MAX_FEATURES` is refused.
+    Features ``cos(pi c . x)`` for the integer vectors ``c`` in ``{0..n}^d`` with at most ``coupling``
+    nonzero entries; ``coupling = None`` (the default): the feature-budget rule :func:`fourier_plan`,
+    the full basis, ``(n+1)^d`` features (order 1 in 4-D: 16; order 3: 256; order 5: 1296), wherever
+    it fits :data:`FEATURE_BUDGET`, and beyond it the pairwise basis, or a lower order. ``order`` and
+    ``coupling`` are then the basis's own.
     """
 
     kind = "fourier"
 
-    def __init__(self, dim: int, order: int):
+    def __init__(self, dim: int, order: int, coupling: int | None = None, budget: int = FEATURE_BUDGET):
         if dim < 1 or order < 0:
             raise ValueError(f"FourierBasis needs dim >= 1 and order >= 0, got {dim}, {order}")
-        if (order + 1) ** dim > MAX_FEATURES:
-            raise ValueError(f"FourierBasis(dim={dim}, order={order}) has {(order + 1) ** dim:,} features, more than "
-                             f"the {MAX_FEATURES:,} a basis may have: lower the order or the abstraction's dimension")
-        self.dim, self.order = int(dim), int(order)
-        self.coefficients = torch.tensor(
-            list(itertools.product(range(order + 1), repeat=dim)), dtype=torch.float64
-        )
+        if coupling is None:
+            order, coupling = fourier_plan(int(dim), int(order), budget) if order > 0 else (0, dim)
+        elif not 0 <= coupling <= dim or fourier_size(dim, order, coupling) > budget:
+            raise ValueError(f"FourierBasis(dim={dim}, order={order}, coupling={coupling}): coupling must be in "
+                             f"[0, {dim}] and its {fourier_size(dim, order, min(max(coupling, 0), dim)):,} features "
+                             f"within the budget of {budget:,}")
+        self.dim, self.order, self.coupling = int(dim), int(order), int(coupling)
+        self.coefficients = fourier_coefficients(self.dim, self.order, self.coupling)
         self._cast: dict = {}
+
+    def spec(self) -> dict:
+        """``kind``, ``dim``, ``order``, and ``coupling`` where it is not the full basis's."""
+        return super().spec() if self.coupling == self.dim else {**super().spec(), "coupling": self.coupling}
+
+    def __repr__(self) -> str:
+        return (f"FourierBasis(dim={self.dim}, order={self.order}, coupling={self.coupling}, "
+                f"m={self.num_features})")
 
     def __call__(self, x: Tensor, out: Tensor | None = None) -> Tensor:
         """``[..., d] -> [..., m]``; ``out``: a ``[B, m]`` tensor to write them into (``x [B, d]``;

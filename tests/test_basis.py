@@ -61,13 +61,12 @@ def test_model_features_and_dims():
 def test_a_basis_or_a_learner_too_large_is_refused_in_one_line_before_any_allocation():
     import os
 
-    from cst_torchrl.basis import MAX_FEATURES
     from cst_torchrl.learners import LinearQ
 
-    with pytest.raises(ValueError, match=r"FourierBasis\(dim=8, order=9\) has 100,000,000 features, more than the "):
-        FourierBasis(8, 9)  # would enumerate 10^8 coefficient vectors
-    assert FourierBasis(8, 3).num_features == 65536 <= MAX_FEATURES
+    with pytest.raises(ValueError, match=r"FourierBasis\(dim=100, order=9\): even its order-1 pairwise basis has 5,051 "):
+        FourierBasis(100, 9)  # the budget rule finds no basis within FEATURE_BUDGET
+    assert FourierBasis(8, 9).num_features == 1 + 8 * 9 + 28 * 81  # pairwise: within the budget
     memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     runs = memory // (4 * 5 * 65536 * 4) + 1  # float32 weights of more than the machine's memory
-    with pytest.raises(ValueError, match=r"LinearQ weights .* GiB, more than half of this machine's"):
+    with pytest.raises(ValueError, match=r"LinearQ weights .* a basis of 65,536 features\) take .* GiB, more than half"):
         LinearQ(runs, 5, 65536, 4)

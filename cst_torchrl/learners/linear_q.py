@@ -110,8 +110,8 @@ def discounted_sum(rewards: Tensor, gamma: float, lengths: Optional[Tensor] = No
 
 
 def _check_fits(name: str, shape: tuple, dtype: torch.dtype) -> None:
-    """Refuse, in one line naming it, a learner whose weights would take more than half of this
-    machine's memory (before they are allocated)."""
+    """Refuse, in one line naming it and its basis's size (the last of ``shape``), a learner whose
+    weights would take more than half of this machine's memory (before they are allocated)."""
     import os
 
     size = torch.empty(0, dtype=dtype).element_size()
@@ -122,8 +122,9 @@ def _check_fits(name: str, shape: tuple, dtype: torch.dtype) -> None:
     except (ValueError, OSError, AttributeError):  # no sysconf: no check
         return
     if size > memory // 2:
-        raise ValueError(f"{name} weights {list(shape)} ({dtype}) take {size / 2**30:.1f} GiB, more than half of this "
-                         f"machine's {memory / 2**30:.1f} GiB: lower the basis's order, the options or the runs")
+        raise ValueError(f"{name} weights {list(shape)} ({dtype}, a basis of {int(shape[-1]):,} features) take "
+                         f"{size / 2**30:.1f} GiB, more than half of this machine's {memory / 2**30:.1f} GiB: lower the "
+                         f"basis's order or the feature budget (basis.FEATURE_BUDGET), the options or the runs")
 
 
 class LinearQ(KernelModule):
