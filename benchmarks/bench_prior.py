@@ -1,12 +1,14 @@
 """The data-set prior (issue 24): changepoints found on synthetic sets with known ones.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_prior.py [--seeds 0-9] [--window K]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_prior.py [--seeds 0-9]
 
 Sets (``synthetic``): piecewise regression with continuous targets (``direct``: 4 segments of
 40-160 steps, each a linear function of one of two 1-D abstractions (slope 2-4, its sign alternating), noise 0.1 of the
 signal), the same as rewards (``reward``: the return target of rewards that are the piecewise
 function's increments), and Waypoints (the scripted demonstrator, 10% random actions, its phase
-switches). Prints, for each prior, the changepoint F1 (a found changepoint within 5 steps of an
+switches). Priors: fixed, the rule before issue 24, and the empirical-Bayes fit
+(``EvidencePrior.fit``) on windows of a multiple of ``k`` with ``v`` a fraction of their points
+(``v = 1``: the first fit). Prints, for each prior, the changepoint F1 (a found changepoint within 5 steps of an
 unmatched true one is a hit) and the seconds of the fit against those of the segmentation.
 """
 
@@ -20,7 +22,7 @@ import torch
 
 from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl.changepoint import ChangepointDetector
-from cst_torchrl.regression import EvidencePrior, discounted_returns
+from cst_torchrl.regression import EvidencePrior, discounted_returns, window_stats
 
 AB = [Abstraction(f"x{k}", (k,), (0.0,), (1.0,)) for k in range(2)]
 
@@ -101,6 +103,13 @@ def old_rule(rewards, gamma):
     return EvidencePrior(max((big / scale) ** 2, 1.0), (10.0 * scale) ** 2, 1.0)
 
 
+def fitted(det, obs, ys, direct, window, strength):
+    """The fit on windows of ``window k`` steps, ``v`` = ``strength`` times their mean points (``None``: ``v = 1``)."""
+    stats = window_stats(det.features, obs, ys, 0.0 if direct else det.gamma, math.ceil(window * det.expected_length))
+    v = 1.0 if strength is None else strength * float(stats.n[:, 0].double().mean())
+    return EvidencePrior.fit(stats, det._log_priors(stats.A), v)
+
+
 def run_set(name, data, det, direct, priors):
     rows = {}
     for label, make in priors.items():
@@ -118,33 +127,36 @@ def run_set(name, data, det, direct, priors):
             t_seg += time.perf_counter() - t1
             t_fit += t1 - t0
         rows[label] = (score(counts), t_fit, t_seg, prior)
-        print(f"{name:9s} {label:22s} F1 {score(counts):.3f}  fit {t_fit:6.2f} s  segmentation {t_seg:6.2f} s  (last {prior})",
+        print(f"{name:9s} {label:42s} F1 {score(counts):.3f}  fit {t_fit:6.2f} s  segmentation {t_seg:6.2f} s  (last {prior})",
               flush=True)
     return rows
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--seeds", default="0-9", help="first-last (inclusive); seeds 0-4 tuned the default")
     args = ap.parse_args(argv)
+    lo, hi = (int(x) for x in args.seeds.split("-"))
+    seeds = range(lo, hi + 1)
     torch.set_num_threads(1)
     models = [Model.fourier(a, 1) for a in AB]
     priors = {
         "fixed EvidencePrior()": lambda det, o, y, direct: EvidencePrior(),
         "old rule": lambda det, o, y, direct: old_rule(y, 0.0 if direct else det.gamma),
-        "fitted, windows k": lambda det, o, y, direct: det.prior_for(o, y, direct, window=det.expected_length),
-        "fitted, windows 2k": lambda det, o, y, direct: det.prior_for(o, y, direct, window=2 * det.expected_length),
-        "fitted, windows 4k (the default)": lambda det, o, y, direct: det.prior_for(o, y, direct),
-        "fitted, whole": lambda det, o, y, direct: det.prior_for(o, y, direct, window=10**9),
+        "fitted, v=1, windows 4k": lambda det, o, y, direct: fitted(det, o, y, direct, 4.0, None),
+        "fitted, v=L, windows k": lambda det, o, y, direct: fitted(det, o, y, direct, 1.0, 1.0),
+        "fitted, v=L/2, windows 1.5k": lambda det, o, y, direct: fitted(det, o, y, direct, 1.5, 0.5),
+        "fitted, v=L/4, windows 2k": lambda det, o, y, direct: fitted(det, o, y, direct, 2.0, 0.25),
+        "fitted, v=L/4, windows 1.5k (the default)": lambda det, o, y, direct: det.prior_for(o, y, direct),
     }
     det = ChangepointDetector(models, expected_length=100, exact_below=1000)
     for kind in ("direct", "reward"):
-        data = [[synthetic(10 * s + k, kind) for k in range(5)] for s in range(args.seeds)]
+        data = [[synthetic(10 * s + k, kind) for k in range(5)] for s in seeds]
         run_set(kind, data, det, kind == "direct", priors)
     from envs.waypoints import ABSTRACTIONS
     wdet = ChangepointDetector([Model.fourier(Abstraction.from_dict(a), 1) for a in ABSTRACTIONS], expected_length=50,
                                exact_below=1000)
-    run_set("waypoints", [waypoints(s) for s in range(args.seeds)], wdet, False, priors)
+    run_set("waypoints", [waypoints(s) for s in seeds], wdet, False, priors)
 
 
 if __name__ == "__main__":

@@ -50,7 +50,7 @@ class PresetError(ValueError):
 @dataclass(frozen=True)
 class Preset:
     """Models, detector settings (``ChangepointDetector`` keyword arguments) and the evidence prior
-    (``None``: the data-set prior of the rewards segmented, ``EvidencePrior.from_rewards``)."""
+    (``None``: the data-set prior of the rewards segmented, ``ChangepointDetector.prior_for``)."""
 
     models: tuple[Model, ...]
     detector_kw: dict = field(default_factory=dict)

@@ -50,15 +50,18 @@ class EvidencePrior:
             raise ValueError("EvidencePrior: weight_var, u and v must be positive")
 
     @classmethod
-    def fit(cls, stats: "SufficientStats", log_weights: Tensor, v: float = 1.0) -> "EvidencePrior":
-        """The data-set prior by empirical Bayes: the ``weight_var`` and ``u`` (``v`` fixed) that
-        maximise the marginal likelihood ``sum_w log sum_q exp(log_weights_q + log P(window_w | q))``
-        of windows ``stats`` (batch ``[W, Q]``: each window under each model, features zero-padded
-        to a common ``m``), on a log grid (:data:`FIT_GRID`) and a finer one around its best point.
-        ``u`` is fitted in units of the targets' mean square, so scaling the targets by ``c`` scales
-        ``u`` by ``c^2`` and leaves ``weight_var``: the same segmentation (docs/deviations.md, item 30)."""
+    def fit(cls, stats: "SufficientStats", log_weights: Tensor, v: float) -> "EvidencePrior":
+        """The data-set prior by empirical Bayes: the ``weight_var`` and noise variance ``u / v``
+        (``v`` given: the noise prior's strength, in points) that maximise the marginal likelihood
+        ``sum_w log sum_q exp(log_weights_q + log P(window_w | q))`` of windows ``stats`` (batch
+        ``[W, Q]``: each window under each model, features zero-padded to a common ``m``), on a log
+        grid (:data:`FIT_GRID`) and a finer one around its best point. ``u / v`` is fitted in units of
+        the targets' mean square, so scaling the targets by ``c`` scales ``u`` by ``c^2`` and leaves
+        ``weight_var``: the same segmentation (docs/deviations.md, item 30)."""
         if not all(bool(torch.isfinite(x).all()) for x in (stats.A, stats.b, stats.S)):
             raise ValueError("EvidencePrior.fit: the data have a NaN or infinite value; give finite data")
+        if not v > 0:
+            raise ValueError(f"EvidencePrior.fit: v must be positive, got {v}")
         n = stats.n.to(stats.S.dtype)
         scale = float(stats.S[:, 0].sum() / n[:, 0].sum())  # the targets' mean square
         if not (scale > 0 and math.isfinite(scale)):
@@ -69,9 +72,9 @@ class EvidencePrior:
         S = stats.S.double() / scale
         lw = torch.as_tensor(log_weights, dtype=torch.float64)
 
-        def total(log_s2: Tensor, log_u: Tensor) -> Tensor:  # [G1], [G2] -> [G1, G2]
-            out = torch.empty(len(log_s2), len(log_u), dtype=torch.float64)
-            u = 10.0 ** log_u[:, None, None]
+        def total(log_s2: Tensor, log_noise: Tensor) -> Tensor:  # [G1], [G2] -> [G1, G2]
+            out = torch.empty(len(log_s2), len(log_noise), dtype=torch.float64)
+            u = v * 10.0 ** log_noise[:, None, None]
             for i, ls in enumerate(log_s2.tolist()):
                 d = lam + 10.0 ** -ls  # eigenvalues of P = A + I / s2
                 logdet, resid = torch.log(d).sum(-1), S - (proj / d).sum(-1)
@@ -86,7 +89,7 @@ class EvidencePrior:
             ls, lu = float(grid_s2[k // len(grid_u)]), float(grid_u[k % len(grid_u)])
             grid_s2 = _arange(max(s_lo, ls - step), min(s_hi, ls + step), step / 10)
             grid_u = _arange(max(u_lo, lu - step), min(u_hi, lu + step), step / 10)
-        return cls(10.0 ** ls, 10.0 ** lu * scale, v)
+        return cls(10.0 ** ls, v * 10.0 ** lu * scale, v)
 
     def log_evidence(self, logdet_p: Tensor, resid: Tensor, n: Tensor, m: int | Tensor) -> Tensor:
         """Eq. 3 in log form from ``log|P|``, ``Y`` and ``n`` (all broadcastable)."""
@@ -94,11 +97,17 @@ class EvidencePrior:
 
 
 #: The data-set prior's grid (:meth:`EvidencePrior.fit`): log10 ``weight_var`` in ``[-2, 10]``, log10 of
-#: ``u`` over the targets' mean square in ``[-10, 2]``, step 0.5 (then 0.05 around the best point).
+#: the noise variance ``u / v`` over the targets' mean square in ``[-10, 2]``, step 0.5 (then 0.05 around the best point).
 #: The bounds keep the posterior solves well conditioned: ``weight_var <= 1e10`` bounds ``P^-1``, and
-#: ``u`` at least ``1e-10`` of the mean square stays above the rounding of the residual of long
+#: ``u / v`` at least ``1e-10`` of the mean square stays above the rounding of the residual of long
 #: segments; a fit on a bound means noise-free targets (``u``) or a constant one (``weight_var``).
 FIT_GRID = ((-2.0, 10.0), (-10.0, 2.0), 0.5)
+
+#: The data-set prior's windows and strength (``ChangepointDetector.prior_for``): windows of
+#: ``FIT_WINDOW k`` steps (``k``: the expected segment length) and ``v = FIT_STRENGTH`` times their
+#: mean number of points, so a segment shorter than ``v`` cannot claim a noise much below the fitted
+#: one (docs/deviations.md, item 30; measured in ``benchmarks/bench_prior.py``).
+FIT_WINDOW, FIT_STRENGTH = 1.5, 0.25
 
 
 def _arange(lo: float, hi: float, step: float) -> Tensor:

@@ -34,7 +34,8 @@ def test_fit_is_the_maximum_of_the_marginal_likelihood_on_a_brute_force_grid():
     det = ChangepointDetector(MODELS, expected_length=50)
     stats = window_stats(det.features, [x for x, _, _ in data], [y for _, y, _ in data], 0.0, 50)
     logw = torch.full((2,), -math.log(2.0), dtype=torch.float64)
-    fit = EvidencePrior.fit(stats, logw)
+    fit = EvidencePrior.fit(stats, logw, 25.0)
+    assert fit.v == 25.0
 
     def total(p):  # independent: the Cholesky path of eq. 3, window by window
         return float(torch.logsumexp(stats.log_evidence(p) + logw, -1).sum())
@@ -42,11 +43,11 @@ def test_fit_is_the_maximum_of_the_marginal_likelihood_on_a_brute_force_grid():
     best = total(fit)
     for s2 in 10.0 ** torch.linspace(-2, 10, 25):
         for u in fit.u * 10.0 ** torch.linspace(-3, 3, 13):
-            assert total(EvidencePrior(float(s2), float(u), 1.0)) <= best + 1e-6
+            assert total(EvidencePrior(float(s2), float(u), 25.0)) <= best + 1e-6
     # within the fine grid's step of the optimum along each axis
     for f in (10 ** 0.05, 10 ** -0.05):
-        assert total(EvidencePrior(fit.weight_var * f, fit.u, 1.0)) <= best + 1e-6
-        assert total(EvidencePrior(fit.weight_var, fit.u * f, 1.0)) <= best + 1e-6
+        assert total(EvidencePrior(fit.weight_var * f, fit.u, 25.0)) <= best + 1e-6
+        assert total(EvidencePrior(fit.weight_var, fit.u * f, 25.0)) <= best + 1e-6
 
 
 @pytest.mark.parametrize("exact_below", [1000, 0])  # the exact MAP, the particle filter
@@ -59,13 +60,14 @@ def test_scaling_the_rewards_gives_the_same_segmentation(exact_below):
     for c in (1e-6, 1e-3, 1.0, 1e3, 1e6):
         p = det.prior_for(xs, [c * y for _, y, _ in data], direct=True)
         assert p.weight_var == pytest.approx(ref.weight_var, rel=1e-12) and p.u == pytest.approx(ref.u * c * c, rel=1e-9)
+        assert p.v == ref.v > 1
         fixed = ChangepointDetector(MODELS, expected_length=100, exact_below=exact_below, prior=p)
         chains[c] = [[(s.start, s.model) for s in fixed.segment(x, target=c * y, generator=torch.Generator().manual_seed(0))]
                      for x, y, _ in data]
     assert all(ch == chains[1.0] for ch in chains.values())
-    for (x, y, cps), chain in zip(data, chains[1.0]):  # and it finds every true changepoint within 5 steps
+    for (x, y, cps), chain in zip(data, chains[1.0]):  # and it finds exactly the true changepoints, within 5 steps
         found = [s - 1 for s, _ in chain[1:]]
-        assert all(min(abs(f - t) for f in found) <= 5 for t in cps) and len(found) <= len(cps) + 1
+        assert len(found) == len(cps) and all(abs(f - t) <= 5 for f, t in zip(found, cps))
 
 
 def _rewards(kind: str, T: int, g: torch.Generator) -> torch.Tensor:

@@ -30,7 +30,7 @@ from cst_torchrl.changepoint.alignment import AlignmentBias
 from cst_torchrl.changepoint.blocks import BlockRecursion
 from cst_torchrl.changepoint.compiled import CompiledRecursion
 from cst_torchrl.changepoint.oracle import exact_map_segmentation
-from cst_torchrl.regression import EvidencePrior, SufficientStats, window_stats
+from cst_torchrl.regression import FIT_STRENGTH, FIT_WINDOW, EvidencePrior, SufficientStats, window_stats
 from cst_torchrl.skills.chain import Segment, SkillChain
 
 __all__ = ["ChangepointDetector", "check_trajectories", "segment_aligned"]
@@ -120,13 +120,15 @@ class ChangepointDetector:
                   window: int | None = None) -> EvidencePrior:
         """The prior a ``segment`` call uses on these trajectories (``[T_k, D]`` and ``[T_k]`` each):
         :attr:`prior`, or the data-set prior fitted to them (``direct``: the rewards are targets):
-        :meth:`EvidencePrior.fit` on windows of ``window`` steps (default: ``4 expected_length``, docs/deviations.md item 30)."""
+        :meth:`EvidencePrior.fit` on windows of ``window`` steps (default ``FIT_WINDOW k``) with
+        ``v = FIT_STRENGTH`` times their mean number of points (docs/deviations.md item 30)."""
         if self.prior is not None:
             return self.prior
         obs = [torch.as_tensor(o).to(self.dtype) for o in observations]
         stats = window_stats(self.features, obs, [torch.as_tensor(r).reshape(-1) for r in rewards],
-                             0.0 if direct else self.gamma, window or math.ceil(4 * self.expected_length))
-        return EvidencePrior.fit(stats, self._log_priors(stats.A))
+                             0.0 if direct else self.gamma, window or math.ceil(FIT_WINDOW * self.expected_length))
+        v = FIT_STRENGTH * float(stats.n[:, 0].double().mean())
+        return EvidencePrior.fit(stats, self._log_priors(stats.A), v)
 
     def segment(
         self,
