@@ -166,6 +166,9 @@ class OptionManager(TensorDictModuleBase, KernelModule):
         self.num_options = 0 if options is None else options.num_options
         if options is not None and options.num_runs != self.num_runs:
             raise ValueError(f"OptionSet has {options.num_runs} runs, the manager {num_runs}")
+        if config.initial_value is None:
+            raise ValueError("the manager's initial_value is unset (None): CSTAgent.build resolves it from the tree "
+                             "(ManagerConfig.for_tree), other agents need a number")
         self.q = LinearQ.from_basis(self.basis, num_runs, self.num_actions + self.num_options, 1, config, dtype=dtype,
                                     backend=backend)
         self.q.weight[..., 0] = config.initial_value  # the constant feature: Q = initial_value everywhere

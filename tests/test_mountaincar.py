@@ -41,3 +41,20 @@ def test_bad_train_settings_are_one_line_before_any_work(tmp_path, capsys, overr
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_managers_untried_choices_start_below_the_lowest_demonstrated_return():
+    from types import SimpleNamespace
+
+    import torch
+
+    from cst_torchrl.agents import ManagerConfig
+
+    tree = SimpleNamespace(rewards=[-torch.ones(124, 1, dtype=torch.float64), -torch.ones(114, 1, dtype=torch.float64)])
+    assert ManagerConfig().for_tree(tree).initial_value == -248.0  # -1 a step: twice the longer demonstration's
+    assert ManagerConfig(untried_returns=1.0).for_tree(tree).initial_value == -124.0
+    goal = SimpleNamespace(rewards=[torch.tensor([-1.0, -2.0, 10_000.0])])
+    assert ManagerConfig().for_tree(goal).initial_value == 0.0  # positive returns: the paper's 0
+    assert ManagerConfig(initial_value=-7.0).for_tree(tree).initial_value == -7.0  # a set value is kept
+    with pytest.raises(ValueError, match="initial_value"):
+        ManagerConfig().for_tree(SimpleNamespace(rewards=[]))

@@ -14,9 +14,12 @@ manager's ``replay``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
+from typing import Optional
 
 from cst_torchrl.manager import SarsaConfig
+from cst_torchrl.skills.demonstrations import lowest_return
 from cst_torchrl.skills.option import InitiationConfig, OptionConfig, OptionLearning
 
 __all__ = ["CSTConfig", "ManagerConfig", "FlatConfig", "OptionConfig", "InitiationConfig", "SkillChainingConfig"]
@@ -28,11 +31,23 @@ class ManagerConfig(SarsaConfig):
     scaled per feature), ``epsilon`` (0.01), ``gamma`` (1), ``replay`` passes of experience
     replay of the demonstrations' option chains into its values before learning (a deviation;
     0: none, the paper), and ``initial_value``, every choice's value before learning (the paper:
-    0; in a domain whose returns are all negative, e.g. MountainCar's -1 a step, zero makes the
-    untried primitives look better than the replayed options, so its example starts them at the
-    return of a failed episode)."""
+    0; ``None``, the default, a deviation, docs/deviations.md, 41: ``min(0, untried_returns`` (2)
+    ``x the demonstrations' lowest return)``, :meth:`for_tree`: where every return is negative, e.g. MountainCar's -1 a
+    step, zero makes the untried primitives look better than the replayed options)."""
 
     replay: int = 100
+    initial_value: Optional[float] = None
+    untried_returns: float = 2.0
+
+    def for_tree(self, tree) -> "ManagerConfig":
+        """These settings with ``initial_value`` ``None`` set to ``min(0, untried_returns *
+        lowest_return(tree))`` (:func:`~cst_torchrl.skills.demonstrations.lowest_return`): untried
+        choices start below the worst demonstration, at the return of an episode ``untried_returns``
+        (2, as the options' ``step_cap_factor``) times as long; 0 (the paper's) where every
+        demonstrated return is positive. MountainCar at 1 times: 0.52 of episodes reach the goal."""
+        if self.initial_value is not None:
+            return self
+        return dataclasses.replace(self, initial_value=min(0.0, self.untried_returns * lowest_return(tree)))
 
 
 @dataclass
@@ -60,7 +75,7 @@ class SkillChainingConfig(OptionLearning):
     matures after ``gestation`` successful executions, at most ``max_children`` options target one
     event and ``max_options`` options per run; the initiation classifiers' ``initiation`` settings."""
 
-    manager: ManagerConfig = field(default_factory=lambda: ManagerConfig(replay=0))
+    manager: ManagerConfig = field(default_factory=lambda: ManagerConfig(replay=0, initial_value=0.0))
     step_cap: int = 250
     gestation: int = 10
     max_children: int = 2

@@ -71,7 +71,7 @@ class CSTAgent:
         drawing from ``generator``, on ``device``; ``initialise=False`` skips the initiation fits, the
         init steps and the manager's replay (for loading saved weights)."""
         num_actions = actions if isinstance(actions, int) else actions.n
-        m = self.config.manager
+        m = self.config.manager.for_tree(self.tree)  # initial_value None: from the demonstrations' returns
         options = OptionSet.from_tree(self.tree, runs, num_actions, self.config.options, generator=generator,
                                       initialise=initialise)
         manager = OptionManager(options, self.abstraction, runs, m, actions=actions, envs_per_run=envs_per_run,

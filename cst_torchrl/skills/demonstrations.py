@@ -1,6 +1,6 @@
 """What the options read from a skill tree's demonstrations: their ``(state, action)`` pairs (the
 imitation and the large-margin step) and their reward scale (the settings that follow the
-domain's rewards)."""
+domain's rewards), and their lowest return (the manager's value of an untried choice)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Sequence
 
 import torch
 
-__all__ = ["demonstrated_pairs", "reward_scale"]
+__all__ = ["demonstrated_pairs", "reward_scale", "lowest_return"]
 
 
 def demonstrated_pairs(tree, options: Sequence, scope: str = "children") -> tuple[list, list]:
@@ -43,3 +43,13 @@ def reward_scale(tree) -> float:
         raise ValueError("the demonstrations' rewards are all zero: set termination_reward, large_margin and the "
                          "Imitation margin")
     return scale
+
+
+def lowest_return(tree) -> float:
+    """The demonstrations' lowest return, ``min_k sum_t r_{k,t}`` (undiscounted, in the rewards' units;
+    MountainCar: -124, the longest of its -1-a-step demonstrations). The CST manager's untried
+    choices start at ``min(0, lowest_return)`` (:meth:`~cst_torchrl.agents.ManagerConfig.for_tree`)."""
+    if not tree.rewards:
+        raise ValueError("the manager's initial value needs the demonstrations' rewards in the tree "
+                         "(SkillTree.from_chains(..., rewards=) or CSTTransform), or set initial_value")
+    return min(float(torch.as_tensor(r).sum()) for r in tree.rewards)
