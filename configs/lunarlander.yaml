@@ -16,12 +16,8 @@ out: outputs/lunarlander
 
 segment:
   preset: lunarlander          # configs/models/lunarlander.yaml: the 8-D state's bounds
-  merge_order: 2               # HAND-SET until the feature budget lands: full order-3 on 8-D is 65,536 features
 
 train:
   runs: 10
   episodes: 50
-  cst:
-    manager: {order: 2}        # HAND-SET until the feature budget lands (order 5 on 8-D: the 34 GB request)
-    options: {order: 2}        # HAND-SET likewise
-  flat: {order: 2}             # HAND-SET likewise
+  success_key: success         # a landing, not `terminated`: a crash terminates too

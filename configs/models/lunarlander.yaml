@@ -1,9 +1,9 @@
-# Gymnasium LunarLander-v3 preset (cst_torchrl.presets): one abstraction, the full 8-D state, order-1
-# Fourier (2^8 = 256 features); the library's detector settings. The bounds are the range the
-# heuristic demonstrator visits from the starts of seeds 0-199 (envs/lunar_lander.py), rounded out
-# (gymnasium's own observation space, +-2.5 for the position, +-10 for the speeds, +-2 pi for the
-# angle, would squeeze every state into a few percent of [0, 1]); values beyond are clipped.
-prior: {weight_var: 1.0e4, u: 100.0, v: 1.0}   # hand-set until the fitted data-set prior lands
+# Gymnasium LunarLander-v3 preset (cst_torchrl.presets): one abstraction, the full 8-D state,
+# order-1 Fourier (2^8 = 256 features); the library's detector settings and its fitted data-set
+# prior. The bounds are the range the heuristic demonstrator visits from the starts of seeds 0-199
+# (envs/lunar_lander.py), rounded out: gymnasium's own observation space (+-2.5 for the position,
+# +-10 for the speeds, +-2 pi for the angle) would squeeze every state into a few percent of
+# [0, 1]. Values beyond the bounds are clipped.
 models:
   - name: full
     columns: [0, 1, 2, 3, 4, 5, 6, 7]
