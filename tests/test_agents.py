@@ -162,4 +162,5 @@ def test_manager_replay_learns_the_demonstrations_returns_of_their_option_chains
     # converged replay = the Monte-Carlo returns from each segment start (gamma = 1), in every run
     mc = torch.stack([rews.sum(), rews[30:].sum()]).to(q.dtype)
     assert torch.allclose(q.gather(1, choice.unsqueeze(1)).squeeze(1), mc, rtol=1e-3)
-    assert (q[:, :5] == 0).all()  # primitives untouched
+    untried = min(0.0, 2.0 * float(rews.sum()))  # ManagerConfig.for_tree: twice the demonstrations' lowest return
+    assert untried < 0 and torch.allclose(q[:, :5], torch.full_like(q[:, :5], untried))  # primitives untouched
