@@ -9,7 +9,7 @@ from cst_torchrl.basis import Abstraction, FourierBasis, abstract_features
 from cst_torchrl.learners.ridge import ridge
 from cst_torchrl.regression import EvidencePrior, SufficientStats
 from cst_torchrl.learners import Observed
-from cst_torchrl.skills.option import Option, OptionConfig, OptionLearning, OptionSet, demonstrated_pairs
+from cst_torchrl.skills.option import Option, OptionConfig, OptionLearning, OptionSet, Transition, demonstrated_pairs
 from cst_torchrl.skills.option_init import Imitation, LeastSquares, Replay
 
 
@@ -229,3 +229,26 @@ def test_demonstrated_pairs_are_the_own_and_the_childrens_segments_and_need_acti
     assert own[0][:, 0].tolist() == [6, 7, 8, 9]
     with pytest.raises(ValueError, match="actions"):
         demonstrated_pairs(demos(obs), opts)
+
+
+@pytest.mark.parametrize("timeout_terminal", [False, True])
+def test_a_time_out_bootstraps_or_is_terminal(timeout_terminal):
+    """Option 1 (step cap 7) from x = 0.2 to 0.3, twice: after 7 steps (its time-out) and after 1.
+    The TD target is ``r + max_a Q(s', a)``, except at the time-out with ``timeout_terminal``:
+    ``r`` alone (worth 0 beyond its reward); ``W[a]`` moves by ``alpha c delta phi`` per row."""
+    opts = two_options(alpha=0.5, order=2, update_inside_only=False, timeout_terminal=timeout_terminal)
+    q = opts.groups[0].q
+    q.weight.copy_(torch.randn(q.weight.shape, generator=torch.Generator().manual_seed(3)))
+    s, nxt = Observed(torch.tensor([[0.2], [0.2]]), torch.zeros(2, dtype=torch.long)), \
+        Observed(torch.tensor([[0.3], [0.3]]), torch.zeros(2, dtype=torch.long))
+    phi, next_phi = opts.features(s).double(), opts.features(nxt).double()
+    w = q.weight[0, 1].double().clone()  # [A, m]
+    reward, action = torch.tensor([-1.0, -1.0], dtype=torch.float64), torch.tensor([2, 2])
+    boot = (next_phi @ w.T).max(-1).values
+    target = reward + boot * torch.tensor([0.0 if timeout_terminal else 1.0, 1.0], dtype=torch.float64)
+    delta = target - phi @ w[2]
+    no = torch.zeros(2, dtype=torch.bool)
+    opts.step(Transition(s, nxt, action, reward, no, torch.ones(2, dtype=torch.long), torch.tensor([7, 1]),
+                         torch.ones(2, dtype=torch.bool)))
+    expect = w[2] + 0.5 * (delta.sum() * phi[0]) * q.step_scales.double()  # both deltas from the weights before
+    torch.testing.assert_close(q.weight[0, 1, 2].double(), expect, rtol=1e-5, atol=1e-5)

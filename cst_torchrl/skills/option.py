@@ -119,13 +119,15 @@ class OptionLearning(TDConfig):
     options (0: reaching it ends the execution, nothing more; a domain sets its own, e.g. PinBall's
     goal reward, 10,000, in ``configs/pinball.yaml``); ``update_inside_only``: learn only from steps inside the
     option's own initiation set (a deviation); ``large_margin``: the large-margin step on
-    demonstrated pairs after every TD update (0: none); the initiation classifiers' ``initiation``
-    settings."""
+    demonstrated pairs after every TD update (0: none); ``timeout_terminal``: a time-out is a
+    terminal step of the option's learning, worth 0 beyond its reward (False: it bootstraps, the
+    paper; CST's :class:`OptionSet` only); the initiation classifiers' ``initiation`` settings."""
 
     order: int = 3
     termination_reward: Optional[float] = 0.0
     update_inside_only: bool = True
     large_margin: float = 0.0
+    timeout_terminal: bool = False
     initiation: InitiationConfig = field(default_factory=InitiationConfig)
 
 
@@ -169,6 +171,7 @@ class OptionConfig(OptionLearning):
     epsilon: float = 0.0
     termination_reward: Optional[float] = None
     large_margin: Optional[float] = None
+    local_basis: Optional[float] = None
     step_cap_factor: float = 2.0
     min_step_cap: int = 50
     max_step_cap: int = 500
@@ -202,6 +205,18 @@ class OptionConfig(OptionLearning):
         self.init = steps
         if isinstance(self.initiation, dict):
             self.initiation = InitiationConfig(**self.initiation)
+
+
+def local_abstraction(abstraction: Abstraction, states: Tensor, pad: float) -> Abstraction:
+    """``abstraction`` with its bounds narrowed to the bounding box of ``states [n, D]`` (raw
+    observations), widened by ``pad`` times the box's span on each side and kept inside the
+    original bounds (a span under 1e-3 of the original counts as that much)."""
+    lo0, hi0 = torch.tensor(abstraction.low, dtype=torch.float64), torch.tensor(abstraction.high, dtype=torch.float64)
+    x = states.double()[:, list(abstraction.columns)]
+    lo, hi = x.min(0).values, x.max(0).values
+    span = (hi - lo).maximum((hi0 - lo0) * 1e-3)
+    low, high = torch.maximum(lo - pad * span, lo0), torch.minimum(hi + pad * span, hi0)
+    return Abstraction(f"{abstraction.name}@local", abstraction.columns, low.tolist(), high.tolist(), abstraction.motor)
 
 
 @dataclass(frozen=True)
@@ -280,6 +295,7 @@ class OptionSet(KernelModule):
         self.order, self.gamma, self.termination_reward = int(config.order), float(config.gamma), \
             float(config.termination_reward)
         self.update_inside_only, self.large_margin = bool(config.update_inside_only), float(config.large_margin)
+        self.timeout_terminal = bool(config.timeout_terminal)
         self.options = list(options) if options is not None else []
         g = torch.as_tensor(list(groups), dtype=torch.long)
         local = torch.zeros(O, dtype=torch.long)
@@ -321,7 +337,12 @@ class OptionSet(KernelModule):
             longest = max(e - s + 1 for _, s, e in segs)
             cap = int(min(c.max_step_cap, max(c.min_step_cap, round(c.step_cap_factor * longest))))
             opts.append(Option(n.id, -1 if n.parent is None else int(n.parent), group_of_model[n.model], 0, cap, segs))
-        self = cls(num_runs, [tree.models[m].abstraction for m in used], [o.group for o in opts],
+        abstractions = [tree.models[m].abstraction for m in used]
+        if c.local_basis is not None:  # one group per option, its abstraction scaled to its demonstrated box
+            states, _ = demonstrated_pairs(tree, opts)
+            abstractions = [local_abstraction(abstractions[o.group], x, c.local_basis) for o, x in zip(opts, states)]
+            opts = [dataclasses.replace(o, group=k) for k, o in enumerate(opts)]
+        self = cls(num_runs, abstractions, [o.group for o in opts],
                    [o.parent for o in opts], [o.step_cap for o in opts], c, num_actions=num_actions, options=opts,
                    dtype=dtype)
         self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
@@ -563,6 +584,8 @@ class OptionSet(KernelModule):
         ended, success = self.terminates(t.next, t.option, t.steps, t.success)
         if self.learning:
             executing, target = (t.option >= 0) & t.active, success | t.goal
+            if self.timeout_terminal:
+                target = target | ended
             u = (executing & self.learns_at(t.s, t.option)).nonzero().squeeze(-1)
             self._q_update(t.s, t.next, u, t.action, t.reward, target[u], t.option[u])
             self.margin_update(t.s.run[u], t.option[u], generator)
@@ -594,7 +617,7 @@ class OptionSet(KernelModule):
             view(t.steps), self.np("step_cap"), ended_np, success_np, view(t.active), learning, W,
             q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"), self.np("parent"), view(inside),
             self.update_inside_only, view(t.action), view(t.reward), self.termination_reward, q.gamma, q.alpha,
-            executing, target, block)
+            self.timeout_terminal, executing, target, block)
         if self.large_margin and n:
             u = torch.rand(n, generator=generator, dtype=torch.float64)
             kernels.option_margin(W, q.np("step_scales"), grp.np("demo_phi"), grp.np("demo_action"),
