@@ -338,9 +338,9 @@ class OptionSet(KernelModule):
             cap = int(min(c.max_step_cap, max(c.min_step_cap, round(c.step_cap_factor * longest))))
             opts.append(Option(n.id, -1 if n.parent is None else int(n.parent), group_of_model[n.model], 0, cap, segs))
         abstractions = [tree.models[m].abstraction for m in used]
-        if c.local_basis is not None:  # one group per option, its abstraction scaled to its demonstrated box
-            states, _ = demonstrated_pairs(tree, opts)
-            abstractions = [local_abstraction(abstractions[o.group], x, c.local_basis) for o, x in zip(opts, states)]
+        if c.local_basis is not None:  # one group per option, its abstraction scaled to its segments' box
+            abstractions = [local_abstraction(abstractions[o.group], tree.member_states(o.id), c.local_basis)
+                            for o in opts]
             opts = [dataclasses.replace(o, group=k) for k, o in enumerate(opts)]
         self = cls(num_runs, abstractions, [o.group for o in opts],
                    [o.parent for o in opts], [o.step_cap for o in opts], c, num_actions=num_actions, options=opts,
