@@ -116,6 +116,12 @@ class _RidgeImitation(Imitation):
             grp.q.weight[:, o.local] += float(self.margin) * w.T.to(grp.q.weight)
 
 
+def _imitation_prior(c):
+    """The imitation as a fixed acting preference (TD learns the least-squares values alone), no large margin."""
+    c.options.init = [LeastSquares(), Imitation(prior=True)]
+    c.options.large_margin = 0.0
+
+
 def _ridge(c):
     c.options.init = [LeastSquares(), _RidgeImitation()]
 
@@ -136,10 +142,11 @@ VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywh
             "negatives-0.1": _set("options.initiation.negative_ratio", 0.1),
             "options-epsilon-0": _set("options.epsilon", 0.0), "manager-epsilon-0.001": _set("manager.epsilon", 0.001),
             "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge,
-            "options-alpha-0.0001": _set("options.alpha", 0.0001),
+            "options-alpha-0.0001": _set("options.alpha", 0.0001), "options-alpha-0.00005": _set("options.alpha", 0.00005),
             "large-margin-100000": _set("options.large_margin", 100000.0),
             "timeout-terminal": _set("options.timeout_terminal", True),
-            "local-basis-0.1": _set("options.local_basis", 0.1), "local-basis-0.5": _set("options.local_basis", 0.5)}
+            "imitation-prior": _imitation_prior,
+}
 
 
 def apply_variant(name: str, config) -> None:

@@ -108,6 +108,10 @@ def report(done, tr, tree) -> None:
     n_fail = sum(x[4] for x in done if x[4] >= caps[x[2]])
     print(f"all options: {n_fail / max(n_all, 1):.2f} of their steps in failed executions; "
           f"{n_all / L.steps.numpy().sum():.2f} of all steps under options")
+    episodes = sorted({x[1] for x in done})
+    share = [sum(x[4] for x in done if x[1] == e and x[4] >= caps[x[2]]) / max(sum(x[4] for x in done if x[1] == e), 1)
+             for e in episodes]
+    print(f"  steps in failed executions per episode: {' '.join(f'{v:.2f}' for v in share)}")
 
 
 def main() -> None:
@@ -116,8 +120,10 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--runs", type=int, default=8)
     p.add_argument("--episodes", type=int, default=8)
-    p.add_argument("--variant", default="default", choices=list(bench.VARIANTS))
+    p.add_argument("--variant", default="default", help="a bench_cst_learning.py variant; a+b: both")
     a = p.parse_args()
+    if any(part not in bench.VARIANTS for part in a.variant.split("+")):
+        raise SystemExit(f"unknown variant {a.variant!r}; known: {list(bench.VARIANTS)}")
     torch.set_num_threads(1)
     print(f"{a.tree}, seed {a.seed}, {a.runs} runs x {a.episodes} episodes, variant {a.variant}")
     report(*record(a.tree, a.seed, a.runs, a.episodes, a.variant))

@@ -252,3 +252,34 @@ def test_a_time_out_bootstraps_or_is_terminal(timeout_terminal):
                          torch.ones(2, dtype=torch.bool)))
     expect = w[2] + 0.5 * (delta.sum() * phi[0]) * q.step_scales.double()  # both deltas from the weights before
     torch.testing.assert_close(q.weight[0, 1, 2].double(), expect, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_the_acting_preference_moves_the_policy_and_not_the_td_values(backend):
+    """``set_prior``: the options act greedily in ``Q + prior`` (both backends), while a TD step
+    moves ``Q`` by ``alpha c delta phi`` with ``delta`` from ``Q`` alone."""
+    opts = OptionSet(1, [X], [0, 0], [-1, 0], [5, 7], OptionLearning(alpha=0.5, order=2, update_inside_only=False),
+                     num_actions=3, backend=backend)
+    q = opts.groups[0].q
+    g = torch.Generator().manual_seed(4)
+    q.weight.copy_(torch.randn(q.weight.shape, generator=g))
+    prior = 5.0 * torch.randn(3, q.weight.shape[-1], generator=g)
+    opts.set_prior(1, prior)
+    x = torch.linspace(0.0, 1.0, 41).unsqueeze(-1)
+    s = Observed(x, torch.zeros(41, dtype=torch.long))
+    phi = opts.features(s).double()
+    option = torch.tensor([0, 1]).repeat(21)[:41]
+    choice = torch.full((41,), -1)
+    values = torch.einsum("bam,bm->ba", q.weight[0][option].double(), phi)
+    values[option == 1] += phi[option == 1] @ prior.double().T
+    a = opts.act(s, option, choice, greedy=True)
+    assert torch.equal(a, values.argmax(-1)) and (a != (phi @ q.weight[0, 1].double().T).argmax(-1)).any()
+    w = q.weight[0, 1].double().clone()
+    nxt = Observed(x[1:2] + 0.1, torch.zeros(1, dtype=torch.long))  # row 1: option 1 at x = 0.025
+    delta = -1.0 + (opts.features(nxt).double() @ w.T).max() - phi[1] @ w[a[1]]
+    one = torch.ones(1, dtype=torch.long)
+    s1 = Observed(x[1:2], torch.zeros(1, dtype=torch.long))
+    opts.step(Transition(s1, nxt, a[1:2], torch.tensor([-1.0], dtype=torch.float64), torch.zeros(1, dtype=torch.bool),
+                         one, one, torch.ones(1, dtype=torch.bool)))
+    torch.testing.assert_close(q.weight[0, 1, a[1]].double(), w[a[1]] + 0.5 * delta * phi[1] * q.step_scales.double(),
+                               rtol=1e-5, atol=1e-5)

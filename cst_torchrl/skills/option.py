@@ -171,7 +171,6 @@ class OptionConfig(OptionLearning):
     epsilon: float = 0.0
     termination_reward: Optional[float] = None
     large_margin: Optional[float] = None
-    local_basis: Optional[float] = None
     step_cap_factor: float = 2.0
     min_step_cap: int = 50
     max_step_cap: int = 500
@@ -205,18 +204,6 @@ class OptionConfig(OptionLearning):
         self.init = steps
         if isinstance(self.initiation, dict):
             self.initiation = InitiationConfig(**self.initiation)
-
-
-def local_abstraction(abstraction: Abstraction, states: Tensor, pad: float) -> Abstraction:
-    """``abstraction`` with its bounds narrowed to the bounding box of ``states [n, D]`` (raw
-    observations), widened by ``pad`` times the box's span on each side and kept inside the
-    original bounds (a span under 1e-3 of the original counts as that much)."""
-    lo0, hi0 = torch.tensor(abstraction.low, dtype=torch.float64), torch.tensor(abstraction.high, dtype=torch.float64)
-    x = states.double()[:, list(abstraction.columns)]
-    lo, hi = x.min(0).values, x.max(0).values
-    span = (hi - lo).maximum((hi0 - lo0) * 1e-3)
-    low, high = torch.maximum(lo - pad * span, lo0), torch.minimum(hi + pad * span, hi0)
-    return Abstraction(f"{abstraction.name}@local", abstraction.columns, low.tolist(), high.tolist(), abstraction.motor)
 
 
 @dataclass(frozen=True)
@@ -337,12 +324,7 @@ class OptionSet(KernelModule):
             longest = max(e - s + 1 for _, s, e in segs)
             cap = int(min(c.max_step_cap, max(c.min_step_cap, round(c.step_cap_factor * longest))))
             opts.append(Option(n.id, -1 if n.parent is None else int(n.parent), group_of_model[n.model], 0, cap, segs))
-        abstractions = [tree.models[m].abstraction for m in used]
-        if c.local_basis is not None:  # one group per option, its abstraction scaled to its segments' box
-            abstractions = [local_abstraction(abstractions[o.group], tree.member_states(o.id), c.local_basis)
-                            for o in opts]
-            opts = [dataclasses.replace(o, group=k) for k, o in enumerate(opts)]
-        self = cls(num_runs, abstractions, [o.group for o in opts],
+        self = cls(num_runs, [tree.models[m].abstraction for m in used], [o.group for o in opts],
                    [o.parent for o in opts], [o.step_cap for o in opts], c, num_actions=num_actions, options=opts,
                    dtype=dtype)
         self.options = [Option(o.id, o.parent, o.group, int(self.local[o.id]), o.step_cap, o.segments) for o in opts]
@@ -382,6 +364,16 @@ class OptionSet(KernelModule):
             grp.register_buffer("demo_first", torch.cumsum(count, 0) - count, persistent=False)
             grp.register_buffer("demo_count", count, persistent=False)
             grp.drop_views()
+
+    @torch.no_grad()
+    def set_prior(self, option: int, values: Tensor) -> None:
+        """Add ``values [A, m_g]`` (weights over the group's features) to ``option``'s acting
+        preference in every run: its policy is greedy in ``Q + prior``, while TD learns ``Q`` alone
+        (the group's ``prior [R, O_g, A, m_g]`` buffer, made on first use)."""
+        grp = self.groups[int(self.group[option])]
+        if not hasattr(grp, "prior"):
+            grp.register_buffer("prior", torch.zeros_like(grp.q.weight))
+        grp.prior[:, int(self.local[option])] += values.to(grp.prior)
 
     # ------------------------------------------------------------------ per-step queries
     def _split(self, option: Tensor):
@@ -495,6 +487,18 @@ class OptionSet(KernelModule):
             out[rows] = grp.q.q_values(grp.features(s.obs[rows]), s.run[rows], loc)
         return out
 
+    def _acting_values(self, s: Observed, option: Tensor) -> Tensor:
+        """:meth:`q_values` plus the options' acting preference where they have one (:meth:`set_prior`)."""
+        q = self.q_values(s, option)
+        opt = option.clamp(min=0)
+        for k, (grp, rows, loc) in enumerate(self._split(opt)):
+            if hasattr(grp, "prior"):
+                r = s.run if rows is None else s.run[rows]
+                phi = self.features(s) if rows is None else grp.features(s.obs[rows])
+                pv = torch.einsum("bam,bm->ba", grp.prior[r, loc], phi.to(grp.prior))
+                q = q + pv if rows is None else q.index_add(0, rows, pv)
+        return q
+
     def act(self, s: Observed, option: Tensor, choice: Tensor, generator: Optional[torch.Generator] = None,
             greedy: bool = False) -> Tensor:
         """The rows' primitive actions ``[B]`` long: the executing ``option``'s epsilon-greedy
@@ -502,15 +506,16 @@ class OptionSet(KernelModule):
         eps = 0.0 if greedy else self._first.q.epsilon
         if self._kernels(option):
             grp = self._first
-            W = grp.q.weight
+            W = grp.q.weight if not hasattr(grp, "prior") else (grp.q.weight + grp.prior)
             u = torch.rand(option.shape[0] * (2 * self.num_actions + 1), generator=generator)
             action = torch.empty(option.shape[0], dtype=torch.long)
-            kernels.option_act(s.np(self.features(s)), grp.q.np("weight", (-1, *W.shape[2:])), W.shape[1],
+            W_np = grp.q.np("weight", (-1, *W.shape[2:])) if W is grp.q.weight else view(W.reshape(-1, *W.shape[2:]))
+            kernels.option_act(s.np(self.features(s)), W_np, W.shape[1],
                                s.run_np, self.np("local"), view(option), view(choice), view(u), float(eps),
                                np.empty((option.shape[0], self.num_actions), dtype=view(W[:0, 0, 0]).dtype),
                                view(action))
             return action
-        a = epsilon_greedy(self.q_values(s, option), eps, generator, backend=self.backend)
+        a = epsilon_greedy(self._acting_values(s, option), eps, generator, backend=self.backend)
         return torch.where(option >= 0, a, choice)
 
     # ------------------------------------------------------------------ learning
