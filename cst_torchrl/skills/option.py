@@ -491,7 +491,7 @@ class OptionSet(KernelModule):
         """:meth:`q_values` plus the options' acting preference where they have one (:meth:`set_prior`)."""
         q = self.q_values(s, option)
         opt = option.clamp(min=0)
-        for k, (grp, rows, loc) in enumerate(self._split(opt)):
+        for grp, rows, loc in self._split(opt):
             if hasattr(grp, "prior"):
                 r = s.run if rows is None else s.run[rows]
                 phi = self.features(s) if rows is None else grp.features(s.obs[rows])
