@@ -46,9 +46,8 @@ def record(tree_path: str, seed: int, runs: int, episodes: int, variant: str, ca
     done: list = []
     env_step = env.step
 
-    def step(td):  # the loop's chosen option per row, read before the env moves
-        cst = td.get("cst")
-        option, decision = cst.get("option").reshape(-1).tolist(), cst.get("decision").reshape(-1).tolist()
+    def step(td):  # the loop's chosen option per row, read before the env moves (a decision: its first step)
+        option, decision = tr.state.option.tolist(), (tr.state.steps == 1).tolist()
         obs, ep = td.get("observation"), tr.log.count.tolist()
         for r in range(runs):
             if ep[r] >= episodes:  # a finished run's row steps on, unrecorded
