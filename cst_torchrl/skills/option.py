@@ -28,7 +28,8 @@ Every tree node becomes an option ``o``:
   reward] by adding in a termination reward"; without it a non-root option's demonstrated actions
   would be the only ones pushed *below* the untried actions' zero initial values by replay). A
   root's target is the goal, whose reward the domain already pays, so it gets nothing extra.
-  Steps that reach the target are terminal (no bootstrap); a time-out bootstraps.
+  Steps that reach the target are terminal (no bootstrap); a time-out bootstraps (with
+  ``timeout_terminal``, an opt-in deviation, docs/deviations.md, 41, it is terminal: worth 0).
   With ``update_inside_only`` (a deviation, the default) an execution learns only from
   the steps that start inside the option's own initiation set: an option that drifts off its
   region keeps running toward its target, but its transitions there, with bootstraps from the
@@ -145,8 +146,9 @@ class OptionConfig(OptionLearning):
         order: Fourier order of the option policies (paper: 3).
         alpha: the options' Q-learning step size, scaled per feature (**0: the policies keep their
             initialisation**, a deviation, docs/deviations.md, 36: on eight PinBall trees
-            Q-learning at the paper's 0.0005 made the agents worse over 50 episodes; the
-            initiation sets and the manager still learn).
+            Q-learning at the paper's 0.0005 made the agents worse over 50 episodes, and the best
+            learning rule measured since, item 41, is below frozen options on all five held-out
+            Figure-4 pairs; the initiation sets and the manager still learn).
         epsilon: the options' exploration rate (**0: greedy**, a deviation, docs/deviations.md, 37;
             the paper: 0.01; set it with ``alpha > 0``).
         gamma: Q-learning's discount (paper: 1).
