@@ -264,22 +264,23 @@ def test_the_acting_preference_moves_the_policy_and_not_the_td_values(backend):
     g = torch.Generator().manual_seed(4)
     q.weight.copy_(torch.randn(q.weight.shape, generator=g))
     prior = 5.0 * torch.randn(3, q.weight.shape[-1], generator=g)
-    opts.set_prior(1, prior)
+    opts.set_prior(0, prior)  # the root: its target is the goal, not reached here
     x = torch.linspace(0.0, 1.0, 41).unsqueeze(-1)
     s = Observed(x, torch.zeros(41, dtype=torch.long))
     phi = opts.features(s).double()
     option = torch.tensor([0, 1]).repeat(21)[:41]
     choice = torch.full((41,), -1)
     values = torch.einsum("bam,bm->ba", q.weight[0][option].double(), phi)
-    values[option == 1] += phi[option == 1] @ prior.double().T
+    values[option == 0] += phi[option == 0] @ prior.double().T
     a = opts.act(s, option, choice, greedy=True)
-    assert torch.equal(a, values.argmax(-1)) and (a != (phi @ q.weight[0, 1].double().T).argmax(-1)).any()
-    w = q.weight[0, 1].double().clone()
-    nxt = Observed(x[1:2] + 0.1, torch.zeros(1, dtype=torch.long))  # row 1: option 1 at x = 0.025
-    delta = -1.0 + (opts.features(nxt).double() @ w.T).max() - phi[1] @ w[a[1]]
+    assert torch.equal(a, values.argmax(-1))
+    assert (a[option == 0] != (phi[option == 0] @ q.weight[0, 0].double().T).argmax(-1)).any()  # the prior matters
+    w = q.weight[0, 0].double().clone()
+    nxt = Observed(x[:1] + 0.1, torch.zeros(1, dtype=torch.long))  # row 0: option 0 at x = 0
+    delta = -1.0 + (opts.features(nxt).double() @ w.T).max() - phi[0] @ w[a[0]]
     one = torch.ones(1, dtype=torch.long)
-    s1 = Observed(x[1:2], torch.zeros(1, dtype=torch.long))
-    opts.step(Transition(s1, nxt, a[1:2], torch.tensor([-1.0], dtype=torch.float64), torch.zeros(1, dtype=torch.bool),
-                         one, one, torch.ones(1, dtype=torch.bool)))
-    torch.testing.assert_close(q.weight[0, 1, a[1]].double(), w[a[1]] + 0.5 * delta * phi[1] * q.step_scales.double(),
+    s1 = Observed(x[:1], torch.zeros(1, dtype=torch.long))
+    opts.step(Transition(s1, nxt, a[:1], torch.tensor([-1.0], dtype=torch.float64), torch.zeros(1, dtype=torch.bool),
+                         0 * one, one, torch.ones(1, dtype=torch.bool)))
+    torch.testing.assert_close(q.weight[0, 0, a[0]].double(), w[a[0]] + 0.5 * delta * phi[0] * q.step_scales.double(),
                                rtol=1e-5, atol=1e-5)
