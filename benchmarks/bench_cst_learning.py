@@ -12,7 +12,9 @@ measurements: ``cap-*`` the options' step cap factor, ``ls-termination`` a least
 holds the termination reward (this script's own init step, not adopted), ``init-*-sweeps`` the
 initiation sets' sweeps per new point, ``negatives-*`` their pseudo-negatives per positive in
 the first fit, ``*-alpha-*`` the learners' step sizes, ``imitation-ridge`` the regression
-imitation, the default before the classifier); all variants train
+imitation, the default before the classifier; issue 25's learning rules, to combine with a rate:
+``timeout-terminal`` (a time-out ends the option's TD target), ``imitation-prior`` (the imitation
+as a fixed acting preference, no large margin), ``large-margin-100000``); all variants train
 ``--runs`` agents for ``--episodes`` episodes (cap ``--cap`` actions) from the same tree and seed,
 one process per variant (``--jobs`` at a time, one thread each); ``a+b`` applies variant ``a``, then ``b``.
 
