@@ -12,7 +12,9 @@ measurements: ``cap-*`` the options' step cap factor, ``ls-termination`` a least
 holds the termination reward (this script's own init step, not adopted), ``init-*-sweeps`` the
 initiation sets' sweeps per new point, ``negatives-*`` their pseudo-negatives per positive in
 the first fit, ``*-alpha-*`` the learners' step sizes, ``imitation-ridge`` the regression
-imitation, the default before the classifier); all variants train
+imitation, the default before the classifier; issue 25's learning rules, to combine with a rate:
+``timeout-terminal`` (a time-out ends the option's TD target), ``imitation-prior`` (the imitation
+as a fixed acting preference, no large margin), ``large-margin-100000``); all variants train
 ``--runs`` agents for ``--episodes`` episodes (cap ``--cap`` actions) from the same tree and seed,
 one process per variant (``--jobs`` at a time, one thread each); ``a+b`` applies variant ``a``, then ``b``.
 
@@ -116,6 +118,12 @@ class _RidgeImitation(Imitation):
             grp.q.weight[:, o.local] += float(self.margin) * w.T.to(grp.q.weight)
 
 
+def _imitation_prior(c):
+    """The imitation as a fixed acting preference (TD learns the least-squares values alone), no large margin."""
+    c.options.init = [LeastSquares(), Imitation(prior=True)]
+    c.options.large_margin = 0.0
+
+
 def _ridge(c):
     c.options.init = [LeastSquares(), _RidgeImitation()]
 
@@ -135,7 +143,12 @@ VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywh
             "negatives-0.25": _set("options.initiation.negative_ratio", 0.25),
             "negatives-0.1": _set("options.initiation.negative_ratio", 0.1),
             "options-epsilon-0": _set("options.epsilon", 0.0), "manager-epsilon-0.001": _set("manager.epsilon", 0.001),
-            "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge}
+            "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge,
+            "options-alpha-0.0001": _set("options.alpha", 0.0001), "options-alpha-0.00005": _set("options.alpha", 0.00005),
+            "large-margin-100000": _set("options.large_margin", 100000.0),
+            "timeout-terminal": _set("options.timeout_terminal", True),
+            "imitation-prior": _imitation_prior,
+}
 
 
 def apply_variant(name: str, config) -> None:
