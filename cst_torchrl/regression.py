@@ -229,8 +229,17 @@ class SufficientStats:
         return logdet, self.S - (self.b * sol).sum(-1)
 
     def weights(self, prior: EvidencePrior) -> Tensor:
-        """Posterior mean weights ``P^{-1} b`` (a least-squares value fit of the segment), ``[..., m]``."""
-        return posterior_solve(self.A, self.b, prior.weight_var)[1]
+        """Posterior mean weights ``P^{-1} b`` (a least-squares value fit of the segment), ``[..., m]``:
+        by LU (the options' least-squares start has always had these numbers), and where ``P`` is
+        singular in floating point by :func:`posterior_solve`'s guarded solve."""
+        m = self.b.shape[-1]
+        P = self.A + torch.eye(m, dtype=self.A.dtype, device=self.A.device) / prior.weight_var
+        sol, info = torch.linalg.solve_ex(P, self.b.unsqueeze(-1))
+        sol = sol.squeeze(-1)
+        bad = (info != 0) | ~torch.isfinite(sol).all(-1)
+        if bool(bad.any()):
+            sol = torch.where(bad.unsqueeze(-1), posterior_solve(self.A, self.b, prior.weight_var)[1], sol)
+        return sol
 
     def to_dict(self) -> dict[str, Tensor]:
         return {"A": self.A, "b": self.b, "S": self.S, "n": self.n}
