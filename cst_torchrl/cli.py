@@ -26,9 +26,17 @@ __all__ = ["main", "build_parser", "interrupted"]
 def _segment(args: argparse.Namespace) -> int:
     from cst_torchrl.experiments.segment import run
 
+    from cst_torchrl.engine import Engine, EngineConfig
+
+    engine = None  # the command's rule (cst_torchrl.experiments.segment): the default engine for large data
+    if (args.engine, args.workers, args.ray_address) != (None, None, None):
+        default = EngineConfig()
+        kind = args.engine or ("ray" if args.ray_address else default.engine)
+        engine = EngineConfig(Engine(kind), default.workers if args.workers is None else args.workers,
+                              args.ray_address)
     run(args.data, args.models, out=args.out, plot=args.plot, expected_length=args.expected_length,
         num_kept=args.num_kept, max_particles=args.max_particles, gamma=args.gamma, weight_var=args.weight_var,
-        u=args.u, v=args.v, seed=args.seed)
+        u=args.u, v=args.v, seed=args.seed, engine=engine)
     return 0
 
 
@@ -92,6 +100,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--u", type=float, help="noise prior InvGamma(v/2, u/2): u (1)")
     s.add_argument("--v", type=float, help="noise prior InvGamma(v/2, u/2): v (1)")
     s.add_argument("--seed", type=int, default=0, help="seed of the resampling draws")
+    # where the trajectories are segmented (cst_torchrl.engine); the chains are the same on every engine
+    s.add_argument("--engine", choices=["local", "ray"],
+                   help="segment on spawned local processes or Ray tasks (default: in this process, or local "
+                        "processes for data of 10^6 trajectory-steps or more)")
+    s.add_argument("--workers", type=int, help="local processes, or a local Ray instance's CPUs (2)")
+    s.add_argument("--ray-address", help="the Ray cluster of --engine ray (default: a local instance)")
     s.set_defaults(func=_segment)
     p = sub.add_parser("pinball", help="the paper's PinBall pipeline: demonstrations, skill tree, Figure 3, learning")
     p.add_argument("overrides", nargs="*", help="Hydra overrides of configs/pinball.yaml, e.g. train.runs=4 seed=1")

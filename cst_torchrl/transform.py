@@ -40,6 +40,14 @@ then merges into the tree from its last segment, which may not be the goal); wit
 ``incomplete="skip"`` its steps get ``-1`` / ``False`` and it stays out of the tree. To merge only
 trajectories that reached the goal, set ``done_key=("next", "terminated")``.
 
+Where a write is segmented (``engine``). By default in this process: a replay buffer's writes are
+usually small, and a worker's start (importing torch and loading the compiled kernels, 3-7 s here)
+costs more than a write of a few thousand steps. With ``engine=EngineConfig(...)``
+(:mod:`cst_torchrl.engine`: local processes, or Ray) a write of at least ``engine_min_steps`` steps
+(default 50,000) is segmented there, its trajectories split over the workers, which stay up for the
+next write (``cst_torchrl.engine.shutdown()`` releases them); the chains are the same as in this
+process, so is the tree. The merge into the tree stays here (it is sequential).
+
 Alignment (``alignment_variance``). Each trajectory of a write is segmented with the paper's
 alignment bias toward the changepoint states of every trajectory already in the tree (earlier
 writes, or the tree passed in), in the space of ``alignment_abstraction`` (default: the first
@@ -64,6 +72,7 @@ from torchrl.envs.transforms import Transform
 
 from cst_torchrl.basis import Abstraction
 from cst_torchrl.changepoint import AlignmentBias, ChangepointDetector
+from cst_torchrl.engine import EngineConfig, check_engine
 from cst_torchrl.presets import load_preset
 from cst_torchrl.skills.chain import SkillChain
 from cst_torchrl.skills.tree import SkillTree
@@ -104,6 +113,8 @@ class CSTTransform(Transform):
         alignment_variance: if set, bias segmentation toward earlier changepoints (module docstring).
         alignment_abstraction: the space of that bias (default: the first model's abstraction).
         incomplete: ``"raise"``, ``"segment"`` or ``"skip"`` a trajectory without a final done.
+        engine: where writes of at least ``engine_min_steps`` steps are segmented (an
+            :class:`~cst_torchrl.engine.EngineConfig`; ``None``, the default: in this process).
     """
 
     def __init__(
@@ -128,6 +139,8 @@ class CSTTransform(Transform):
         alignment_variance: float | None = None,
         alignment_abstraction: Abstraction | None = None,
         incomplete: Literal["raise", "segment", "skip"] = "raise",
+        engine: EngineConfig | None = None,
+        engine_min_steps: int = 50_000,
     ) -> None:
         if isinstance(detector, (str, Path)):
             detector = load_preset(detector).detector()
@@ -144,6 +157,8 @@ class CSTTransform(Transform):
             raise ValueError(f"incomplete must be 'raise', 'segment' or 'skip', got {incomplete!r}")
         if alignment_variance is not None and not alignment_variance > 0:
             raise ValueError("alignment_variance must be positive")
+        if engine is not None:
+            check_engine(engine)
         in_keys = [observation_key, reward_key] + ([motor_key] if motor_key is not None else [])
         out_keys = [skill_key, model_key, changepoint_key]
         super().__init__(in_keys=in_keys, out_keys=out_keys)
@@ -159,6 +174,7 @@ class CSTTransform(Transform):
         self.alignment_variance = alignment_variance
         self.alignment_abstraction = alignment_abstraction or detector.models[0].abstraction
         self.incomplete = incomplete
+        self.engine, self.engine_min_steps = engine, engine_min_steps
         #: chains this transform segmented, in write order (``tree.chains`` also holds a given tree's)
         self.chains: list[SkillChain] = []
         #: the tree index of each chain in :attr:`chains`
@@ -236,6 +252,7 @@ class CSTTransform(Transform):
             chains = self.detector.segment(
                 obs[index], reward[index], lengths=lengths, motor=None if motor is None else motor[index],
                 alignment=self._alignment(), generator=self.generator,
+                engine=self.engine if int(lengths.sum()) >= self.engine_min_steps else None,
             )
             cut = [slice(s, s + l) for s, l in zip(starts.tolist(), lengths.tolist())]
             ids = self._merge(chains, [obs[c] for c in cut], [reward[c] for c in cut],

@@ -15,15 +15,18 @@ feature counts share the slots by zero-padding features to the largest ``m``: a 
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from cst_torchrl.basis import Abstraction, Model
 from cst_torchrl._kernels import check_backend
+from cst_torchrl.engine import EngineConfig, imap
 from cst_torchrl.changepoint._backend import choose_backend
 from cst_torchrl.changepoint.alignment import AlignmentBias
 from cst_torchrl.changepoint.blocks import BlockRecursion
@@ -132,6 +135,8 @@ class ChangepointDetector:
         motor: Tensor | None = None,
         alignment: AlignmentBias | Sequence[AlignmentBias | None] | None = None,
         generator: torch.Generator | None = None,
+        seeds: Tensor | None = None,
+        engine: EngineConfig | None = None,
     ) -> SkillChain | list[SkillChain]:
         """Segment trajectories into skill chains.
 
@@ -147,6 +152,13 @@ class ChangepointDetector:
             generator: the source of every random draw: one seed per trajectory for its own
                 counter-based stream of resampling draws, so a trajectory's chain does not depend
                 on what else is in the batch.
+            seeds: ``[B]`` (int64) those seeds themselves, instead of drawing them from
+                ``generator`` (a caller that splits its trajectories over several calls).
+            engine: an :class:`~cst_torchrl.engine.EngineConfig`: the trajectories are split into
+                parts of about equal steps, segmented on its workers (:func:`cst_torchrl.engine.imap`;
+                the workers are kept for the next call), and come back as the same chains as in this
+                process (each one depends only on its own data, seed and the batch's prior).
+                ``None`` (the default): here.
 
         Returns:
             A :class:`SkillChain`, or a list of them for batched input.
@@ -180,7 +192,13 @@ class ChangepointDetector:
         allowed, switch = self._motor_masks(motor, B, T, obs.device)
         prior = self.prior_for([y[b, : lengths[b]] for b in range(B)], direct=target is not None)
         # one seed per trajectory: its resampling draws do not depend on the rest of the batch
-        seeds = torch.randint(0, 2**62, (B,), generator=generator).to(obs.device)
+        if seeds is None:
+            seeds = torch.randint(0, 2**62, (B,), generator=generator)
+        seeds = torch.as_tensor(seeds, dtype=torch.long).reshape(-1).to(obs.device)
+        if seeds.shape != (B,):
+            raise ValueError(f"seeds must be [B] = [{B}], got {tuple(seeds.shape)}")
+        if engine is not None and B > 1:
+            return self._segment_on(engine, obs, y, lengths, motor, alignment, seeds, prior, target is not None)
         chains = [None] * B
         for b in torch.nonzero(lengths < self.exact_below).flatten().tolist():
             n = int(lengths[b])
@@ -208,6 +226,48 @@ class ChangepointDetector:
         return chains[0] if single else chains
 
     # ------------------------------------------------------------------ internals
+    def _segment_on(self, engine: EngineConfig, obs: Tensor, y: Tensor, lengths: Tensor, motor: Tensor | None,
+                    alignment, seeds: Tensor, prior: EvidencePrior, direct: bool) -> list[SkillChain]:
+        """``segment`` of the batch on ``engine``: parts of rows, each one ``segment`` call there with
+        its rows' seeds and the batch's prior, whose chains travel as arrays (:func:`_pack_chains`).
+
+        A part holds whole chunks of the particle filter's rows as this process would make them
+        (longest first, ``batch_chunk`` at a time; inside the part its rows sort into the same
+        chunks), and rows of the exact DP (one trajectory at a time anyway), so every computation
+        is the one made here, on the same numbers: the chains are bit for bit this process's. The
+        chunks and rows go to up to four parts a worker, longest work first to the lightest part."""
+        B = obs.shape[0]
+        if isinstance(alignment, AlignmentBias):
+            alignment = [alignment] * B
+        n = lengths.cpu()
+        order = torch.argsort(n, descending=True, stable=True)
+        filtered = order[n[order] >= self.exact_below]
+        units = [filtered[lo : lo + self.batch_chunk] for lo in range(0, filtered.numel(), self.batch_chunk)]
+        units += [torch.tensor([b]) for b in torch.nonzero(n < self.exact_below).flatten().tolist()]
+        cost = [float((n[u].double() ** (2 if int(n[u[0]]) < self.exact_below else 1)).sum()) for u in units]
+        parts: list[list[Tensor]] = [[] for _ in range(min(len(units), 4 * engine.workers))]
+        load = [0.0] * len(parts)
+        for k in sorted(range(len(units)), key=lambda k: -cost[k]):
+            lightest = min(range(len(parts)), key=load.__getitem__)
+            parts[lightest].append(units[k])
+            load[lightest] += cost[k]
+        detector = dataclasses.replace(self, prior=prior)
+        work, rows_of = [], []
+        for part in parts:
+            rows = torch.sort(torch.cat(part)).values  # in batch order: the part's own sort keeps the chunks
+            T = int(n[rows].max())
+            kw = dict(lengths=n[rows], seeds=seeds[rows].cpu(),
+                      motor=None if motor is None else motor[rows, :T].cpu(),
+                      alignment=None if alignment is None else [alignment[b] for b in rows.tolist()])
+            kw["target" if direct else "reward"] = y[rows, :T].cpu()
+            work.append((detector, obs[rows, :T].cpu(), kw))
+            rows_of.append(rows.tolist())
+        chains: list = [None] * B
+        for i, packed in imap(_segment_part, work, engine, keep=True):
+            for b, chain in zip(rows_of[i], _unpack_chains(packed, self.models, y.dtype)):
+                chains[b] = chain
+        return chains
+
     @property
     def num_features(self) -> int:
         return max(m.num_features for m in self.models)
@@ -261,6 +321,46 @@ class ChangepointDetector:
             stats = SufficientStats.from_rewards(model.features(x), r, gamma)
             segments.append(Segment(start, end - 1, q, model.name, float(stats.log_evidence(prior)), stats))
         return SkillChain(segments, obs.shape[0], log_prob)
+
+
+def _segment_part(work) -> tuple:
+    """One part of :meth:`ChangepointDetector._segment_on`, on a worker: its chains, packed."""
+    detector, obs, kw = work
+    return _pack_chains(detector.segment(obs, **kw))
+
+
+def _pack_chains(chains: Sequence[SkillChain]) -> tuple:
+    """Chains as a few numpy arrays (a pickle of many small tensors costs milliseconds a chain):
+    per chain its length, log-probability and segment count; per segment start, end, model,
+    log-evidence, and its statistics ``A``, ``b`` flattened end to end, ``S`` and ``n``."""
+    segs = [s for c in chains for s in c]
+    head = np.array([[c.length, len(c)] for c in chains], dtype=np.int64).reshape(-1, 2)
+    log_prob = np.array([c.log_prob for c in chains], dtype=np.float64)
+    ints = np.array([[s.start, s.end, s.model] for s in segs], dtype=np.int64).reshape(-1, 3)
+    floats = np.array([[s.log_evidence, float(s.stats.S)] for s in segs], dtype=np.float64).reshape(-1, 2)
+    counts = np.array([int(s.stats.n) for s in segs], dtype=np.int64)
+    A = np.concatenate([s.stats.A.reshape(-1).numpy() for s in segs]) if segs else np.zeros(0)
+    b = np.concatenate([s.stats.b.numpy() for s in segs]) if segs else np.zeros(0)
+    return head, log_prob, ints, floats, counts, A, b
+
+
+def _unpack_chains(packed: tuple, models: Sequence[Model], dtype: torch.dtype) -> list[SkillChain]:
+    """The chains of :func:`_pack_chains`, each segment's statistics as views of the arrays."""
+    head, log_prob, ints, floats, counts, A, b = packed
+    A, b = torch.from_numpy(A).to(dtype), torch.from_numpy(b).to(dtype)
+    S = torch.from_numpy(floats[:, 1]).to(dtype)
+    n = torch.from_numpy(counts)
+    m = [q.num_features for q in models]
+    chains, k, oa, ob = [], 0, 0, 0
+    for (length, count), lp in zip(head.tolist(), log_prob.tolist()):
+        segments = []
+        for (start, end, q), ev in zip(ints[k : k + count].tolist(), floats[k : k + count, 0].tolist()):
+            mq = m[q]
+            stats = SufficientStats(A[oa : oa + mq * mq].view(mq, mq), b[ob : ob + mq], S[k], n[k])
+            segments.append(Segment(start, end, q, models[q].name, ev, stats))
+            oa, ob, k = oa + mq * mq, ob + mq, k + 1
+        chains.append(SkillChain(segments, length, lp))
+    return chains
 
 
 def _warn_if_padded(obs: Tensor, y: Tensor) -> None:

@@ -19,8 +19,9 @@ from typing import Any, Dict, List, Optional
 from hydra.core.config_store import ConfigStore
 
 from cst_torchrl.agents.config import CSTConfig, FlatConfig, SkillChainingConfig
+from cst_torchrl.engine import Engine, EngineConfig
 
-__all__ = ["Logger", "Engine", "Figure4Config", "PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig",
+__all__ = ["Logger", "Engine", "EngineConfig", "Figure4Config", "PinballConfig", "DemosConfig", "SegmentConfig", "TrainConfig",
            "TrainCommandConfig", "EnvConfig", "DemoSourceConfig", "UBotConfig", "PriorConfig", "SCHEMAS",
            "logger_kind"]
 
@@ -97,15 +98,6 @@ class TrainConfig:
         logger_kind(self.logger)  # a logger that cannot be made is refused with the config, before any work
 
 
-class Engine(str, Enum):
-    """Where independent runs execute: ``local``, spawned processes on this machine (``workers`` of
-    them); ``ray``, Ray tasks on a local instance (``workers`` CPUs) or the cluster at ``ray_address``
-    (the ``[ray]`` extra)."""
-
-    local = "local"
-    ray = "ray"
-
-
 FIGURE4_AGENTS = ["cst", "skill_chaining", "prelearned", "replay_skill_chaining", "flat"]
 
 
@@ -127,9 +119,10 @@ class Figure4Config:
 
 
 @dataclass
-class PinballConfig:
+class PinballConfig(EngineConfig):
     """The paper's PinBall pipeline (``cst-torchrl pinball``); with ``figure4`` the Figure-4
-    comparison of ``fig4`` instead, its runs sharded over ``engine``."""
+    comparison of ``fig4`` instead. Its independent runs (the agents, or Figure 4's shards) run on
+    the engine of :class:`~cst_torchrl.engine.EngineConfig` (``engine``, ``workers``, ``ray_address``)."""
 
     layout: str = "pinball_hard_multi"
     seed: int = 0
@@ -139,9 +132,6 @@ class PinballConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     figure4: bool = False
     fig4: Figure4Config = field(default_factory=Figure4Config)
-    engine: Engine = Engine.local
-    workers: int = 2
-    ray_address: Optional[str] = None
 
 
 @dataclass
@@ -171,9 +161,10 @@ class DemoSourceConfig:
 
 
 @dataclass
-class TrainCommandConfig:
+class TrainCommandConfig(EngineConfig):
     """``cst-torchrl train``: env, demonstrations, segmentation (its preset: the models, detector
-    settings and prior) and merging, learning."""
+    settings and prior) and merging, learning; each agent trains as one work item of the engine
+    (:class:`~cst_torchrl.engine.EngineConfig`: ``engine``, ``workers``, ``ray_address``)."""
 
     env: EnvConfig = field(default_factory=EnvConfig)
     demos: DemoSourceConfig = field(default_factory=DemoSourceConfig)

@@ -15,9 +15,9 @@ and a contiguous block of the runs. A *shard* is one batch of runs of one agent:
   step (``benchmarks/RESULTS.md``, "Figure 4, all agents").
 
 A shard's numbers depend on nothing but the config. The shards run longest first (:data:`COST_ORDER`)
-on the ``engine``: spawned processes here (``local``, ``workers`` of them) or Ray tasks (``ray``: a
-local instance of ``workers`` CPUs, or the cluster at ``ray_address``); the results are the same
-either way.
+on the ``engine`` (:mod:`cst_torchrl.engine`): spawned processes here (``local``, ``workers`` of them)
+or Ray tasks (``ray``: a local instance of ``workers`` CPUs, or the cluster at ``ray_address``); the
+results are the same either way.
 
 Writes under ``out``: ``pair<p>/`` (demonstrations, ``skill_tree.pt``, ``figure3.png``),
 ``figure4.png`` (mean return per episode with the interquartile band, one line per agent),
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import importlib.util
 import json
 import time
 from pathlib import Path
@@ -38,7 +37,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cst_torchrl.experiments.config import FIGURE4_AGENTS, Engine, PinballConfig
+from cst_torchrl.engine import check_engine, imap
+from cst_torchrl.experiments.config import FIGURE4_AGENTS, PinballConfig
 
 __all__ = ["run", "shards", "run_shard", "map_shards", "summary_table", "ShardProgress"]
 
@@ -64,10 +64,7 @@ def shards(cfg: PinballConfig) -> list[tuple[str, int | None, list[int]]]:
     if f.pairs < 1 or R < 1 or cfg.train.episodes < 1:
         raise ValueError(f"figure4 needs fig4.pairs, train.runs and train.episodes >= 1 (got {f.pairs}, {R}, "
                          f"{cfg.train.episodes})")
-    if cfg.workers < 1:
-        raise ValueError(f"workers={cfg.workers}: give at least 1")
-    if cfg.engine is Engine.ray and importlib.util.find_spec("ray") is None:
-        raise ValueError("engine=ray needs the ray package (pip install -e '.[ray]')")
+    check_engine(cfg)
     work = []
     for a in sorted(f.agents, key=COST_ORDER.index):
         work += [(a, p, b) for p, b in enumerate(blocks(cfg))] if a in PER_PAIR else [(a, None, list(range(R)))]
@@ -183,31 +180,11 @@ def _run_shard(args):
 
 
 def map_shards(cfg: PinballConfig, work: list[tuple[str, int, list[int]]], trees: dict):
-    """Run the shards ``work`` on ``cfg.engine``; yield each record as its shard finishes."""
+    """Run the shards ``work`` on ``cfg``'s engine (:func:`cst_torchrl.engine.imap`); yield each
+    record as its shard finishes."""
     args = [(cfg, kind, p, runs, trees) for kind, p, runs in work]
-    if cfg.engine is Engine.ray:
-        import ray
-
-        started = not ray.is_initialized()
-        if started:
-            ray.init(address=cfg.ray_address, num_cpus=None if cfg.ray_address else cfg.workers,
-                     include_dashboard=False, log_to_driver=True)
-        try:
-            task = ray.remote(num_cpus=1)(run_shard)
-            pending = [task.remote(*a) for a in args]
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                yield ray.get(done[0])
-        finally:
-            if started:
-                ray.shutdown()
-        return
-    import multiprocessing as mp
-
-    with mp.get_context("spawn").Pool(min(cfg.workers, len(args))) as pool:
-        yield from pool.imap_unordered(_run_shard, args)
-        pool.close()  # let the workers exit on their own (see train.learn)
-        pool.join()
+    for _, record in imap(_run_shard, args, cfg):
+        yield record
 
 
 def _window_cells(ret: np.ndarray) -> list[str]:

@@ -80,9 +80,11 @@ def figure3(layout: str, tree: SkillTree, path: Path, pair=(0, 1)) -> None:
 
 def preset(cfg: PinballConfig) -> TrainCommandConfig:
     """The ``cst-torchrl train`` settings of the PinBall pipeline's learning stage: the batched
-    ``PinBallEnv`` of the layout (float64 observations), ``cfg.segment`` (its preset), ``cfg.train``."""
+    ``PinBallEnv`` of the layout (float64 observations), ``cfg.segment`` (its preset), ``cfg.train``,
+    the engine."""
     env = EnvConfig(factory="envs.pinball:PinBallEnv", kwargs={"layout": cfg.layout, "dtype": "float64"}, batched=True)
-    return TrainCommandConfig(env=env, seed=cfg.seed, out=cfg.out, segment=cfg.segment, train=cfg.train)
+    return TrainCommandConfig(env=env, seed=cfg.seed, out=cfg.out, segment=cfg.segment, train=cfg.train,
+                              engine=cfg.engine, workers=cfg.workers, ray_address=cfg.ray_address)
 
 
 def run(cfg: PinballConfig) -> dict:

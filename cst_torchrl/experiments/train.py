@@ -5,7 +5,8 @@ segmentation with a preset's models and detector (each demonstration biased towa
 changepoints of the ones before) -> skill tree (with the demonstrations' actions and rewards) -> CST agents,
 and optionally flat Sarsa agents, trained on the configured env (a gymnasium id through
 ``GymEnv``, or an importable ``EnvBase`` factory, batched or ``runs`` copies in a ``SerialEnv``),
-each agent in its own process -> ``learning_curves.png`` / ``goal_rate.png``, per-episode CSVs,
+each agent a work item of the engine (:mod:`cst_torchrl.engine`: its own spawned process by
+default, or a Ray task with ``engine=ray``) -> ``learning_curves.png`` / ``goal_rate.png``, per-episode CSVs,
 TorchRL CSV logs, the saved agents (``<agent>_agent.pt``) and ``summary.json`` under ``out``.
 ``cst-torchrl pinball`` is this pipeline with PinBall's settings (its planner's demonstrations,
 the PinBall preset, the batched ``PinBallEnv``) and Figure 3.
@@ -18,8 +19,6 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
-import os
-import signal
 import time
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 
 from cst_torchrl.agents import TrainingInterrupted
+from cst_torchrl.engine import Interrupted, check_engine, map_list
 from cst_torchrl.experiments.config import TrainCommandConfig, logger_kind
 from cst_torchrl.trajectories import load_trajectories
 
@@ -165,65 +165,27 @@ def train_agent(cfg: TrainCommandConfig, name: str, out: str) -> dict:
             "primitive_share": float(log.primitive_choices.sum()) / max(int(log.choices.sum()), 1)}
 
 
-_interrupted = False  # this worker process had its Ctrl-C: it starts no further training
-_training = False  # ... and is inside _train_in_worker, where a Ctrl-C stops it (idle, it ignores one)
-
-
-def _interrupt_once(signum, frame) -> None:
-    """A worker's SIGINT: the first one while it trains raises ``KeyboardInterrupt`` (``train``
-    then writes its checkpoint); later ones, the parent's forwarded copy among them, and one while
-    it waits for work (whose death would break the pool and kill the others) are only noted."""
-    global _interrupted
-    first, _interrupted = not _interrupted, True
-    if first and _training:
-        raise KeyboardInterrupt
-
-
-def _init_worker() -> None:
-    signal.signal(signal.SIGINT, _interrupt_once)
-
-
-def _train_in_worker(cfg: TrainCommandConfig, name: str, out: str) -> dict:
-    """:func:`train_agent` in a worker: an interruption is a record ``{"interrupted": checkpoint}``."""
-    global _training
-    _training = True
+def _train_in_worker(work: tuple[TrainCommandConfig, str, str]) -> dict:
+    """:func:`train_agent` as one work item of the engine: an interruption is a record
+    ``{"interrupted": checkpoint}`` (``train`` wrote the checkpoint before it raised)."""
     try:
-        if _interrupted:
-            return {"interrupted": None}
-        return train_agent(cfg, name, out)
+        return train_agent(*work)
     except TrainingInterrupted as e:
         return {"interrupted": None if e.checkpoint is None else str(e.checkpoint)}
-    finally:
-        _training = False
-
-
-def _outcome(future) -> dict:
-    """A worker's record after a Ctrl-C: a worker that stopped outside ``train`` wrote nothing."""
-    from concurrent.futures.process import BrokenProcessPool
-
-    try:
-        return future.result()
-    except (KeyboardInterrupt, BrokenProcessPool):
-        return {"interrupted": None}
 
 
 def train_agents(cfg: TrainCommandConfig, names: list[str], out: Path) -> list[dict]:
-    """The records of :func:`train_agent` for each agent of ``names``, each trained in a spawned
-    process of its own. Ctrl-C (the terminal's, which reaches every process, or one sent to this
-    process alone, which it passes on) stops each worker after it wrote its checkpoint; then
+    """The records of :func:`train_agent` for each agent of ``names``, each one work item of
+    ``cfg``'s engine (:mod:`cst_torchrl.engine`: a spawned process of its own by default, or a Ray
+    task; a Ray cluster needs ``out`` on a filesystem its workers share). Ctrl-C (the terminal's,
+    which reaches every local worker, or one sent to this process alone, which the engine passes on;
+    on Ray, each task is cancelled) stops each agent after it wrote its checkpoint; then
     :class:`RunInterrupted` names them (``train.resume=true`` continues)."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(len(names), mp_context=ctx, initializer=_init_worker) as pool:
-        futures = [pool.submit(_train_in_worker, cfg, n, str(out)) for n in names]
-        try:
-            records = [f.result() for f in futures]
-        except KeyboardInterrupt:
-            for p in mp.active_children():
-                os.kill(p.pid, signal.SIGINT)
-            records = [_outcome(f) for f in futures]
+    check_engine(cfg)
+    try:
+        records = map_list(_train_in_worker, [(cfg, n, str(out)) for n in names], cfg)
+    except Interrupted as e:  # an agent that stopped outside ``train`` wrote nothing
+        records = [r if isinstance(r, dict) else {"interrupted": None} for r in e.outcomes.values()]
     stopped = [r for r in records if "interrupted" in r]
     if stopped:
         raise RunInterrupted([Path(r["interrupted"]) for r in stopped if r["interrupted"] is not None])
@@ -231,8 +193,8 @@ def train_agents(cfg: TrainCommandConfig, names: list[str], out: Path) -> list[d
 
 
 def learn(cfg: TrainCommandConfig, out: Path, title: str) -> dict:
-    """Train the CST agent on the tree saved in ``out`` (and the flat one), each in its own
-    process; write ``learning_curves.png``, ``goal_rate.png`` and ``<agent>.json``; return the
+    """Train the CST agent on the tree saved in ``out`` (and the flat one), each one work item of
+    the engine (:func:`train_agents`); write ``learning_curves.png``, ``goal_rate.png`` and ``<agent>.json``; return the
     summary (goal rates and returns, overall and from episode 10 on, per episode, per run)."""
     from cst_torchrl.plotting import plot_learning_curves
 
@@ -268,6 +230,7 @@ def run(cfg: TrainCommandConfig) -> dict:
     from cst_torchrl.presets import load_preset
 
     load_preset(cfg.segment.preset)  # a malformed preset is refused before any work
+    check_engine(cfg)  # and an engine that cannot run
     logger_kind(cfg.train.logger)  # likewise a logger whose backend is not installed (a config built in Python)
     make_env(cfg, cfg.train.runs).close()
     out = Path(cfg.out)
