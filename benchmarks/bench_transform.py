@@ -13,7 +13,8 @@ A replay buffer with ``CSTTransform`` receives writes of 20 complete episodes ea
 * ``ubot``: clean uBot demonstrations, the uBot preset (its six abstractions, the motor key), order-5
   merging.
 
-Per write: steps, seconds, steps/s and skills in the tree. The prior is the library's default (the
+Per write: steps, seconds, steps/s (wall), the process's CPU seconds and steps per CPU second (the
+machine may be shared: a write waiting for a core counts in the first only), and skills in the tree. The prior is the library's default (the
 data-set prior of the first write) for Waypoints, the preset's for PinBall and uBot.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_transform.py [--domains waypoints,pinball,ubot]
@@ -132,14 +133,15 @@ def run(name: str, transform: CSTTransform, writes) -> list[dict]:
     rows = []
     for w, (batch, accuracy) in enumerate(writes):
         first = len(transform.chains)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rb.extend(batch)
-        dt = time.perf_counter() - t0
-        rows.append(dict(write=w + 1, steps=batch.shape[0], seconds=dt, skills=len(transform.tree),
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        rows.append(dict(write=w + 1, steps=batch.shape[0], seconds=dt, cpu=cpu, skills=len(transform.tree),
                          accuracy=None if accuracy is None else accuracy(batch, transform, first)))
         r = rows[-1]
         acc = "" if r["accuracy"] is None else f", changepoints within 5 steps in {100 * r['accuracy']:.0f}% of episodes"
-        print(f"{name} write {r['write']}: {r['steps']} steps in {dt:.1f} s ({r['steps'] / dt:,.0f} steps/s), "
+        print(f"{name} write {r['write']}: {r['steps']} steps in {dt:.1f} s ({r['steps'] / dt:,.0f} steps/s; "
+              f"{cpu:.2f} CPU s, {r['steps'] / cpu:,.0f} steps a CPU second), "
               f"{r['skills']} skills{acc}", flush=True)
     return rows
 
@@ -164,18 +166,24 @@ def main(argv=None) -> None:
     lines = [SECTION, "",
              f"`OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_transform.py --domains {args.domains} "
              f"--writes {args.writes} --prior {args.prior}`, {datetime.date.today().isoformat()}; "
-             f"`{u.system} {u.release} {u.machine}`, nproc {os.cpu_count()}, torch {torch.__version__}. "
+             f"`{u.system} {u.release} {u.machine}`, nproc {os.cpu_count()}, torch {torch.__version__}; load average "
+             f"at the end {os.getloadavg()[0]:.1f}. "
              f"{args.episodes} episodes a write (module docstring); priors: "
              + "; ".join(f"{k} {v}" for k, v in priors.items()) + ".", ""]
     for name, rows in results.items():
         accuracy = rows[0]["accuracy"] is not None
-        lines += [f"**{name}**", "", "| write | steps | seconds | steps/s | skills in the tree |"
+        lines += [f"**{name}**", "", "| write | steps | seconds | steps/s | CPU seconds | steps / CPU s | skills in the tree |"
                   + (" episodes with the true switches (+-5 steps) |" if accuracy else ""),
-                  "|---:|---:|---:|---:|---:|" + ("---:|" if accuracy else "")]
-        lines += [f"| {r['write']} | {r['steps']:,} | {r['seconds']:.2f} | {r['steps'] / r['seconds']:,.0f} | {r['skills']} |"
+                  "|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if accuracy else "")]
+        lines += [f"| {r['write']} | {r['steps']:,} | {r['seconds']:.2f} | {r['steps'] / r['seconds']:,.0f} | {r['cpu']:.2f} | "
+                  f"{r['steps'] / r['cpu']:,.0f} | {r['skills']} |"
                   + (f" {100 * r['accuracy']:.0f}% |" if accuracy else "") for r in rows]
         rates = sorted(r["steps"] / r["seconds"] for r in rows)
-        lines += ["", f"Median {rates[len(rates) // 2]:,.0f} steps/s; the last write costs "
+        cpu_rates = sorted(r["steps"] / r["cpu"] for r in rows)
+        later = sorted(r["steps"] / r["seconds"] for r in rows[1:]) or rates
+        lines += ["", f"Median {rates[len(rates) // 2]:,.0f} steps/s ({cpu_rates[len(rates) // 2]:,.0f} a CPU second; "
+                  f"{later[len(later) // 2]:,.0f} steps/s over the writes after the first, whose time includes compiling "
+                  f"the kernels where their cache is cold); the last write costs "
                   f"{rows[-1]['seconds'] / rows[0]['seconds']:.2f}x the first; {rows[-1]['skills']} skills after "
                   f"{args.episodes * len(rows)} episodes.", ""]
     text = "\n".join(lines)

@@ -14,7 +14,8 @@ Every kind of run uses it: Figure 4's shards (:mod:`cst_torchrl.experiments.figu
   this process) and yields ``(index, result)`` as each item finishes; :func:`map_list` returns the
   results in item order. A result depends only on its item, so it is the same on every engine.
 * Items and results travel as plain pickles (``pickle``, protocol 5) on every engine, not through
-  ``multiprocessing``'s torch reductions (shared-memory file descriptors, one per tensor).
+  ``multiprocessing``'s torch reductions (shared-memory file descriptors, one per tensor). An item
+  is read and pickled only when it is sent, with two a worker (a Ray CPU) in flight.
 * Each worker computes on one thread (``torch.set_num_threads(1)``): the workers share the cores.
 * Ctrl-C. The terminal's Ctrl-C reaches every local worker; one sent to this process alone is
   passed on to them, and Ray tasks are cancelled (a running task gets ``KeyboardInterrupt``). A
@@ -38,7 +39,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any, Callable, Iterator, Optional, Sequence
 
-__all__ = ["Engine", "EngineConfig", "Interrupted", "check_engine", "imap", "map_list", "shutdown"]
+__all__ = ["Engine", "EngineConfig", "Interrupted", "check_engine", "imap", "map_list", "shutdown", "kept_workers"]
 
 
 class Engine(str, Enum):
@@ -96,20 +97,24 @@ def imap(fn: Callable, items: Sequence, engine: EngineConfig | None = None, *,
          keep: bool = False) -> Iterator[tuple[int, Any]]:
     """Yield ``(i, fn(items[i]))`` for every item as it finishes, on ``engine`` (``None``: here, in
     order). ``fn`` must be picklable by reference (a module-level function) and so must the items and
-    results; an exception of ``fn`` is raised here. ``keep``: keep the workers for the next call."""
-    items = list(items)
+    results; an exception of ``fn`` is raised here. ``keep``: keep the workers for the next call.
+    An item is read (``items[i]``) and pickled only when it is sent, in order, with at most two a
+    worker in flight: a ``Sequence`` that makes its items on demand holds only those in memory."""
     if engine is None:
-        for i, item in enumerate(items):
-            yield i, fn(item)
+        for i in range(len(items)):
+            yield i, fn(items[i])
         return
     check_engine(engine)
-    if not items:
+    if not len(items):
         return
-    payloads = [pickle.dumps((fn, item), protocol=5) for item in items]
+
+    def payload(i: int) -> bytes:
+        return pickle.dumps((fn, items[i]), protocol=5)
+
     if Engine(engine.engine) is Engine.ray:
-        yield from _ray_map(payloads, engine, keep)
+        yield from _ray_map(payload, len(items), engine, keep)
     else:
-        yield from _local_map(payloads, engine, keep)
+        yield from _local_map(payload, len(items), engine, keep)
 
 
 # ---------------------------------------------------------------- in a worker
@@ -161,7 +166,8 @@ def _run_ray(payload: bytes) -> bytes:
 _pools: dict[int, Any] = {}  # kept local pools, by worker count
 
 
-def _local_map(payloads: list[bytes], engine: EngineConfig, keep: bool) -> Iterator[tuple[int, Any]]:
+def _local_map(payload: Callable[[int], bytes], n: int, engine: EngineConfig,
+               keep: bool) -> Iterator[tuple[int, Any]]:
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
@@ -171,32 +177,45 @@ def _local_map(payloads: list[bytes], engine: EngineConfig, keep: bool) -> Itera
             pool = _pools[engine.workers] = ProcessPoolExecutor(engine.workers, mp_context=mp.get_context("spawn"),
                                                                 initializer=_init_local_worker)
     else:
-        pool = ProcessPoolExecutor(min(engine.workers, len(payloads)), mp_context=mp.get_context("spawn"),
+        pool = ProcessPoolExecutor(min(engine.workers, n), mp_context=mp.get_context("spawn"),
                                    initializer=_init_local_worker)
-    futures = {pool.submit(_run_local, p): i for i, p in enumerate(payloads)}
-    pending, clean = set(futures), False
+    left: dict = {}  # the futures in flight, not yielded yet, and their items
+    sent, clean = 0, False
     try:
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in sorted(done, key=futures.get):
-                yield futures[f], pickle.loads(f.result())
+        while sent < n or left:
+            while sent < n and len(left) < 2 * engine.workers:
+                left[pool.submit(_run_local, payload(sent))] = sent
+                sent += 1
+            done, _ = wait(left, return_when=FIRST_COMPLETED)
+            for f in sorted(done, key=left.get):
+                result = pickle.loads(f.result())
+                yield left.pop(f), result
         clean = True
     except KeyboardInterrupt:
-        for p in list(getattr(pool, "_processes", {}).values()):  # a Ctrl-C sent to this process alone
+        for p in _processes(pool):  # a Ctrl-C sent to this process alone
             try:
                 os.kill(p.pid, signal.SIGINT)
-            except (ProcessLookupError, AttributeError):
+            except ProcessLookupError:
                 pass
-        outcomes = {futures[f]: _outcome(f) for f in pending}
+        outcomes = {i: _outcome(f) for f, i in left.items()} | {i: KeyboardInterrupt() for i in range(sent, n)}
         _drop(pool)
+        clean = True
         raise Interrupted(outcomes) from None
     finally:
-        if not clean:  # an error, an interruption, or a consumer that stopped early
-            for f in pending:
+        if not clean:  # an error, or a consumer that stopped early: the other items are abandoned
+            for f in left:
                 f.cancel()
+            for p in _processes(pool):
+                if p.is_alive():
+                    p.terminate()
             _drop(pool, wait=False)
         elif not keep:
             pool.shutdown(wait=True)
+
+
+def _processes(pool) -> list:
+    """The worker processes of a ``ProcessPoolExecutor`` (none once it is shut down)."""
+    return list((getattr(pool, "_processes", None) or {}).values())
 
 
 def _outcome(future) -> Any:
@@ -219,7 +238,7 @@ def _drop(pool, wait: bool = True) -> None:
 _ray_started = False  # this module started the Ray instance that is up (keep=True leaves it up)
 
 
-def _ray_map(payloads: list[bytes], engine: EngineConfig, keep: bool) -> Iterator[tuple[int, Any]]:
+def _ray_map(payload: Callable[[int], bytes], n: int, engine: EngineConfig, keep: bool) -> Iterator[tuple[int, Any]]:
     global _ray_started
     import ray
 
@@ -228,27 +247,34 @@ def _ray_map(payloads: list[bytes], engine: EngineConfig, keep: bool) -> Iterato
                  include_dashboard=False, log_to_driver=True)
         _ray_started = True
     task = ray.remote(num_cpus=1)(_run_ray)
-    refs = {task.remote(p): i for i, p in enumerate(payloads)}
-    pending, clean = list(refs), False
+    cpus = max(1, int(ray.cluster_resources().get("CPU", engine.workers)))
+    left: dict = {}  # the tasks in flight, not yielded yet, and their items
+    sent, clean = 0, False
     try:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            yield refs[done[0]], pickle.loads(ray.get(done[0]))
+        while sent < n or left:
+            while sent < n and len(left) < 2 * cpus:
+                left[task.remote(payload(sent))] = sent
+                sent += 1
+            done, _ = ray.wait(list(left), num_returns=1)
+            result = pickle.loads(ray.get(done[0]))
+            yield left.pop(done[0]), result
         clean = True
     except KeyboardInterrupt:
-        for r in pending:
+        for r in left:
             ray.cancel(r)  # a running task gets KeyboardInterrupt, a queued one never starts
         outcomes = {}
-        for r in pending:
+        for r, i in left.items():
             try:
-                outcomes[refs[r]] = pickle.loads(ray.get(r))
+                outcomes[i] = pickle.loads(ray.get(r))
             except BaseException as e:  # noqa: BLE001 - TaskCancelledError, RayTaskError, ...
-                outcomes[refs[r]] = e
+                outcomes[i] = e
+        outcomes |= {i: KeyboardInterrupt() for i in range(sent, n)}
+        clean = True
         raise Interrupted(outcomes) from None
     finally:
-        if not clean:
-            for r in pending:
-                ray.cancel(r)
+        if not clean:  # an error, or a consumer that stopped early: the other tasks are abandoned
+            for r in left:
+                ray.cancel(r, force=True)
         if _ray_started and not keep:
             _ray_shutdown()
 
@@ -259,6 +285,11 @@ def _ray_shutdown() -> None:
 
     ray.shutdown()
     _ray_started = False
+
+
+def kept_workers() -> list[int]:
+    """The process ids of the local workers kept by ``keep=True`` (for measurements: their memory)."""
+    return [p.pid for pool in _pools.values() for p in _processes(pool)]
 
 
 def shutdown() -> None:

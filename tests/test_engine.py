@@ -35,6 +35,13 @@ def fails(x):
     return x
 
 
+def fails_or_sleeps(x):
+    if x == 1:
+        raise ValueError("item 1 is bad")
+    time.sleep(120)
+    return x
+
+
 def sleepy(work):
     """Marks its start with a file, then runs until Ctrl-C (or 60 s), which it turns into a result."""
     x, marks = work
@@ -85,6 +92,19 @@ def test_map_in_process_and_on_local_processes():
     assert map_list(square, [], LOCAL) == []
     with pytest.raises(ValueError, match="item 2 is bad"):  # a worker's error, raised here
         map_list(fails, range(4), LOCAL, keep=True)
+
+
+def test_an_error_abandons_the_other_items_at_once():
+    """A worker's error is raised here without waiting for the item still running, whose worker ends."""
+    import multiprocessing as mp
+
+    t0 = time.time()
+    with pytest.raises(ValueError, match="item 1 is bad"):
+        map_list(fails_or_sleeps, [0, 1], LOCAL)
+    assert time.time() - t0 < 100  # the sleeping item takes 120 s
+    for p in mp.active_children():
+        p.join(timeout=10)
+    assert not [p for p in mp.active_children() if "Process" in type(p).__name__ and p.is_alive()]
 
 
 def test_settings_that_cannot_run_are_one_line(monkeypatch):

@@ -251,20 +251,11 @@ class ChangepointDetector:
             lightest = min(range(len(parts)), key=load.__getitem__)
             parts[lightest].append(units[k])
             load[lightest] += cost[k]
-        detector = dataclasses.replace(self, prior=prior)
-        work, rows_of = [], []
-        for part in parts:
-            rows = torch.sort(torch.cat(part)).values  # in batch order: the part's own sort keeps the chunks
-            T = int(n[rows].max())
-            kw = dict(lengths=n[rows], seeds=seeds[rows].cpu(),
-                      motor=None if motor is None else motor[rows, :T].cpu(),
-                      alignment=None if alignment is None else [alignment[b] for b in rows.tolist()])
-            kw["target" if direct else "reward"] = y[rows, :T].cpu()
-            work.append((detector, obs[rows, :T].cpu(), kw))
-            rows_of.append(rows.tolist())
+        rows_of = [torch.sort(torch.cat(part)).values for part in parts]  # in batch order: the part's sort keeps the chunks
+        work = _Parts(dataclasses.replace(self, prior=prior), rows_of, obs, y, n, seeds, motor, alignment, direct)
         chains: list = [None] * B
         for i, packed in imap(_segment_part, work, engine, keep=True):
-            for b, chain in zip(rows_of[i], _unpack_chains(packed, self.models, y.dtype)):
+            for b, chain in zip(rows_of[i].tolist(), _unpack_chains(packed, self.models, y.dtype)):
                 chains[b] = chain
         return chains
 
@@ -321,6 +312,28 @@ class ChangepointDetector:
             stats = SufficientStats.from_rewards(model.features(x), r, gamma)
             segments.append(Segment(start, end - 1, q, model.name, float(stats.log_evidence(prior)), stats))
         return SkillChain(segments, obs.shape[0], log_prob)
+
+
+class _Parts:
+    """The parts of :meth:`ChangepointDetector._segment_on` as a sequence that makes each one (its
+    rows' data, on the CPU) when the engine sends it, so only those in flight are held twice."""
+
+    def __init__(self, detector, rows_of, obs, y, lengths, seeds, motor, alignment, direct):
+        self.detector, self.rows_of, self.obs, self.y, self.lengths = detector, rows_of, obs, y, lengths
+        self.seeds, self.motor, self.alignment, self.direct = seeds, motor, alignment, direct
+
+    def __len__(self) -> int:
+        return len(self.rows_of)
+
+    def __getitem__(self, i: int) -> tuple:
+        rows = self.rows_of[i]
+        T = int(self.lengths[rows].max())
+        kw = dict(lengths=self.lengths[rows], seeds=self.seeds[rows.to(self.seeds.device)].cpu(),
+                  motor=None if self.motor is None else self.motor[rows.to(self.motor.device), :T].cpu(),
+                  alignment=None if self.alignment is None else [self.alignment[b] for b in rows.tolist()])
+        dev = self.obs.device
+        kw["target" if self.direct else "reward"] = self.y[rows.to(dev), :T].cpu()
+        return self.detector, self.obs[rows.to(dev), :T].cpu(), kw
 
 
 def _segment_part(work) -> tuple:

@@ -22,6 +22,7 @@ lose), the DP with the same scores and tie-breaking. ``"torch"`` is the referenc
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -123,25 +124,42 @@ def segment_log_evidence_table(
 
 def _numba_table(models: list[Model], observation: Tensor, y: Tensor, gamma: float, prior: EvidencePrior,
                  motor: Tensor | None) -> Tensor:
-    """:func:`segment_log_evidence_table` by :func:`_oracle_kernel.evidence_table`, model by model."""
+    """:func:`segment_log_evidence_table` by :func:`_oracle_kernel.evidence_table`, model by model.
+    With a motor abstraction, a segment lies inside one run of it and takes only that run's models,
+    so the table is made run by run, for the models the run allows: the same entries (a segment's
+    evidence is the same sequence of rank-one updates of its own rows whichever ends share its
+    block of lanes), in ``sum_runs L^2`` instead of ``T^2`` per model (uBot's demonstrations: a
+    fifth of the work)."""
     T = observation.shape[0]
     S = torch.cat([discounted_returns(y, gamma), y.new_zeros(1)]).numpy()
-    n = torch.arange(T + 1, dtype=torch.float64)
-    gpow = (torch.as_tensor(gamma, dtype=torch.float64) ** n).numpy()
-    n_table = (torch.lgamma(0.5 * (n + prior.v)) - 0.5 * n * math.log(math.pi)).numpy()
+    gpow, n_table = _count_tables(T, float(gamma), float(prior.v))
     Et = np.full((len(models), T + 1, T + 1), -np.inf)
-    run_start = _run_starts(motor, T)
+    runs = [(0, T, None)] if motor is None else _runs(motor, T)
     for q, model in enumerate(models):
         phi = np.ascontiguousarray(model.features(observation).numpy())
         m = phi.shape[1]
         const = -0.5 * m * math.log(prior.weight_var) + 0.5 * prior.v * math.log(prior.u) - math.lgamma(0.5 * prior.v)
-        _oracle_kernel.evidence_table(phi, S, gpow, n_table, const, prior.u, prior.v, prior.weight_var, Et[q])
-        if motor is not None:  # the segments segment_terms leaves out
-            ok = run_start[:, None] <= torch.arange(T + 1)[None, :]  # [t - 1, j]: no switch inside j..t-1
-            if model.abstraction.motor is not None:
-                ok &= torch.cat([motor == model.abstraction.motor, torch.zeros(1, dtype=torch.bool)])[None, :]
-            Et[q, 1:][~ok.numpy()] = -np.inf
+        want = model.abstraction.motor
+        for a, b, mu in runs:
+            if mu is not None and want is not None and want != mu:
+                continue
+            if (a, b) == (0, T):
+                _oracle_kernel.evidence_table(phi, S, gpow, n_table, const, prior.u, prior.v, prior.weight_var, Et[q])
+                continue
+            block = np.full((b - a + 1, b - a + 1), -np.inf)  # segments [j, t) with a <= j < t <= b
+            _oracle_kernel.evidence_table(np.ascontiguousarray(phi[a:b]), np.ascontiguousarray(S[a : b + 1]), gpow,
+                                          n_table, const, prior.u, prior.v, prior.weight_var, block)
+            Et[q, a + 1 : b + 1, a : b + 1] = block[1:]
     return torch.from_numpy(Et).permute(2, 1, 0)
+
+
+def _runs(motor: Tensor, T: int) -> list[tuple[int, int, int]]:
+    """``[(start, end, motor), ...]``: the runs of equal motor abstraction of ``motor [T]``, ``end`` exclusive."""
+    if motor.shape != (T,):
+        raise ValueError(f"motor must be [T] = [{T}], got {tuple(motor.shape)}")
+    cuts = (torch.nonzero(motor[1:] != motor[:-1]).flatten() + 1).tolist()
+    bounds = [0, *cuts, motor.shape[0]]
+    return [(a, b, int(motor[a])) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 def _table(terms, models: list[Model], prior: EvidencePrior, T: int) -> Tensor:
@@ -202,12 +220,9 @@ def map_path(E: Tensor, models: list[Model], expected_length: float,
     tie-breaking) or ``"auto"`` (numba for a float64 CPU table)."""
     T, dev = E.shape[0] - 1, E.device
     f64 = dict(dtype=torch.float64, device=dev)
-    pri = torch.tensor([m.prior for m in models], **f64)
-    logpi = torch.log(pri / pri.sum())
-    p = 1.0 / expected_length
-    l = torch.arange(T + 1, **f64)
-    log_g = (l - 1) * math.log1p(-p) + math.log(p)  # log g(l)
-    log_surv = (l - 1) * math.log1p(-p)  # log(1 - G(l - 1))
+    priors = tuple(float(m.prior) for m in models)
+    logpi, log_g, log_surv = (_cpu_priors(priors, T, expected_length) if dev.type == "cpu"
+                              else _priors(priors, T, expected_length, dev))
     bias = torch.zeros(T + 1, **f64)
     if log_bias is not None:
         bias[1:] = torch.as_tensor(log_bias, **f64)
@@ -224,6 +239,33 @@ def map_path(E: Tensor, models: list[Model], expected_length: float,
         path.append((j, q))
         t = j
     return path[::-1], float(log_prob)
+
+
+def _priors(priors: tuple[float, ...], T: int, expected_length: float, device) -> tuple[Tensor, Tensor, Tensor]:
+    """``log pi [Q]``, ``log g(l)`` and ``log(1 - G(l - 1))`` ``[T + 1]`` (float64, on ``device``)."""
+    pri = torch.tensor(priors, dtype=torch.float64, device=device)
+    logpi = torch.log(pri / pri.sum())
+    p = 1.0 / expected_length
+    l = torch.arange(T + 1, dtype=torch.float64, device=device)
+    log_g = (l - 1) * math.log1p(-p) + math.log(p)  # log g(l)
+    log_surv = (l - 1) * math.log1p(-p)  # log(1 - G(l - 1))
+    return logpi, log_g, log_surv
+
+
+@functools.lru_cache(maxsize=64)
+def _cpu_priors(priors: tuple[float, ...], T: int, expected_length: float) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_priors` on the CPU, made once per ``(priors, T, k)``: a demonstration set's
+    trajectories share them (read only)."""
+    return _priors(priors, T, expected_length, "cpu")
+
+
+@functools.lru_cache(maxsize=64)
+def _count_tables(T: int, gamma: float, v: float) -> tuple[np.ndarray, np.ndarray]:
+    """``gamma^n`` and ``lgamma((n + v) / 2) - (n / 2) log pi`` for ``n = 0..T`` (made once per ``(T, gamma, v)``)."""
+    n = torch.arange(T + 1, dtype=torch.float64)
+    gpow = (torch.as_tensor(gamma, dtype=torch.float64) ** n).numpy()
+    n_table = (torch.lgamma(0.5 * (n + v)) - 0.5 * n * math.log(math.pi)).numpy()
+    return gpow, n_table  # read only by the kernel
 
 
 def _viterbi_torch(E: Tensor, logpi: Tensor, log_g: Tensor, log_surv: Tensor,
