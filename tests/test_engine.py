@@ -180,7 +180,7 @@ def test_detector_chains_in_process_and_on_local_processes(exact_below):
 
     det = load_preset("pinball").detector(exact_below=exact_below, batch_chunk=4)
     trajs = synthetic_set(14, 160)
-    det = dataclasses.replace(det, prior=det.prior_for([t["reward"] for t in trajs]))
+    det = dataclasses.replace(det, prior=det.prior_for([t["observation"] for t in trajs], [t["reward"] for t in trajs]))
     here = segment_all(det, trajs, torch.Generator().manual_seed(3))
     there = segment_all(det, trajs, torch.Generator().manual_seed(3), LOCAL)
     same_chains(here, there)
