@@ -54,6 +54,12 @@ def vm_hwm_mb(pid: int) -> float:
     return float("nan")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc/<pid>/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def same(a, b) -> bool:
     return all(x.to_dict() == y.to_dict() and all(torch.equal(s.stats.A, t.stats.A) for s, t in zip(x, y))
                for x, y in zip(a, b)) and len(a) == len(b)
@@ -79,9 +85,11 @@ def main(argv=None) -> None:
     chains = det.segment(obs, reward, lengths=lengths, generator=torch.Generator().manual_seed(0), engine=eng)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     peaks = [vm_hwm_mb(p) for p in engine.kept_workers()]
+    busy = [cpu_seconds(p) for p in engine.kept_workers()]  # the workers' CPU: were the cores theirs?
     segments = sum(len(c) for c in chains)
     print(f"engine, cold: {wall:.1f} s, {N * T / wall:,.0f} trajectory-steps/s; this process {cpu:.1f} s CPU; "
-          f"{segments / N:.2f} segments a trajectory; worker peaks {[round(p) for p in peaks]} MB", flush=True)
+          f"{segments / N:.2f} segments a trajectory; worker peaks {[round(p) for p in peaks]} MB, CPU "
+          f"{[round(b) for b in busy]} s", flush=True)
     del chains
 
     n = min(args.compare, N)
@@ -115,7 +123,9 @@ def main(argv=None) -> None:
              f"{N * T / wall:,.0f} |",
              f"| engine, warm (the kept workers) | {n:,} | {warm:.1f} | {n * T / warm:,.0f} |",
              f"| in this process, one thread | {n:,} | {local:.1f} | {n * T / local:,.0f} |", "",
-             f"Peak resident memory: {', '.join(f'{p:,.0f} MB' for p in peaks)} per worker, {parent:,.0f} MB this "
+             f"The workers' CPU time in the cold call: {', '.join(f'{b:,.0f} s' for b in busy)} of its {wall:,.0f} s "
+             f"({', '.join(f'{100 * b / wall:.0f}%' for b in busy)} of a core each: the rest they waited for a core, or "
+             f"for work). Peak resident memory: {', '.join(f'{p:,.0f} MB' for p in peaks)} per worker, {parent:,.0f} MB this "
              f"process (the set itself: {obs.numel() * 8 / 2**20 + reward.numel() * 8 / 2**20:,.0f} MB). The warm "
              f"call's chains equal the in-process ones: {ok}. {segments / N:.2f} segments a trajectory."]
     if N < FULL:
