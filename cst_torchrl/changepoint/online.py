@@ -150,15 +150,17 @@ class ChangepointDetector:
                 of motor abstraction forces a changepoint.
             alignment: a bias for all trajectories, or one (or ``None``) per trajectory.
             generator: the source of every random draw: one seed per trajectory for its own
-                counter-based stream of resampling draws, so a trajectory's chain does not depend
-                on what else is in the batch.
+                counter-based stream of resampling draws, so a trajectory's draws do not depend
+                on what else is in the batch (the last bits of the particle filter's scores can:
+                the features' matrix product rounds a row differently with the rows beside it).
             seeds: ``[B]`` (int64) those seeds themselves, instead of drawing them from
                 ``generator`` (a caller that splits its trajectories over several calls).
             engine: an :class:`~cst_torchrl.engine.EngineConfig`: the trajectories are split into
-                parts of about equal steps, segmented on its workers (:func:`cst_torchrl.engine.imap`;
-                the workers are kept for the next call), and come back as the same chains as in this
-                process (each one depends only on its own data, seed and the batch's prior).
-                ``None`` (the default): here.
+                parts (whole chunks of the particle filter's rows as this call makes them, and the
+                exact DP's rows), segmented on its workers (:func:`cst_torchrl.engine.imap`; the
+                workers are kept for the next call), and come back as this process's chains bit for
+                bit (the workers compute on the CPU, so this holds for CPU data). ``None`` (the
+                default): here.
 
         Returns:
             A :class:`SkillChain`, or a list of them for batched input.
