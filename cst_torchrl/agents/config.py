@@ -75,7 +75,7 @@ class SkillChainingConfig(OptionLearning):
     matures after ``gestation`` successful executions, at most ``max_children`` options target one
     event and ``max_options`` options per run; the initiation classifiers' ``initiation`` settings."""
 
-    manager: ManagerConfig = field(default_factory=lambda: ManagerConfig(replay=0, initial_value=0.0))
+    manager: ManagerConfig = field(default_factory=lambda: ManagerConfig(replay=0))
     step_cap: int = 250
     gestation: int = 10
     max_children: int = 2

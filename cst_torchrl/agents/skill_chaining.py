@@ -99,9 +99,14 @@ class SkillChainingAgent:
 
     def fresh_manager(self, options: GrowingOptionSet, runs: int, actions: DiscreteActions | int, generator: torch.Generator,
                 envs_per_run: int = 1) -> OptionManager:
-        """A fresh manager (no replay) over ``options``."""
-        return OptionManager(options, self.abstraction, runs, self.config.manager, actions=actions,
-                             envs_per_run=envs_per_run, generator=generator)
+        """A fresh manager (no replay) over ``options``; its choices start at ``initial_value``, or
+        at the paper's 0 where it is ``None`` (skill chaining has no tree of demonstrations to read
+        the lowest return of, :meth:`ManagerConfig.for_tree <cst_torchrl.agents.ManagerConfig.for_tree>`)."""
+        m = self.config.manager
+        if m.initial_value is None:
+            m = dataclasses.replace(m, initial_value=0.0)
+        return OptionManager(options, self.abstraction, runs, m, actions=actions, envs_per_run=envs_per_run,
+                             generator=generator)
 
     def build(self, runs: int, actions: DiscreteActions | int, generator: torch.Generator, envs_per_run: int = 1,
               device=None, initialise: bool = True) -> OptionManager:
