@@ -378,3 +378,17 @@ def test_resampling_detector_equals_the_plain_per_particle_reference(gamma, moto
     chain = det.segment(x, y, motor=mot, generator=torch.Generator().manual_seed(3))
     assert starts_models(chain) == path
     assert chain.log_prob == pytest.approx(lp, abs=1e-6)
+
+
+def test_a_non_integer_motor_index_is_refused_in_the_python_api_too():
+    """``segment(motor=...)`` takes motor-abstraction indices: 0.5 is refused in one line (it was
+    rounded down to 0 silently); integer-valued floats pass."""
+    from cst_torchrl.basis import FourierBasis
+    from cst_torchrl.changepoint import ChangepointDetector
+
+    det = ChangepointDetector([Model(Abstraction("x", (0,), (0.0,), (1.0,), motor=0), FourierBasis(1, 1))],
+                              expected_length=10.0, num_kept=5, max_particles=10, prior=EvidencePrior())
+    x, y = torch.rand(6, 1, dtype=torch.float64), torch.rand(6, dtype=torch.float64)
+    with pytest.raises(ValueError, match="motor must hold integer"):
+        det.segment(x, y, motor=[0, 0, 0.5, 0, 0, 0], generator=torch.Generator().manual_seed(0))
+    det.segment(x, y, motor=torch.tensor([0.0, 0, 0, 0, 0, 0]), generator=torch.Generator().manual_seed(0))

@@ -191,7 +191,10 @@ class ChangepointDetector:
         if full and not single:
             _warn_if_padded(obs, y)
         if motor is not None:
-            motor = torch.as_tensor(motor, device=obs.device).long()
+            motor = torch.as_tensor(motor, device=obs.device)
+            if motor.is_floating_point() and not bool((motor == motor.round()).all()):
+                raise ValueError("motor must hold integer motor-abstraction indices, got a non-integer value")
+            motor = motor.long()
             motor = motor[None] if single else motor
             if motor.shape != (B, T):
                 raise ValueError(f"motor must be [B, T] = {(B, T)}, got {tuple(motor.shape)}")
