@@ -12,9 +12,9 @@ measurements: ``cap-*`` the options' step cap factor, ``ls-termination`` a least
 holds the termination reward (this script's own init step, not adopted), ``init-*-sweeps`` the
 initiation sets' sweeps per new point, ``negatives-*`` their pseudo-negatives per positive in
 the first fit, ``*-alpha-*`` the learners' step sizes, ``imitation-ridge`` the regression
-imitation, the default before the classifier; issue 25's learning rules, to combine with a rate:
-``timeout-terminal`` (a time-out ends the option's TD target), ``imitation-prior`` (the imitation
-as a fixed acting preference, no large margin), ``large-margin-100000``); all variants train
+imitation, the default before the classifier; issue 25's ``large-margin-100000``; its terminal
+time-outs and fixed imitation preference lost to frozen options and left the library, their figures
+stay in ``benchmarks/RESULTS.md``); all variants train
 ``--runs`` agents for ``--episodes`` episodes (cap ``--cap`` actions) from the same tree and seed,
 one process per variant (``--jobs`` at a time, one thread each); ``a+b`` applies variant ``a``, then ``b``.
 
@@ -118,12 +118,6 @@ class _RidgeImitation(Imitation):
             grp.q.weight[:, o.local] += float(self.margin) * w.T.to(grp.q.weight)
 
 
-def _imitation_prior(c):
-    """The imitation as a fixed acting preference (TD learns the least-squares values alone), no large margin."""
-    c.options.init = [LeastSquares(), Imitation(prior=True)]
-    c.options.large_margin = 0.0
-
-
 def _ridge(c):
     c.options.init = [LeastSquares(), _RidgeImitation()]
 
@@ -146,8 +140,6 @@ VARIANTS = {"default": lambda c: None, "margin-1000": _margin_1000, "learn-anywh
             "ls-termination-init-1000-sweeps": _ls_term_sweeps, "imitation-ridge": _ridge,
             "options-alpha-0.0001": _set("options.alpha", 0.0001), "options-alpha-0.00005": _set("options.alpha", 0.00005),
             "large-margin-100000": _set("options.large_margin", 100000.0),
-            "timeout-terminal": _set("options.timeout_terminal", True),
-            "imitation-prior": _imitation_prior,
 }
 
 

@@ -181,15 +181,12 @@ def test_the_options_step_equals_the_torch_path():
     reached = torch.rand(B, generator=g) < 0.3
     demos = [torch.rand(n, 2, generator=g) for n in (4, 1, 7)], [torch.randint(0, 3, (n,), generator=g) for n in (4, 1, 7)]
     steps = torch.randint(0, 8, (B,), generator=g)
-    weights = {}
-    for inside_only, alpha, own_goal, timeout in ((True, 0.0005, False, False), (False, 0.0005, False, False),
-                                                  (True, 0.0, False, False), (True, 0.0005, True, False),
-                                                  (True, 0.0005, False, True)):
+    for inside_only, alpha, own_goal in ((True, 0.0005, False), (False, 0.0005, False), (True, 0.0, False),
+                                         (True, 0.0005, True)):
         t = _transition(torch.Generator().manual_seed(8), B, run, option, action, reward, steps, goal, active,
                         reached if own_goal else None)
-        def learn(backend, inside_only=inside_only, alpha=alpha, timeout=timeout):
-            opts = _options(2, backend, update_inside_only=inside_only, large_margin=3.0, alpha=alpha,
-                            timeout_terminal=timeout)
+        def learn(backend, inside_only=inside_only, alpha=alpha):
+            opts = _options(2, backend, update_inside_only=inside_only, large_margin=3.0, alpha=alpha)
             opts.set_demonstrations(*demos)
             gen = torch.Generator().manual_seed(7)
             ended, success = opts.step(_fresh(t), gen)
@@ -204,9 +201,6 @@ def test_the_options_step_equals_the_torch_path():
         torch.testing.assert_close(w, w_ref, rtol=1e-5, atol=1e-4)
         assert torch.equal(gen, gen_ref)  # the same draws
         assert torch.equal(gen, torch.Generator().manual_seed(7).get_state()) == (alpha == 0)
-        weights[inside_only, alpha, own_goal, timeout] = w
-    # time-outs that are terminal learn otherwise than time-outs that bootstrap
-    assert not torch.equal(weights[True, 0.0005, False, True], weights[True, 0.0005, False, False])
 
 
 def test_the_loops_row_bookkeeping_equals_the_torch_path():

@@ -231,12 +231,11 @@ def test_demonstrated_pairs_are_the_own_and_the_childrens_segments_and_need_acti
         demonstrated_pairs(demos(obs), opts)
 
 
-@pytest.mark.parametrize("timeout_terminal", [False, True])
-def test_a_time_out_bootstraps_or_is_terminal(timeout_terminal):
+def test_a_time_out_bootstraps():
     """Option 1 (step cap 7) from x = 0.2 to 0.3, twice: after 7 steps (its time-out) and after 1.
-    The TD target is ``r + max_a Q(s', a)``, except at the time-out with ``timeout_terminal``:
-    ``r`` alone (worth 0 beyond its reward); ``W[a]`` moves by ``alpha c delta phi`` per row."""
-    opts = two_options(alpha=0.5, order=2, update_inside_only=False, timeout_terminal=timeout_terminal)
+    The TD target is ``r + max_a Q(s', a)`` at both, the time-out included; ``W[a]`` moves by
+    ``alpha c delta phi`` per row."""
+    opts = two_options(alpha=0.5, order=2, update_inside_only=False)
     q = opts.groups[0].q
     q.weight.copy_(torch.randn(q.weight.shape, generator=torch.Generator().manual_seed(3)))
     s, nxt = Observed(torch.tensor([[0.2], [0.2]]), torch.zeros(2, dtype=torch.long)), \
@@ -245,7 +244,7 @@ def test_a_time_out_bootstraps_or_is_terminal(timeout_terminal):
     w = q.weight[0, 1].double().clone()  # [A, m]
     reward, action = torch.tensor([-1.0, -1.0], dtype=torch.float64), torch.tensor([2, 2])
     boot = (next_phi @ w.T).max(-1).values
-    target = reward + boot * torch.tensor([0.0 if timeout_terminal else 1.0, 1.0], dtype=torch.float64)
+    target = reward + boot
     delta = target - phi @ w[2]
     no = torch.zeros(2, dtype=torch.bool)
     opts.step(Transition(s, nxt, action, reward, no, torch.ones(2, dtype=torch.long), torch.tensor([7, 1]),
@@ -253,34 +252,3 @@ def test_a_time_out_bootstraps_or_is_terminal(timeout_terminal):
     expect = w[2] + 0.5 * (delta.sum() * phi[0]) * q.step_scales.double()  # both deltas from the weights before
     torch.testing.assert_close(q.weight[0, 1, 2].double(), expect, rtol=1e-5, atol=1e-5)
 
-
-@pytest.mark.parametrize("backend", ["torch", "numba"])
-def test_the_acting_preference_moves_the_policy_and_not_the_td_values(backend):
-    """``set_prior``: the options act greedily in ``Q + prior`` (both backends), while a TD step
-    moves ``Q`` by ``alpha c delta phi`` with ``delta`` from ``Q`` alone."""
-    opts = OptionSet(1, [X], [0, 0], [-1, 0], [5, 7], OptionLearning(alpha=0.5, order=2, update_inside_only=False),
-                     num_actions=3, backend=backend)
-    q = opts.groups[0].q
-    g = torch.Generator().manual_seed(4)
-    q.weight.copy_(torch.randn(q.weight.shape, generator=g))
-    prior = 5.0 * torch.randn(3, q.weight.shape[-1], generator=g)
-    opts.set_prior(0, prior)  # the root: its target is the goal, not reached here
-    x = torch.linspace(0.0, 1.0, 41).unsqueeze(-1)
-    s = Observed(x, torch.zeros(41, dtype=torch.long))
-    phi = opts.features(s).double()
-    option = torch.tensor([0, 1]).repeat(21)[:41]
-    choice = torch.full((41,), -1)
-    values = torch.einsum("bam,bm->ba", q.weight[0][option].double(), phi)
-    values[option == 0] += phi[option == 0] @ prior.double().T
-    a = opts.act(s, option, choice, greedy=True)
-    assert torch.equal(a, values.argmax(-1))
-    assert (a[option == 0] != (phi[option == 0] @ q.weight[0, 0].double().T).argmax(-1)).any()  # the prior matters
-    w = q.weight[0, 0].double().clone()
-    nxt = Observed(x[:1] + 0.1, torch.zeros(1, dtype=torch.long))  # row 0: option 0 at x = 0
-    delta = -1.0 + (opts.features(nxt).double() @ w.T).max() - phi[0] @ w[a[0]]
-    one = torch.ones(1, dtype=torch.long)
-    s1 = Observed(x[:1], torch.zeros(1, dtype=torch.long))
-    opts.step(Transition(s1, nxt, a[:1], torch.tensor([-1.0], dtype=torch.float64), torch.zeros(1, dtype=torch.bool),
-                         0 * one, one, torch.ones(1, dtype=torch.bool)))
-    torch.testing.assert_close(q.weight[0, 0, a[0]].double(), w[a[0]] + 0.5 * delta * phi[0] * q.step_scales.double(),
-                               rtol=1e-5, atol=1e-5)

@@ -216,28 +216,28 @@ def growth_step(obs, next_obs, cast_obs, cast_next, recent, recent_count, last, 
 
 
 @njit(cache=True)
-def _executing(option, active, success, goal, ended, timeout_terminal, executing, target):
+def _executing(option, active, success, goal, executing, target):
     """The rows where an option ran in an ``active`` row, and whose step is terminal for it
-    (``success``, the episode's ``goal``, or with ``timeout_terminal`` the execution's time-out, ``ended``)."""
+    (``success`` or the episode's ``goal``)."""
     for b in range(option.shape[0]):
         executing[b] = option[b] >= 0 and active[b]
-        target[b] = success[b] or goal[b] or (timeout_terminal and ended[b])
+        target[b] = success[b] or goal[b]
 
 
 @njit(cache=True)
 def option_step(next_inside, parent, reached, goal, option, steps, step_cap, ended, success, active, learning, W,
                 scales, phi, next_phi, num_options, run, local, option_parent, inside, inside_only, action, reward,
-                termination_reward, gamma, alpha, timeout_terminal, executing, target, block):
+                termination_reward, gamma, alpha, executing, target, block):
     """The options' part of one step (:meth:`OptionSet.step <cst_torchrl.skills.option.OptionSet.step>`):
     :func:`option_termination` at ``s'`` into ``ended, success [B]`` (a root's target: ``reached
     [B]``, the task's goal), then where ``learning`` :func:`option_q_learning` of the executing rows
     (terminal where they succeed or the episode terminated, ``goal [B]``; ``executing``, ``target
-    [B]``: work arrays; with ``timeout_terminal`` a time-out is terminal too, its value 0). Returns
+    [B]``: work arrays). Returns
     the number of updates (their blocks in ``block[:n]``)."""
     option_termination(next_inside, parent, reached, option, steps, step_cap, ended, success)
     if not learning:
         return 0
-    _executing(option, active, success, goal, ended, timeout_terminal, executing, target)
+    _executing(option, active, success, goal, executing, target)
     return option_q_learning(W, scales, phi, next_phi, num_options, run, local, option_parent, option, executing,
                              inside, inside_only, action, reward, target, termination_reward, gamma, alpha, block)
 

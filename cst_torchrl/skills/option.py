@@ -28,8 +28,7 @@ Every tree node becomes an option ``o``:
   reward] by adding in a termination reward"; without it a non-root option's demonstrated actions
   would be the only ones pushed *below* the untried actions' zero initial values by replay). A
   root's target is the goal, whose reward the domain already pays, so it gets nothing extra.
-  Steps that reach the target are terminal (no bootstrap); a time-out bootstraps (with
-  ``timeout_terminal``, an opt-in deviation, docs/deviations.md, 42, it is terminal: worth 0).
+  Steps that reach the target are terminal (no bootstrap); a time-out bootstraps.
   With ``update_inside_only`` (a deviation, the default) an execution learns only from
   the steps that start inside the option's own initiation set: an option that drifts off its
   region keeps running toward its target, but its transitions there, with bootstraps from the
@@ -120,15 +119,13 @@ class OptionLearning(TDConfig):
     options (0: reaching it ends the execution, nothing more; a domain sets its own, e.g. PinBall's
     goal reward, 10,000, in ``configs/pinball.yaml``); ``update_inside_only``: learn only from steps inside the
     option's own initiation set (a deviation); ``large_margin``: the large-margin step on
-    demonstrated pairs after every TD update (0: none); ``timeout_terminal``: a time-out is a
-    terminal step of the option's learning, worth 0 beyond its reward (False: it bootstraps, the
-    paper; CST's :class:`OptionSet` only); the initiation classifiers' ``initiation`` settings."""
+    demonstrated pairs after every TD update (0: none); the initiation classifiers' ``initiation``
+    settings."""
 
     order: int = 3
     termination_reward: Optional[float] = 0.0
     update_inside_only: bool = True
     large_margin: float = 0.0
-    timeout_terminal: bool = False
     initiation: InitiationConfig = field(default_factory=InitiationConfig)
 
 
@@ -147,7 +144,7 @@ class OptionConfig(OptionLearning):
         alpha: the options' Q-learning step size, scaled per feature (**0: the policies keep their
             initialisation**, a deviation, docs/deviations.md, 36: on eight PinBall trees
             Q-learning at the paper's 0.0005 made the agents worse over 50 episodes, and the best
-            learning rule measured since, item 42, is below frozen options on all five held-out
+            learning rules measured since (item 42, measured and not adopted) are below frozen options on all five held-out
             Figure-4 pairs; the initiation sets and the manager still learn).
         epsilon: the options' exploration rate (**0: greedy**, a deviation, docs/deviations.md, 37;
             the paper: 0.01; set it with ``alpha > 0``).
@@ -284,7 +281,6 @@ class OptionSet(KernelModule):
         self.order, self.gamma, self.termination_reward = int(config.order), float(config.gamma), \
             float(config.termination_reward)
         self.update_inside_only, self.large_margin = bool(config.update_inside_only), float(config.large_margin)
-        self.timeout_terminal = bool(config.timeout_terminal)
         self.options = list(options) if options is not None else []
         g = torch.as_tensor(list(groups), dtype=torch.long)
         local = torch.zeros(O, dtype=torch.long)
@@ -366,16 +362,6 @@ class OptionSet(KernelModule):
             grp.register_buffer("demo_first", torch.cumsum(count, 0) - count, persistent=False)
             grp.register_buffer("demo_count", count, persistent=False)
             grp.drop_views()
-
-    @torch.no_grad()
-    def set_prior(self, option: int, values: Tensor) -> None:
-        """Add ``values [A, m_g]`` (weights over the group's features) to ``option``'s acting
-        preference in every run: its policy is greedy in ``Q + prior``, while TD learns ``Q`` alone
-        (the group's ``prior [R, O_g, A, m_g]`` buffer, made on first use)."""
-        grp = self.groups[int(self.group[option])]
-        if not hasattr(grp, "prior"):
-            grp.register_buffer("prior", torch.zeros_like(grp.q.weight))
-        grp.prior[:, int(self.local[option])] += values.to(grp.prior)
 
     # ------------------------------------------------------------------ per-step queries
     def _split(self, option: Tensor):
@@ -489,18 +475,6 @@ class OptionSet(KernelModule):
             out[rows] = grp.q.q_values(grp.features(s.obs[rows]), s.run[rows], loc)
         return out
 
-    def _acting_values(self, s: Observed, option: Tensor) -> Tensor:
-        """:meth:`q_values` plus the options' acting preference where they have one (:meth:`set_prior`)."""
-        q = self.q_values(s, option)
-        opt = option.clamp(min=0)
-        for grp, rows, loc in self._split(opt):
-            if hasattr(grp, "prior"):
-                r = s.run if rows is None else s.run[rows]
-                phi = self.features(s) if rows is None else grp.features(s.obs[rows])
-                pv = torch.einsum("bam,bm->ba", grp.prior[r, loc], phi.to(grp.prior))
-                q = q + pv if rows is None else q.index_add(0, rows, pv)
-        return q
-
     def act(self, s: Observed, option: Tensor, choice: Tensor, generator: Optional[torch.Generator] = None,
             greedy: bool = False) -> Tensor:
         """The rows' primitive actions ``[B]`` long: the executing ``option``'s epsilon-greedy
@@ -508,16 +482,15 @@ class OptionSet(KernelModule):
         eps = 0.0 if greedy else self._first.q.epsilon
         if self._kernels(option):
             grp = self._first
-            W = grp.q.weight if not hasattr(grp, "prior") else (grp.q.weight + grp.prior)
+            W = grp.q.weight
             u = torch.rand(option.shape[0] * (2 * self.num_actions + 1), generator=generator)
             action = torch.empty(option.shape[0], dtype=torch.long)
-            W_np = grp.q.np("weight", (-1, *W.shape[2:])) if W is grp.q.weight else view(W.reshape(-1, *W.shape[2:]))
-            kernels.option_act(s.np(self.features(s)), W_np, W.shape[1],
+            kernels.option_act(s.np(self.features(s)), grp.q.np("weight", (-1, *W.shape[2:])), W.shape[1],
                                s.run_np, self.np("local"), view(option), view(choice), view(u), float(eps),
                                np.empty((option.shape[0], self.num_actions), dtype=view(W[:0, 0, 0]).dtype),
                                view(action))
             return action
-        a = epsilon_greedy(self._acting_values(s, option), eps, generator, backend=self.backend)
+        a = epsilon_greedy(self.q_values(s, option), eps, generator, backend=self.backend)
         return torch.where(option >= 0, a, choice)
 
     # ------------------------------------------------------------------ learning
@@ -591,8 +564,6 @@ class OptionSet(KernelModule):
         ended, success = self.terminates(t.next, t.option, t.steps, t.success)
         if self.learning:
             executing, target = (t.option >= 0) & t.active, success | t.goal
-            if self.timeout_terminal:
-                target = target | ended
             u = (executing & self.learns_at(t.s, t.option)).nonzero().squeeze(-1)
             self._q_update(t.s, t.next, u, t.action, t.reward, target[u], t.option[u])
             self.margin_update(t.s.run[u], t.option[u], generator)
@@ -624,7 +595,7 @@ class OptionSet(KernelModule):
             view(t.steps), self.np("step_cap"), ended_np, success_np, view(t.active), learning, W,
             q.np("step_scales"), phi, next_phi, O, t.s.run_np, self.np("local"), self.np("parent"), view(inside),
             self.update_inside_only, view(t.action), view(t.reward), self.termination_reward, q.gamma, q.alpha,
-            self.timeout_terminal, executing, target, block)
+            executing, target, block)
         if self.large_margin and n:
             u = torch.rand(n, generator=generator, dtype=torch.float64)
             kernels.option_margin(W, q.np("step_scales"), grp.np("demo_phi"), grp.np("demo_action"),

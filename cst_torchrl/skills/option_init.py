@@ -81,15 +81,11 @@ class Imitation(InitStep):
             :func:`~cst_torchrl.skills.demonstrations.reward_scale`; PinBall: 10,000).
         ridge: penalty, relative to the mean squared feature norm.
         scope: ``"own"`` (the option's segments) or ``"children"`` (and its children's).
-        prior: add the values to the options' fixed acting preference (:meth:`OptionSet.set_prior
-            <cst_torchrl.skills.option.OptionSet.set_prior>`: the policy is greedy in ``Q + prior``,
-            TD learns ``Q`` alone) instead of to ``Q`` itself (measured, ``benchmarks/RESULTS.md``).
     """
 
     margin: Optional[float] = None
     ridge: float = 1e-4
     scope: str = "children"
-    prior: bool = False
 
     def __post_init__(self):
         if self.scope not in ("own", "children"):
@@ -104,10 +100,7 @@ class Imitation(InitStep):
             phi = abstract_features(grp.abstraction, grp.basis, x)
             lam = float(self.ridge) * float((phi * phi).sum(-1).mean())
             w = _softmax_fit(phi, a, options.num_actions, lam)  # [m, A]
-            if self.prior:
-                options.set_prior(o.id, margin * w.T)
-            else:
-                grp.q.weight[:, o.local] += margin * w.T.to(grp.q.weight)
+            grp.q.weight[:, o.local] += margin * w.T.to(grp.q.weight)
 
 
 def _softmax_fit(phi, a, num_actions: int, lam: float):
